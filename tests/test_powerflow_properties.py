@@ -1,0 +1,95 @@
+"""Physics invariants of the power flow on random small connected networks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from voltzone.errors import PowerFlowError
+from voltzone.grid.network import Branch, Bus, BusType, Load, Network
+from voltzone.grid.powerflow import run_pf
+
+
+@st.composite
+def networks(draw, shift: bool = False) -> Network:
+    n = draw(st.integers(2, 9))
+    buses = [
+        Bus(id=i + 1, name=f"b{i + 1}", base_kv=400.0, type=BusType.REF if i == 0 else BusType.PQ) for i in range(n)
+    ]
+    branches = []
+    # a random spanning tree keeps the network connected, extra chords add meshes
+    for i in range(1, n):
+        j = draw(st.integers(0, i - 1))
+        branches.append((j, i))
+    for _ in range(draw(st.integers(0, n))):
+        a, b = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
+        if a != b:
+            branches.append((a, b))
+    brs = []
+    for k, (a, b) in enumerate(branches):
+        brs.append(
+            Branch(
+                id=k + 1,
+                from_bus=a + 1,
+                to_bus=b + 1,
+                r_pu=draw(st.floats(0.001, 0.02)),
+                x_pu=draw(st.floats(0.01, 0.1)),
+                b_pu=draw(st.floats(0.0, 0.1)),
+                tap=draw(st.floats(0.95, 1.05)) if draw(st.booleans()) else 1.0,
+                shift_deg=draw(st.sampled_from([0.0, 1.0, -1.0])) * draw(st.floats(1.0, 10.0)) if shift else 0.0,
+            )
+        )
+    # light loading: at most 20 MW / 10 MVAr per bus on a 100 MVA base
+    loads = [Load(bus=i + 1, p_mw=draw(st.floats(-20, 20)), q_mvar=draw(st.floats(-10, 10))) for i in range(1, n)]
+    return Network(name="random", base_mva=100.0, buses=tuple(buses), branches=tuple(brs), loads=tuple(loads))
+
+
+@settings(max_examples=60, deadline=None)
+@given(networks())
+def test_flat_start_converges_and_injections_sum_to_losses(net: Network) -> None:
+    res = run_pf(net)
+    assert res.iterations <= 10
+    assert np.isclose(res.p_mw.sum(), res.losses_mw, atol=1e-6)
+    assert res.losses_mw >= -1e-9  # passive branches never generate real power
+
+
+@settings(max_examples=60, deadline=None)
+@given(networks())
+def test_ybus_symmetric_without_phase_shifters(net: Network) -> None:
+    """Off-nominal taps keep Ybus symmetric too: Yft = Ytf when the shift is zero."""
+    y = net.admittance.ybus
+    assert abs(y - y.T).max() < 1e-12
+
+
+@settings(max_examples=30, deadline=None)
+@given(networks(shift=True))
+def test_phase_shifters_break_symmetry_only_when_present(net: Network) -> None:
+    y = net.admittance.ybus
+    has_shift = any(br.shift_deg != 0.0 for br in net.branches)
+    asym = abs(y - y.T).max()
+    assert (asym > 1e-9) == has_shift
+
+
+def test_nonconvergence_is_a_project_error() -> None:
+    net = Network(
+        name="overloaded",
+        base_mva=100.0,
+        buses=(Bus(1, "a", 400.0, BusType.REF), Bus(2, "b", 400.0)),
+        branches=(Branch(1, 1, 2, 0.01, 0.1),),
+        loads=(Load(2, 5000.0, 2000.0),),
+    )
+    with pytest.raises(PowerFlowError, match="did not converge|diverged|singular"):
+        run_pf(net)
+
+
+def test_island_without_reference_is_a_project_error() -> None:
+    net = Network(
+        name="islanded",
+        base_mva=100.0,
+        buses=(Bus(1, "a", 400.0, BusType.REF), Bus(2, "b", 400.0), Bus(3, "c", 400.0), Bus(4, "d", 400.0)),
+        branches=(Branch(1, 1, 2, 0.01, 0.1), Branch(2, 3, 4, 0.01, 0.1)),
+    )
+    with pytest.raises(PowerFlowError, match=r"buses \[3, 4\] form an island"):
+        run_pf(net)

@@ -1,0 +1,237 @@
+"""Cases: a network plus what a study needs around it (profiles, device sets, weights).
+
+Built in: ``south_norway16`` (package data, the study's network).  Bundled: the
+IEEE cases that ship with PYPOWER.  Files: MATPOWER ``.m`` and voltzone's own
+JSON case format (the layout of ``south_norway16.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from voltzone.errors import InputError
+from voltzone.grid.matpower import load_matpower, network_from_ppc, pypower_case
+from voltzone.grid.network import Branch, Bus, BusType, Network
+from voltzone.grid.units import line_pu_from_km
+from voltzone.grid.validate import validate_network
+
+BUILTIN = ("south_norway16",)
+BUNDLED_PYPOWER = ("case9", "case14", "case30", "case39", "case57", "case118", "case300")
+
+
+@dataclass(frozen=True)
+class Case:
+    """A network with its load profiles (MW net injection per step and bus) and study data."""
+
+    name: str
+    network: Network
+    description: str = ""
+    provenance: Mapping[str, str] = field(default_factory=dict)
+    profiles: Mapping[str, np.ndarray] = field(default_factory=dict)
+    """profile name -> array (steps x buses) of net real injection, MW; NaN on free-P buses."""
+    data: Mapping[str, Any] = field(default_factory=dict)
+    """Raw study sections read by the control layer: devices, objective_weights, termination, monte_carlo."""
+
+    def n_steps(self, profile: str | None) -> int:
+        return 1 if profile is None else int(self.profiles[profile].shape[0])
+
+    def check_profile(self, profile: str | None, step: int | None = None, source: str = "--profile") -> None:
+        if profile is not None and profile not in self.profiles:
+            known = ", ".join(self.profiles) or "none"
+            raise InputError(source, "profile", profile, f"unknown profile of {self.name} (known: {known})")
+        if step is not None and not 0 <= step < self.n_steps(profile):
+            raise InputError("--step", "step", step + 1, f"must be between 1 and {self.n_steps(profile)}")
+
+    def injections(self, profile: str | None = None, step: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Scheduled net injection (MW, MVAr) per bus at ``step`` (0-based) of ``profile``.
+
+        Without a profile: the network's own generators minus loads.  Free-P
+        buses are scheduled at 0 MW; the power flow or the optimiser sets them.
+        """
+        if profile is None:
+            return self.network.scheduled_mw_mvar()
+        self.check_profile(profile, step)
+        p = np.nan_to_num(self.profiles[profile][step], nan=0.0).astype(float)
+        _, q = self.network.scheduled_mw_mvar()
+        return p, q
+
+
+def _get(d: Mapping[str, Any], key: str, source: str, where: str, kind: type | tuple[type, ...]) -> Any:
+    if not isinstance(d, Mapping) or key not in d:
+        raise InputError(source, f"{where}{key}", None, "missing field")
+    value = d[key]
+    if isinstance(value, bool) and kind is not bool:
+        raise InputError(source, f"{where}{key}", value, "wrong type")
+    if not isinstance(value, kind):
+        raise InputError(source, f"{where}{key}", value, "wrong type")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InputError(source, f"{where}{key}", value, "must be a finite number")
+    return value
+
+
+def case_from_study_json(raw: Any, source: str) -> Case:
+    """Build a case from voltzone's JSON case format (buses, lines with lengths, one line type)."""
+    num = (int, float)
+    if not isinstance(raw, Mapping):
+        raise InputError(source, "<root>", type(raw).__name__, "expected a JSON object")
+    name = _get(raw, "name", source, "", str)
+    base = _get(raw, "base", source, "", Mapping)
+    base_kv = float(_get(base, "v_kv", source, "base.", num))
+    base_mva = float(_get(base, "s_mva", source, "base.", num))
+    if base_kv <= 0 or base_mva <= 0:
+        raise InputError(source, "base", dict(base), "base values must be positive")
+    freq = float(_get(raw, "frequency_hz", source, "", num))
+    limits = _get(raw, "voltage_limits_kv", source, "", Mapping)
+    vmin_kv = float(_get(limits, "min", source, "voltage_limits_kv.", num))
+    vmax_kv = float(_get(limits, "max", source, "voltage_limits_kv.", num))
+    if vmin_kv >= vmax_kv:
+        raise InputError(source, "voltage_limits_kv.min", vmin_kv, f"not below max={vmax_kv}")
+    lt = _get(raw, "line_type", source, "", Mapping)
+    r_km = float(_get(lt, "r_ohm_per_km", source, "line_type.", num))
+    x_km = float(_get(lt, "x_ohm_per_km", source, "line_type.", num))
+    c_km = float(_get(lt, "c_nf_per_km", source, "line_type.", num))
+    slack = _get(raw, "slack", source, "", Mapping)
+    ref_id = _get(slack, "reference_bus", source, "slack.", int)
+    ref_v = float(_get(slack, "reference_v_pu", source, "slack.", num))
+    ref_a = float(_get(slack, "reference_angle_rad", source, "slack.", num))
+    free = set(_get(slack, "free_p_buses", source, "slack.", list))
+    free_min = float(slack.get("free_p_min_mw", 0.0))
+
+    buses = []
+    for i, b in enumerate(_get(raw, "buses", source, "", list)):
+        bid = _get(b, "id", source, f"buses[{i}].", int)
+        is_ref = bid == ref_id
+        buses.append(
+            Bus(
+                id=bid,
+                name=str(b.get("name", bid)),
+                base_kv=base_kv,
+                type=BusType.REF if is_ref else BusType.PQ,
+                vm_pu=ref_v if is_ref else 1.0,
+                va_deg=math.degrees(ref_a) if is_ref else 0.0,
+                vmin_pu=vmin_kv / base_kv,
+                vmax_pu=vmax_kv / base_kv,
+                free_p=bid in free or is_ref,
+                free_p_min_mw=free_min,
+                participation=1.0 if (bid in free or is_ref) else 0.0,
+            )
+        )
+    ids = [b.id for b in buses]
+    for f in free:
+        if f not in ids:
+            raise InputError(source, "slack.free_p_buses", f, "unknown bus")
+    if ref_id not in ids:
+        raise InputError(source, "slack.reference_bus", ref_id, "unknown bus")
+    branches = []
+    for i, ln in enumerate(_get(raw, "lines", source, "", list)):
+        where = f"lines[{i}]."
+        length = float(_get(ln, "length_km", source, where, num))
+        if length <= 0:
+            raise InputError(source, f"{where}length_km", length, "must be positive")
+        r, x, bc = line_pu_from_km(length, r_km, x_km, c_km, base_kv=base_kv, base_mva=base_mva, frequency_hz=freq)
+        branches.append(
+            Branch(
+                id=_get(ln, "id", source, where, int),
+                from_bus=_get(ln, "from", source, where, int),
+                to_bus=_get(ln, "to", source, where, int),
+                r_pu=r,
+                x_pu=x,
+                b_pu=bc,
+                length_km=length,
+                name=f"l{ln['id']}",
+            )
+        )
+    net = Network(
+        name=name,
+        base_mva=base_mva,
+        buses=tuple(buses),
+        branches=tuple(branches),
+        frequency_hz=freq,
+        source=source,
+    )
+    validate_network(net, source)
+
+    profiles: dict[str, np.ndarray] = {}
+    for pname, table in raw.get("profiles_mw", {}).items():
+        if pname == "note":
+            continue
+        if not isinstance(table, list) or not table:
+            raise InputError(source, f"profiles_mw.{pname}", type(table).__name__, "expected a list of steps")
+        arr = np.full((len(table), len(buses)), np.nan)
+        for k, row in enumerate(table):
+            if not isinstance(row, list) or len(row) != len(buses):
+                got = len(row) if isinstance(row, list) else type(row).__name__
+                raise InputError(source, f"profiles_mw.{pname}[{k}]", got, f"expected {len(buses)} values, one per bus")
+            for j, val in enumerate(row):
+                fld = f"profiles_mw.{pname}[{k}][{j}]"
+                if val is None:
+                    if not buses[j].free_p:
+                        raise InputError(source, fld, None, f"null only allowed on free-P buses (bus {buses[j].id})")
+                    continue
+                if isinstance(val, bool) or not isinstance(val, num) or not math.isfinite(val):
+                    raise InputError(source, fld, val, "must be a finite number in MW")
+                arr[k, j] = float(val)
+        profiles[pname] = arr
+    data = {k: raw[k] for k in ("devices", "objective_weights", "termination", "monte_carlo") if k in raw}
+    return Case(
+        name=name,
+        network=net,
+        description=str(raw.get("description", "")),
+        provenance=dict(raw.get("provenance", {})),
+        profiles=profiles,
+        data=data,
+    )
+
+
+def load_study_json(path: str | Path) -> Case:
+    p = Path(path)
+    try:
+        raw = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(str(p), "file", str(p), exc.strerror or "cannot be read") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        pos = getattr(exc, "pos", "?")
+        raise InputError(str(p), "json", pos, f"not valid JSON ({exc.__class__.__name__})") from None
+    return case_from_study_json(raw, str(p))
+
+
+def builtin_path(name: str) -> Path:
+    return Path(str(resources.files("voltzone") / "data" / "cases" / f"{name}.json"))
+
+
+def load_case(name: str) -> Case:
+    """A built-in or bundled case by name, or a case file by path (``.m`` or ``.json``)."""
+    if name in BUILTIN:
+        return load_study_json(builtin_path(name))
+    if name in BUNDLED_PYPOWER:
+        net = network_from_ppc(pypower_case(name), name=name, source=f"pypower:{name}")
+        return Case(name=name, network=net, description=f"IEEE {name} from the PYPOWER package")
+    path = Path(name)
+    if path.suffix == ".m":
+        net = load_matpower(path)
+        return Case(name=net.name, network=net, description=f"MATPOWER case file {path}")
+    if path.suffix == ".json":
+        return load_study_json(path)
+    known = ", ".join(BUILTIN + BUNDLED_PYPOWER)
+    raise InputError("--case", "case", name, f"unknown case (known: {known}; or a path to a .m or .json file)")
+
+
+def case_listing() -> list[tuple[str, str, int, int, str]]:
+    """(name, kind, buses, branches, description) for every built-in and bundled case."""
+    rows = []
+    for name in BUILTIN + BUNDLED_PYPOWER:
+        c = load_case(name)
+        kind = "built-in" if name in BUILTIN else "bundled (pypower)"
+        rows.append((name, kind, c.network.n_bus, len(c.network.branches), c.description))
+    return rows
+
+
+__all__ = ["Case", "load_case", "case_listing", "case_from_study_json", "validate_network"]

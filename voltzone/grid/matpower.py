@@ -1,0 +1,191 @@
+"""MATPOWER ``.m`` case files and PYPOWER case dicts -> :class:`Network`.
+
+There is no maintained PyPI reader for MATPOWER's ``.m`` text that does not pull
+in pandas, so the small parser below reads the numeric matrices of a case
+function (``mpc.baseMVA``, ``mpc.bus``, ``mpc.gen``, ``mpc.branch``).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from voltzone.errors import InputError
+from voltzone.grid.network import Branch, Bus, BusType, Generator, Load, Network, Shunt
+from voltzone.grid.validate import validate_network
+
+# MATPOWER column indices (0-based)
+BUS_I, BUS_TYPE, PD, QD, GS, BS, VM, VA, BASE_KV, VMAX, VMIN = 0, 1, 2, 3, 4, 5, 7, 8, 9, 11, 12
+GEN_BUS, PG, QG, QMAX, QMIN, VG, GEN_STATUS = 0, 1, 2, 3, 4, 5, 7
+F_BUS, T_BUS, BR_R, BR_X, BR_B, TAP, SHIFT, BR_STATUS = 0, 1, 2, 3, 4, 8, 9, 10
+
+_MIN_COLS = {"bus": 13, "gen": 8, "branch": 11}
+
+
+def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
+    if key not in ppc:
+        raise InputError(source, key, None, "missing matrix")
+    try:
+        arr = np.atleast_2d(np.asarray(ppc[key], dtype=float))
+    except (TypeError, ValueError):
+        raise InputError(source, key, str(ppc[key])[:40], "not a numeric matrix") from None
+    if arr.size and arr.shape[1] < _MIN_COLS[key]:
+        raise InputError(source, f"{key}.columns", arr.shape[1], f"need at least {_MIN_COLS[key]} columns")
+    bad = np.argwhere(~np.isfinite(arr))
+    if bad.size:
+        r, c = bad[0]
+        raise InputError(source, f"{key}[{r + 1}][{c + 1}]", float(arr[r, c]), "must be a finite number")
+    return arr
+
+
+def network_from_ppc(ppc: dict[str, Any], name: str, source: str) -> Network:
+    """Build and validate a network from a PYPOWER/MATPOWER case dict (version 2)."""
+    try:
+        base_mva = float(ppc["baseMVA"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(source, "baseMVA", ppc.get("baseMVA"), "missing or not a number") from None
+    bus = _matrix(ppc, "bus", source)
+    gen = _matrix(ppc, "gen", source) if len(ppc.get("gen", [])) else np.zeros((0, 21))
+    branch = _matrix(ppc, "branch", source)
+
+    gens = tuple(
+        Generator(
+            bus=int(g[GEN_BUS]),
+            p_mw=float(g[PG]),
+            q_mvar=float(g[QG]),
+            vm_pu=float(g[VG]),
+            qmin_mvar=float(g[QMIN]),
+            qmax_mvar=float(g[QMAX]),
+            in_service=g[GEN_STATUS] > 0,
+        )
+        for g in gen
+    )
+    gen_v: dict[int, float] = {}
+    for g in gens:
+        if g.in_service:
+            gen_v.setdefault(g.bus, g.vm_pu)
+    buses = []
+    for row in bus:
+        bid = int(row[BUS_I])
+        code = int(row[BUS_TYPE])
+        if code not in (1, 2, 3):
+            raise InputError(source, f"bus[{bid}].type", code, "supported bus types are 1 (PQ), 2 (PV), 3 (REF)")
+        btype = BusType(code)
+        if btype == BusType.PV and bid not in gen_v:
+            btype = BusType.PQ  # as MATPOWER: a PV bus without an in-service generator is PQ
+        vm = gen_v.get(bid, float(row[VM])) if btype != BusType.PQ else float(row[VM])
+        buses.append(
+            Bus(
+                id=bid,
+                name=str(bid),
+                base_kv=float(row[BASE_KV]) if row[BASE_KV] > 0 else 1.0,
+                type=btype,
+                vm_pu=vm if vm > 0 else 1.0,
+                va_deg=float(row[VA]),
+                vmin_pu=float(row[VMIN]),
+                vmax_pu=float(row[VMAX]),
+                participation=1.0 if btype == BusType.REF else 0.0,
+            )
+        )
+    loads = tuple(
+        Load(bus=int(r[BUS_I]), p_mw=float(r[PD]), q_mvar=float(r[QD])) for r in bus if r[PD] != 0 or r[QD] != 0
+    )
+    shunts = tuple(
+        Shunt(bus=int(r[BUS_I]), g_mw=float(r[GS]), b_mvar=float(r[BS])) for r in bus if r[GS] != 0 or r[BS] != 0
+    )
+    branches = tuple(
+        Branch(
+            id=k + 1,
+            from_bus=int(r[F_BUS]),
+            to_bus=int(r[T_BUS]),
+            r_pu=float(r[BR_R]),
+            x_pu=float(r[BR_X]),
+            b_pu=float(r[BR_B]),
+            tap=float(r[TAP]) if r[TAP] != 0 else 1.0,
+            shift_deg=float(r[SHIFT]),
+            in_service=r[BR_STATUS] > 0,
+        )
+        for k, r in enumerate(branch)
+    )
+    net = Network(
+        name=name,
+        base_mva=base_mva,
+        buses=tuple(buses),
+        branches=branches,
+        shunts=shunts,
+        generators=gens,
+        loads=loads,
+        frequency_hz=float(ppc.get("frequency_hz", 50.0) or 50.0),
+        source=source,
+    )
+    return validate_network(net, source)
+
+
+_ASSIGN = re.compile(r"mpc\.(\w+)\s*=\s*", re.MULTILINE)
+
+
+def _strip_comments(text: str) -> str:
+    return "\n".join(line.split("%", 1)[0] for line in text.splitlines())
+
+
+def parse_matpower(text: str, source: str) -> dict[str, Any]:
+    """Read ``mpc.baseMVA`` and the ``bus``/``gen``/``branch`` matrices of a MATPOWER case file."""
+    body = _strip_comments(text)
+    ppc: dict[str, Any] = {}
+    for m in _ASSIGN.finditer(body):
+        key = m.group(1)
+        rest = body[m.end() :]
+        if rest.startswith("["):
+            end = rest.find("]")
+            if end < 0:
+                raise InputError(source, f"mpc.{key}", rest[:20].strip(), "matrix is not closed with ']'")
+            rows = []
+            for n, raw in enumerate(re.split(r"[;\n]", rest[1:end])):
+                raw = raw.strip().replace(",", " ")
+                if not raw:
+                    continue
+                try:
+                    rows.append([float(tok) for tok in raw.split()])
+                except ValueError:
+                    raise InputError(source, f"mpc.{key}[{n + 1}]", raw[:40], "not a row of numbers") from None
+            widths = {len(r) for r in rows}
+            if len(widths) > 1:
+                raise InputError(source, f"mpc.{key}", sorted(widths), "rows have different lengths")
+            ppc[key] = rows
+        else:
+            value = rest.split(";", 1)[0].strip()
+            if key == "baseMVA":
+                try:
+                    ppc[key] = float(value)
+                except ValueError:
+                    raise InputError(source, "mpc.baseMVA", value, "not a number") from None
+            else:
+                ppc[key] = value.strip("'\"")
+    for key in ("baseMVA", "bus", "branch"):
+        if key not in ppc:
+            raise InputError(source, f"mpc.{key}", None, "missing")
+    return ppc
+
+
+def load_matpower(path: str | Path) -> Network:
+    """Load a MATPOWER ``.m`` case file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(str(p), "file", str(p), exc.strerror or "cannot be read") from None
+    ppc = parse_matpower(text, str(p))
+    name = p.stem
+    return network_from_ppc(ppc, name=name, source=str(p))
+
+
+def pypower_case(name: str) -> dict[str, Any]:
+    """The PYPOWER case dict of a bundled IEEE case, e.g. ``case118``."""
+    import importlib
+
+    module = importlib.import_module(f"pypower.{name}")
+    ppc = getattr(module, name)()
+    return ppc

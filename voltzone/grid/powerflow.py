@@ -1,0 +1,228 @@
+"""Newton-Raphson AC power flow in polar coordinates, sparse.
+
+Bus types: PQ, PV and one reference bus.  Optionally the buses flagged
+``free_p`` (and the reference bus) share the real-power balance in proportion
+to their ``participation`` (distributed slack); otherwise the reference bus
+takes all of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+from voltzone.errors import PowerFlowError
+from voltzone.grid.network import BusType, Network
+
+
+@dataclass(frozen=True)
+class PowerFlowResult:
+    """Solved operating point.  Powers are net injections per bus (generation positive)."""
+
+    network: Network
+    vm_pu: np.ndarray
+    va_rad: np.ndarray
+    p_mw: np.ndarray
+    q_mvar: np.ndarray
+    pf_mw: np.ndarray
+    qf_mvar: np.ndarray
+    pt_mw: np.ndarray
+    qt_mvar: np.ndarray
+    losses_mw: float
+    iterations: int
+    max_mismatch_pu: float
+
+    @property
+    def v_kv(self) -> np.ndarray:
+        return self.vm_pu * self.network.base_kv
+
+    @property
+    def va_deg(self) -> np.ndarray:
+        return np.rad2deg(self.va_rad)
+
+
+def islands_without_reference(net: Network) -> list[list[int]]:
+    """Groups of bus ids that have no in-service path to the reference bus."""
+    f, t = net.branch_ends
+    n = net.n_bus
+    graph = sp.csr_matrix((np.ones(len(f)), (f, t)), shape=(n, n))
+    _, labels = csgraph.connected_components(graph, directed=False)
+    refs = np.flatnonzero(net.bus_types == BusType.REF)
+    ok = set(labels[refs].tolist())
+    groups: dict[int, list[int]] = {}
+    for i, lab in enumerate(labels):
+        if lab not in ok:
+            groups.setdefault(int(lab), []).append(int(net.bus_ids[i]))
+    return list(groups.values())
+
+
+class _Jacobian:
+    """Assembles the polar power-flow Jacobian straight from Ybus's sparsity pattern.
+
+    Entries, for S_i = V_i conj(sum_j Y_ij V_j):
+      dS_i/dVa_j = j V_i (delta_ij conj(I_i) - conj(Y_ij V_j))
+      dS_i/dVm_j = V_i conj(Y_ij) conj(V_j)/|V_j| + delta_ij conj(I_i) V_i/|V_i|
+    Rows are the P equations of ``p_rows`` and the Q equations of ``pq``;
+    columns the angles of ``pvpq``, the magnitudes of ``pq`` and, for a
+    distributed slack, the slack variable.
+    """
+
+    def __init__(
+        self, ybus: sp.csr_matrix, p_rows: np.ndarray, pvpq: np.ndarray, pq: np.ndarray, alpha: np.ndarray | None
+    ) -> None:
+        n = ybus.shape[0]
+        y = (ybus + sp.diags(np.full(n, 1e-300 + 0j))).tocoo()  # make every diagonal entry explicit
+        self.r, self.c, self.y = y.row, y.col, y.data
+        self.diag = self.r == self.c
+
+        def position(idx: np.ndarray, offset: int = 0) -> np.ndarray:
+            pos = np.full(n, -1)
+            pos[idx] = np.arange(len(idx)) + offset
+            return pos
+
+        prow, qrow = position(p_rows), position(pq, len(p_rows))
+        acol, mcol = position(pvpq), position(pq, len(pvpq))
+        self.size = len(p_rows) + len(pq)  # square: with a distributed slack, the ref P row meets the slack column
+        blocks = []  # (mask of Ybus entries, row positions, col positions, take (dva|dvm, real|imag))
+        for rowpos, part in ((prow, "real"), (qrow, "imag")):
+            for colpos, wrt in ((acol, "va"), (mcol, "vm")):
+                mask = (rowpos[self.r] >= 0) & (colpos[self.c] >= 0)
+                blocks.append((mask, rowpos[self.r[mask]], colpos[self.c[mask]], wrt, part))
+        self.blocks = blocks
+        self.extra: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if alpha is not None:
+            rows = np.flatnonzero(alpha[p_rows] != 0)
+            self.extra = (rows, np.full(len(rows), self.size - 1), -alpha[p_rows][rows])
+
+    def __call__(self, v: np.ndarray, ibus: np.ndarray) -> sp.csc_matrix:
+        r, c, y, d = self.r, self.c, self.y, self.diag
+        yv = y * v[c]
+        dva = -1j * v[r] * np.conj(yv)
+        dva[d] += 1j * v[r[d]] * np.conj(ibus[r[d]])
+        vn = v / np.abs(v)
+        dvm = v[r] * np.conj(y * vn[c])
+        dvm[d] += np.conj(ibus[r[d]]) * vn[r[d]]
+        rows, cols, vals = [], [], []
+        for mask, rp, cp, wrt, part in self.blocks:
+            src = dva if wrt == "va" else dvm
+            vals.append(src[mask].real if part == "real" else src[mask].imag)
+            rows.append(rp)
+            cols.append(cp)
+        if self.extra is not None:
+            rows.append(self.extra[0])
+            cols.append(self.extra[1])
+            vals.append(self.extra[2])
+        return sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self.size, self.size)
+        )
+
+
+def run_pf(
+    net: Network,
+    p_mw: np.ndarray | None = None,
+    q_mvar: np.ndarray | None = None,
+    *,
+    distributed_slack: bool | None = None,
+    v0: np.ndarray | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 30,
+) -> PowerFlowResult:
+    """Solve the AC power flow.
+
+    ``p_mw``/``q_mvar`` are net scheduled injections per bus (default: the
+    network's generators minus loads).  On PV and REF buses Q is free, on the
+    REF bus P is free; with ``distributed_slack`` (default: when the network
+    has ``free_p`` buses) the free-P buses and the reference bus share the
+    balance by participation.  Raises :class:`PowerFlowError` with the reason.
+    """
+    if not any(b.type == BusType.REF for b in net.buses):
+        raise PowerFlowError(f"{net.name}: no reference bus")
+    islands = islands_without_reference(net)
+    if islands:
+        raise PowerFlowError(f"{net.name}: buses {islands[0]} form an island without a reference bus")
+    if p_mw is None or q_mvar is None:
+        p0, q0 = net.scheduled_mw_mvar()
+        p_mw = p0 if p_mw is None else p_mw
+        q_mvar = q0 if q_mvar is None else q_mvar
+    sbus = net.injections_pu(p_mw, q_mvar)
+    if not np.all(np.isfinite(sbus)):
+        raise PowerFlowError(f"{net.name}: scheduled injections contain NaN or infinite values")
+    ybus = net.admittance.ybus
+    types = net.bus_types
+    ref = np.flatnonzero(types == BusType.REF)
+    pv = np.flatnonzero(types == BusType.PV)
+    pq = np.flatnonzero(types == BusType.PQ)
+    pvpq = np.r_[pv, pq]
+    if distributed_slack is None:
+        distributed_slack = bool(net.free_p_mask.any())
+    alpha = np.zeros(net.n_bus)
+    if distributed_slack:
+        alpha = np.array([b.participation if (b.free_p or b.type == BusType.REF) else 0.0 for b in net.buses])
+        if alpha.sum() <= 0:
+            alpha[ref] = 1.0
+        alpha = alpha / alpha.sum()
+    p_rows = np.r_[ref, pvpq] if distributed_slack else pvpq
+
+    v = net.initial_voltage() if v0 is None else np.asarray(v0, dtype=complex).copy()
+    vm = np.abs(v)
+    va = np.angle(v)
+    lam = 0.0
+    n_va, n_vm = len(pvpq), len(pq)
+
+    jacobian = _Jacobian(ybus, p_rows, pvpq, pq, alpha if distributed_slack else None)
+
+    def mismatch() -> np.ndarray:
+        s = v * np.conj(ybus @ v) - sbus
+        dp = s.real - alpha * lam
+        return np.r_[dp[p_rows], s.imag[pq]]
+
+    f = mismatch()
+    it = 0
+    while True:
+        err = float(np.max(np.abs(f))) if f.size else 0.0
+        if not np.isfinite(err):
+            raise PowerFlowError(f"{net.name}: power flow diverged (NaN mismatch) after {it} iterations")
+        if err < tol:
+            break
+        if it >= max_iter:
+            worst = int(np.argmax(np.abs(f)))
+            raise PowerFlowError(
+                f"{net.name}: power flow did not converge in {max_iter} iterations "
+                f"(largest mismatch {err:.3g} pu, equation {worst})"
+            )
+        jac = jacobian(v, ybus @ v)
+        try:
+            dx = spla.splu(jac).solve(-f)
+        except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
+            raise PowerFlowError(f"{net.name}: singular Jacobian at iteration {it + 1} ({exc})") from None
+        va[pvpq] += dx[:n_va]
+        vm[pq] += dx[n_va : n_va + n_vm]
+        if distributed_slack:
+            lam += dx[-1]
+        v = vm * np.exp(1j * va)
+        it += 1
+        f = mismatch()
+
+    s_calc = v * np.conj(ybus @ v) * net.base_mva
+    adm = net.admittance
+    fb, tb = net.branch_ends
+    sf = v[fb] * np.conj(adm.yf @ v) * net.base_mva
+    st = v[tb] * np.conj(adm.yt @ v) * net.base_mva
+    return PowerFlowResult(
+        network=net,
+        vm_pu=vm.copy(),
+        va_rad=va.copy(),
+        p_mw=s_calc.real,
+        q_mvar=s_calc.imag,
+        pf_mw=sf.real,
+        qf_mvar=sf.imag,
+        pt_mw=st.real,
+        qt_mvar=st.imag,
+        losses_mw=float(np.sum(sf.real + st.real)),
+        iterations=it,
+        max_mismatch_pu=err,
+    )
