@@ -226,3 +226,29 @@ def run_pf(
         iterations=it,
         max_mismatch_pu=err,
     )
+
+
+def qv_sensitivity(res: PowerFlowResult) -> np.ndarray:
+    """Voltage response (pu) of every PQ bus to 1 pu of extra reactive injection at every PQ bus.
+
+    Solves J s = e at the solved point (e = 1 on the Q rows).  Positive on the
+    stable branch, unbounded at voltage collapse, negative beyond it: its
+    largest entry is a voltage-stability index (about 0.2 on a lightly loaded
+    grid).  Zeros on PV/REF buses.
+    """
+    net = res.network
+    types = net.bus_types
+    pq = np.flatnonzero(types == BusType.PQ)
+    pvpq = np.flatnonzero(types != BusType.REF)
+    v = res.vm_pu * np.exp(1j * res.va_rad)
+    ybus = net.admittance.ybus
+    jac = _Jacobian(ybus, pvpq, pvpq, pq, None)(v, ybus @ v)
+    rhs = np.r_[np.zeros(len(pvpq)), np.ones(len(pq))]
+    out = np.zeros(net.n_bus)
+    try:
+        s = spla.splu(jac).solve(rhs)
+    except RuntimeError:
+        out[pq] = np.inf
+        return out
+    out[pq] = s[len(pvpq) :]
+    return out

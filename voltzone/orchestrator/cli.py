@@ -11,13 +11,16 @@ import argparse
 import csv
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
+from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.cases import case_listing, load_case
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.atomic import atomic_file
+from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, prepare, write_run
 from voltzone.orchestrator.tables import format_table
 
 
@@ -93,9 +96,107 @@ def cmd_pf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(kind: type, name: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: not a number") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{name}={text!r}: must be positive")
+        return value
+
+    return parse
+
+
+def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
+    return RunConfig(
+        case=args.case,
+        profile=args.profile,
+        controller=controller,
+        solver=args.solver,
+        devices=args.devices,
+        no_svc=args.no_svc,
+        steps=args.steps,
+        weights=args.weights,
+        time_limit_s=args.time_limit,
+        first_step_time_limit_s=args.first_time_limit,
+        out=args.out,
+        progress=not args.quiet,
+    )
+
+
+SUMMARY_ROWS = [
+    ("objective (sum)", "objective", ".4f"),
+    ("study objective (sum)", "study_objective", ".4f"),
+    ("violations > 0.1 kV (bus-steps)", "violations_above_0.1_kv", "d"),
+    ("violations > 0.05 kV", "violations_above_0.05_kv", "d"),
+    ("violations > 0.01 kV", "violations_above_0.01_kv", "d"),
+    ("largest violation (kV)", "max_violation_kv", ".3f"),
+    ("switchings", "switches", "d"),
+    ("SVC use (sum |MVAr|)", "svc_mvar_abs", ".1f"),
+    ("losses (sum MW)", "losses_mw", ".1f"),
+    ("plant failures (steps)", "plant_failures", "d"),
+    ("optimiser-plant |dV| max (pu)", "max_opt_plant_dv_pu", ".2g"),
+    ("optimiser-plant |dQsvc| max (MVAr)", "max_svc_dev_mvar", ".2g"),
+    ("time total (s)", "seconds_total", ".2f"),
+    ("time median per step (s)", "seconds_median", ".2f"),
+]
+
+
+def summary_table(columns: dict[str, dict]) -> str:
+    """KPI rows, one column per run."""
+    rows = []
+    for label, key, fmt in SUMMARY_ROWS:
+        row: list[object] = [label]
+        for summary in columns.values():
+            v = summary.get(key)
+            row.append("-" if v is None else format(v, fmt) if fmt != "d" else str(int(v)))
+        rows.append(row)
+    statuses = [", ".join(f"{k} {v}" for k, v in s["statuses"].items()) for s in columns.values()]
+    rows.append(["statuses", *statuses])
+    return format_table(["KPI", *columns], rows)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = _run_config(args, args.controller)
+    prep = prepare(cfg)
+    records, summary = execute(cfg, prep)
+    print(summary_table({cfg.controller: summary}))
+    if cfg.out:
+        write_run(cfg.out, cfg, prep, records, summary)
+        print(f"results written to {cfg.out}/ (steps.csv, summary.json, figures)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    ns = argparse.Namespace(case="south_norway16", profile="light", step=1, csv=None)
-    return cmd_pf(ns)
+    """The main job: the heavy day with the centralized MINLP and with the rule controller, side by side."""
+    columns = {}
+    for controller in ("centralized", "rule"):
+        cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller,
+                        out=str(Path(args.out) / controller))
+        prep = prepare(cfg)
+        records, summary = execute(cfg, prep)
+        write_run(cfg.out, cfg, prep, records, summary)
+        columns[controller] = summary
+    print(f"\nsouth_norway16, heavy profile, 12 steps (results in {args.out}/):")
+    print(summary_table(columns))
+    return 0
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file (default south_norway16)")
+    p.add_argument("--profile", default="heavy", help="load profile of the case (default heavy)")
+    p.add_argument("--solver", default="bonmin", choices=SolverOptions.SOLVERS, help="MINLP backend (default bonmin)")
+    p.add_argument("--devices", help="device set of the case or a .json/.toml device file")
+    p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
+    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps")
+    p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0,w_flat=0 (the study's objective)")
+    p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step (s)")
+    p.add_argument("--first-time-limit", type=_positive(float, "--first-time-limit"),
+                   help="solver time limit of the first step (s)")
+    p.add_argument("--out", help="write steps.csv, summary.json and figures into this folder")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,7 +213,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", help="also write the bus table to this CSV file")
     p.set_defaults(func=cmd_pf)
 
-    p = sub.add_parser("demo", help="the main job on the built-in default case")
+    p = sub.add_parser("run", help="simulate a controller over a load profile, verified by the plant flow")
+    _add_run_options(p)
+    p.add_argument("--controller", default="centralized", choices=CONTROLLERS)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.set_defaults(func=cmd_demo)
     return parser

@@ -1,0 +1,353 @@
+"""Controllers on one interface: ``decide(StepInput) -> Decision``.
+
+* :class:`OptimalController` - the MINLP (``bonmin`` or ``scip``) over the whole grid or a zone.
+* :class:`RelaxRoundController` - continuous relaxation, steps rounded, continuous part re-solved.
+* :class:`RuleController` - the operator-style automatic switcher, acting on measured voltages.
+* :class:`NoneController` - nothing switched, SVCs idle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import pyomo.environ as pyo
+
+from voltzone.control import formulation as F
+from voltzone.control.backends import SolveResult, Status, solve
+from voltzone.control.devices import DeviceSet
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.errors import PowerFlowError
+from voltzone.grid.network import Network
+
+Measure = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
+"""(bank steps, SVC voltage set points) -> measured bus voltages (pu) of the current step, from the plant"""
+
+
+@dataclass(frozen=True)
+class StepInput:
+    step: int
+    """0-based step number; step 0 uses the first-step switching weight and time limit"""
+    p_mw: np.ndarray
+    """scheduled net real injection per bus (free-P buses: 0)"""
+    q_mvar: np.ndarray
+    """scheduled net reactive injection per bus, without the controlled devices"""
+    prev_steps: np.ndarray
+    """bank steps in service before this step, per bank"""
+    prev_svc_mvar: np.ndarray
+    """SVC output before this step, per SVC"""
+    prev_svc_setpoint_pu: np.ndarray | None = None
+    """SVC voltage set points before this step, per SVC"""
+    measure: Measure | None = None
+    """the plant's voltmeter for this step's loads (used by local automatics)"""
+
+
+@dataclass(frozen=True)
+class Decision:
+    bank_steps: np.ndarray
+    svc_mvar: np.ndarray
+    status: Status
+    p_free_mw: dict[int, float] | None = None
+    """dispatch of the free-P buses chosen by an optimiser; None lets the plant share the balance"""
+    predicted_vm: dict[int, float] | None = None
+    """the optimiser's voltages (pu), to compare with the plant"""
+    objective: float | None = None
+    bound: float | None = None
+    seconds: float = 0.0
+    overhead_seconds: float = 0.0
+    nodes: int | None = None
+    message: str = ""
+    svc_setpoint_pu: np.ndarray | None = None
+    """voltage set point per SVC: the SVCs regulate their bus to it in the plant, within their limits"""
+
+
+class Controller(Protocol):
+    name: str
+
+    def decide(self, inp: StepInput) -> Decision: ...
+
+
+def _hold(inp: StepInput, status: Status, message: str, result: SolveResult | None = None) -> Decision:
+    """The safe fallback: keep the previous steps and SVC outputs."""
+    return Decision(
+        bank_steps=inp.prev_steps.copy(),
+        svc_mvar=inp.prev_svc_mvar.copy(),
+        svc_setpoint_pu=None if inp.prev_svc_setpoint_pu is None else inp.prev_svc_setpoint_pu.copy(),
+        status=status,
+        seconds=result.seconds if result else 0.0,
+        overhead_seconds=result.overhead_seconds if result else 0.0,
+        message=message,
+    )
+
+
+class _ModelSnapshot:
+    """Values of every variable of a model, to restore a known good point."""
+
+    def __init__(self, m: pyo.ConcreteModel) -> None:
+        self.values = [(v, v.value) for v in m.component_data_objects(pyo.Var, descend_into=True)]
+
+    def restore(self) -> None:
+        for v, x in self.values:
+            v.set_value(x, skip_validation=True)
+
+
+class OptimalController:
+    """MINLP voltage control over ``scope`` (default: the whole grid).
+
+    Per step: load the step data into the one model, find an upper bound
+    (previous steps held, and the relaxation rounded, each with the
+    continuous part re-solved), give it to BONMIN as a cutoff, and solve from
+    the best of those points.  ``num_resolve_at_root`` applies to the cold
+    first step and to a retry after a failed warm step.
+    """
+
+    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
+                 scope: F.Scope | None = None, name: str = "centralized") -> None:
+        self.name = name
+        self.net = net
+        self.devices = devices
+        self.weights = weights
+        self.options = options
+        t = time.perf_counter()
+        self.model = F.build_model(net, devices, weights, scope)
+        self.build_seconds = time.perf_counter() - t
+
+    def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float]:
+        m, opts = self.model, self.options
+        best: tuple[float | None, _ModelSnapshot | None] = (None, None)
+        spent = 0.0
+        candidates = []
+        if inp.step > 0:
+            candidates.append(("hold", inp.prev_steps))
+        F.relax_integers(m, True)
+        r = solve(m, opts, opts.time_limit_s, "ipopt")
+        spent += r.seconds + r.overhead_seconds
+        F.relax_integers(m, False)
+        if r.has_solution:
+            lo = np.array([b.min_steps for b in m._devices.banks])
+            hi = np.array([b.max_steps for b in m._devices.banks])
+            candidates.append(("round", np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)))
+        for _, steps in candidates:
+            F.fix_steps(m, steps)
+            r = solve(m, opts, opts.time_limit_s, "ipopt")
+            F.fix_steps(m, None)
+            spent += r.seconds + r.overhead_seconds
+            if r.has_solution and (best[0] is None or r.objective < best[0]):
+                best = (r.objective, _ModelSnapshot(m))
+        return best[0], best[1], spent
+
+    def decide(self, inp: StepInput) -> Decision:
+        m, opts = self.model, self.options
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
+        limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
+        t0 = time.perf_counter()
+        ub, incumbent, ub_seconds = (None, None, 0.0)
+        if opts.solver == "bonmin" and self.model._devices.banks:
+            ub, incumbent, ub_seconds = self._upper_bound(inp)
+            if incumbent is not None:
+                incumbent.restore()
+        run = opts
+        if opts.solver == "bonmin":
+            extra = [("bonmin.warm_start", "optimum")]
+            if ub is not None:
+                extra.append(("bonmin.cutoff", ub + opts.absolute_gap))
+            resolve = opts.num_resolve_at_root if inp.step == 0 else 0
+            run = dataclasses.replace(opts, num_resolve_at_root=resolve, extra=tuple(extra) + opts.extra)
+        remaining = max(limit - (time.perf_counter() - t0), 1.0)
+        res = solve(m, run, remaining, opts.solver)
+        if not res.has_solution and opts.solver == "bonmin" and incumbent is None and inp.step > 0:
+            # warm start failed and nothing to fall back on: retry cold, with the root resolves
+            run = dataclasses.replace(run, num_resolve_at_root=opts.num_resolve_at_root)
+            res = solve(m, run, max(limit - (time.perf_counter() - t0), 1.0), opts.solver)
+        status, message = res.status, res.message
+        if not res.has_solution and incumbent is not None:
+            # BONMIN found nothing below the cutoff: the bounding point is optimal within the gap
+            incumbent.restore()
+            status = Status.OPTIMAL if res.status == Status.INFEASIBLE else Status.INTERRUPTED
+            message = f"{res.message}; incumbent from the cutoff point"
+        elif not res.has_solution:
+            return _hold(inp, res.status, f"no solution ({res.message}): previous steps held", res)
+        polish = self._polish()
+        sol = F.extract(m)
+        return Decision(
+            bank_steps=self._full_steps(sol.bank_steps, inp.prev_steps),
+            svc_mvar=self._full_svc(sol.svc_mvar, inp.prev_svc_mvar),
+            status=status,
+            p_free_mw=sol.p_free_mw,
+            predicted_vm=sol.vm_pu,
+            svc_setpoint_pu=self._setpoints(sol.vm_pu, inp),
+            objective=float(pyo.value(m.objective)),
+            bound=res.bound,
+            seconds=res.seconds + ub_seconds + polish,
+            overhead_seconds=res.overhead_seconds,
+            nodes=res.nodes,
+            message=message,
+        )
+
+    def _polish(self) -> float:
+        """Re-solve the continuous part with the (rounded) steps fixed, so the point is feasible to 1e-8."""
+        m = self.model
+        if not len(m.K):
+            return 0.0
+        keep = _ModelSnapshot(m)
+        F.fix_steps(m, np.array([int(round(m.n[k].value)) for k in m.K]))
+        r = solve(m, self.options, self.options.time_limit_s, "ipopt")
+        F.fix_steps(m, None)
+        if not r.has_solution:
+            keep.restore()
+        return r.seconds + r.overhead_seconds
+
+    def _setpoints(self, vm_pu: dict[int, float], inp: StepInput) -> np.ndarray | None:
+        """Each SVC regulates to the optimiser's voltage at its bus (previous set point where not modelled)."""
+        if not self.devices.svcs:
+            return None
+        prev = inp.prev_svc_setpoint_pu
+        return np.array([
+            vm_pu.get(s.bus, prev[k] if prev is not None else 1.0) for k, s in enumerate(self.devices.svcs)
+        ])
+
+    # a zone model holds a subset of the devices: map back to the full device set
+    def _full_steps(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        out = prev.copy()
+        pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
+        for b, n in zip(self.model._devices.banks, sub, strict=True):
+            out[pos[b.bus]] = n
+        return out
+
+    def _full_svc(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        out = prev.copy()
+        pos = {s.bus: k for k, s in enumerate(self.devices.svcs)}
+        for s, q in zip(self.model._devices.svcs, sub, strict=True):
+            out[pos[s.bus]] = q
+        return out
+
+
+class RelaxRoundController(OptimalController):
+    """Solve the continuous relaxation, round the steps, re-solve the continuous part (Ipopt)."""
+
+    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions) -> None:
+        super().__init__(net, devices, weights, options, name="relax-round")
+
+    def decide(self, inp: StepInput) -> Decision:
+        m, opts = self.model, self.options
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
+        limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
+        F.relax_integers(m, True)
+        relaxed = solve(m, opts, limit, "ipopt")
+        F.relax_integers(m, False)
+        if not relaxed.has_solution:
+            return _hold(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held", relaxed)
+        lo = np.array([b.min_steps for b in self.devices.banks])
+        hi = np.array([b.max_steps for b in self.devices.banks])
+        steps = np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)
+        F.fix_steps(m, steps)
+        res = solve(m, opts, limit, "ipopt")
+        F.fix_steps(m, None)
+        if not res.has_solution:
+            return _hold(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
+        sol = F.extract(m)
+        return Decision(
+            bank_steps=sol.bank_steps,
+            svc_mvar=sol.svc_mvar,
+            status=res.status,
+            p_free_mw=sol.p_free_mw,
+            predicted_vm=sol.vm_pu,
+            svc_setpoint_pu=self._setpoints(sol.vm_pu, inp),
+            objective=float(pyo.value(m.objective)),
+            seconds=relaxed.seconds + res.seconds,
+            overhead_seconds=relaxed.overhead_seconds + res.overhead_seconds,
+            message=f"relaxed objective {relaxed.objective:.6g}",
+        )
+
+
+@dataclass(frozen=True)
+class RuleSettings:
+    deadband_kv: float = 5.0
+    """a coupled bank is released once its bus is within this distance of the far limit (kV)"""
+    max_rounds: int = 10
+    """switching rounds within one step (each round: measure, then at most one step per bus)"""
+    svc_setpoint_pu: float = 1.0
+    """voltage each SVC regulates its bus to, within its limits"""
+
+
+class RuleController:
+    """Operator-style local automatics.
+
+    Per bus with a bank, on the measured voltage: below Vmin couple one
+    capacitor step (or release a reactor), above Vmax couple one reactor step
+    (or release a capacitor); a coupled capacitor is released when the voltage
+    is within the deadband of Vmax, a coupled reactor when within the
+    deadband of Vmin.  SVCs regulate their bus to a set point within limits
+    (modelled in the plant flow).  If the plant flow has no solution the
+    voltages are taken as collapsed (below Vmin everywhere).
+    """
+
+    name = "rule"
+
+    def __init__(self, net: Network, devices: DeviceSet, settings: RuleSettings | None = None) -> None:
+        self.net = net
+        self.devices = devices
+        self.settings = settings or RuleSettings()
+        idx = net.bus_index
+        self.pos = np.array([idx[b.bus] for b in devices.banks], dtype=int)
+        self.lo = np.array([b.min_steps for b in devices.banks], dtype=int)
+        self.hi = np.array([b.max_steps for b in devices.banks], dtype=int)
+
+    def react(self, steps: np.ndarray, vm: np.ndarray | None) -> np.ndarray:
+        """One round of switching on measured voltages ``vm`` (pu, per bus); None = collapsed."""
+        net = self.net
+        vmin, vmax = net.vmin_pu[self.pos], net.vmax_pu[self.pos]
+        v = vmin - 1.0 if vm is None else vm[self.pos]
+        db = self.settings.deadband_kv / net.base_kv[self.pos]
+        new = steps.copy()
+        new[v < vmin] += 1
+        new[v > vmax] -= 1
+        inside = (v >= vmin) & (v <= vmax)
+        new[inside & (steps > 0) & (v > vmax - db)] -= 1
+        new[inside & (steps < 0) & (v < vmin + db)] += 1
+        return np.clip(new, self.lo, self.hi)
+
+    def decide(self, inp: StepInput) -> Decision:
+        if inp.measure is None:
+            raise RuntimeError("RuleController needs the plant's measurements (StepInput.measure)")
+        t0 = time.perf_counter()
+        steps = inp.prev_steps.copy()
+        svc = np.zeros(len(self.devices.svcs))
+        setpoints = np.full(len(self.devices.svcs), self.settings.svc_setpoint_pu) if self.devices.svcs else None
+        rounds = 0
+        while rounds < self.settings.max_rounds:
+            rounds += 1
+            try:
+                vm = inp.measure(steps, setpoints)
+            except PowerFlowError:
+                vm = None
+            new = self.react(steps, vm)
+            if np.array_equal(new, steps):
+                break
+            steps = new
+        return Decision(
+            bank_steps=steps,
+            svc_mvar=svc,
+            status=Status.NOT_OPTIMISED,
+            seconds=time.perf_counter() - t0,
+            message=f"{rounds} switching rounds",
+            svc_setpoint_pu=setpoints,
+        )
+
+
+class NoneController:
+    """No control: banks stay where they are, SVCs idle."""
+
+    name = "none"
+
+    def __init__(self, devices: DeviceSet) -> None:
+        self.devices = devices
+
+    def decide(self, inp: StepInput) -> Decision:
+        return Decision(
+            bank_steps=inp.prev_steps.copy(), svc_mvar=np.zeros(len(self.devices.svcs)), status=Status.NOT_OPTIMISED
+        )

@@ -1,0 +1,404 @@
+"""The one MINLP formulation of optimal voltage control, built in Pyomo.
+
+Every solver backend and every zone agent builds its model here.  A model
+covers a *scope*: the power balance is written at the ``owned`` buses, and
+voltages exist for the owned buses and their ``boundary`` neighbours (held at
+given values, or left free for a coordination term added by an agent).  The
+whole-grid model is the scope with every bus owned and no boundary.
+
+Per owned bus i (polar form, network pu):
+
+    P_i(V, theta) = P_sched_i + P_free_i           (P_free only on free-P / REF buses)
+    Q_i(V, theta) = Q_sched_i + sum_banks n_k q_k + Q_svc_i + Q_gen_i   (Q_gen only on PV / REF)
+    V_min_i - eps_i <= V_i <= V_max_i + eps_i,  eps_i >= 0
+
+with P_i(V, theta) = V_i sum_j V_j (G_ij cos theta_ij + B_ij sin theta_ij) and
+Q_i = V_i sum_j V_j (G_ij sin theta_ij - B_ij cos theta_ij).  Bank steps n_k are
+integers; reactive powers in the objective are in pu of the device set's base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyomo.environ as pyo
+
+from voltzone.control.devices import DeviceSet
+from voltzone.control.options import Weights
+from voltzone.grid.network import BusType, Network
+from voltzone.grid.ybus import branch_admittances
+
+V_BOUNDS_PU = (0.5, 1.5)
+DEFAULT_STABILITY_LIMIT = 10.0
+"""largest voltage rise (pu) allowed for 1 pu of extra reactive injection at every PQ bus"""
+
+
+@dataclass(frozen=True)
+class Scope:
+    """Buses a model covers (ids).  ``boundary`` buses have voltages but no balance equation."""
+
+    owned: tuple[int, ...]
+    boundary: tuple[int, ...] = ()
+
+    @classmethod
+    def whole(cls, net: Network) -> Scope:
+        return cls(owned=tuple(b.id for b in net.buses))
+
+
+@dataclass(frozen=True)
+class ModelSolution:
+    """Values read back from a solved model, in physical units where it matters."""
+
+    bank_steps: np.ndarray  # per bank of the model's device subset, integer
+    svc_mvar: np.ndarray  # per SVC of the subset
+    p_free_mw: dict[int, float]  # bus id -> real injection of free-P / REF buses
+    vm_pu: dict[int, float]  # bus id -> voltage magnitude (owned and boundary)
+    va_rad: dict[int, float]
+    objective: float
+
+
+def _subset(devices: DeviceSet, owned: set[int]) -> DeviceSet:
+    return DeviceSet(
+        name=devices.name,
+        s_base_mva=devices.s_base_mva,
+        banks=tuple(b for b in devices.banks if b.bus in owned),
+        svcs=tuple(s for s in devices.svcs if s.bus in owned),
+    )
+
+
+def build_model(
+    net: Network,
+    devices: DeviceSet,
+    weights: Weights,
+    scope: Scope | None = None,
+    stability_limit: float | None = DEFAULT_STABILITY_LIMIT,
+) -> pyo.ConcreteModel:
+    """Create the model; loads, previous steps, weights and boundary values are mutable parameters.
+
+    ``stability_limit`` (pu V per pu Q; None = off) adds the voltage-stability
+    constraint of :func:`_declare_stability`.
+    """
+    scope = scope or Scope.whole(net)
+    idx = net.bus_index
+    owned = [idx[b] for b in scope.owned]
+    boundary = [idx[b] for b in scope.boundary]
+    allb = owned + boundary
+    inside = set(allb)
+    devs = _subset(devices, set(scope.owned))
+    base = net.base_mva
+    dscale = base / devs.s_base_mva  # network pu -> device pu
+
+    ybus = net.admittance.ybus.tocsr()
+    m = pyo.ConcreteModel(name=f"voltzone:{net.name}")
+    m._net = net
+    m._devices = devs
+    m._scope = scope
+    m._whole = not boundary
+
+    m.BUS = pyo.Set(initialize=allb, ordered=True)
+    m.OWN = pyo.Set(initialize=owned, ordered=True)
+    m.BND = pyo.Set(initialize=boundary, ordered=True)
+    types = net.bus_types
+    free_p = [i for i in owned if net.buses[i].free_p or types[i] == BusType.REF]
+    free_q = [i for i in owned if types[i] in (BusType.PV, BusType.REF)]
+    m.FREEP = pyo.Set(initialize=free_p, ordered=True)
+    m.FREEQ = pyo.Set(initialize=free_q, ordered=True)
+    m.K = pyo.RangeSet(0, len(devs.banks) - 1) if devs.banks else pyo.Set(initialize=[])
+    m.S = pyo.RangeSet(0, len(devs.svcs) - 1) if devs.svcs else pyo.Set(initialize=[])
+
+    # parameters (mutable: one model is re-solved step after step)
+    m.p_sched = pyo.Param(m.OWN, initialize=0.0, mutable=True)
+    m.q_sched = pyo.Param(m.OWN, initialize=0.0, mutable=True)
+    m.q_prev = pyo.Param(m.K, initialize={k: b.initial_steps * b.step_mvar / devs.s_base_mva
+                                          for k, b in enumerate(devs.banks)}, mutable=True)
+    for name in ("w_v", "w_switch", "w_comp", "w_svc", "w_loss", "w_flat"):
+        setattr(m, name, pyo.Param(initialize=getattr(weights, name), mutable=True))
+
+    # variables
+    def vm_init(_, i):
+        return net.buses[i].vm_pu
+
+    m.vm = pyo.Var(m.BUS, bounds=V_BOUNDS_PU, initialize=vm_init)
+    m.va = pyo.Var(m.BUS, bounds=(-np.pi, np.pi), initialize=0.0)
+    for i in owned:
+        if types[i] in (BusType.PV, BusType.REF):
+            m.vm[i].fix(net.buses[i].vm_pu)
+        if types[i] == BusType.REF:
+            m.va[i].fix(np.deg2rad(net.buses[i].va_deg))
+    for i in boundary:
+        m.vm[i].fix(1.0)
+        m.va[i].fix(0.0)
+    m.eps = pyo.Var(m.OWN, bounds=(0.0, None), initialize=0.0)
+    m.n = pyo.Var(
+        m.K, domain=pyo.Integers, bounds=lambda _, k: (devs.banks[k].min_steps, devs.banks[k].max_steps),
+        initialize=lambda _, k: devs.banks[k].initial_steps,
+    )
+    m.qsvc = pyo.Var(m.S, bounds=lambda _, s: (devs.svcs[s].min_mvar / base, devs.svcs[s].max_mvar / base),
+                     initialize=0.0)
+
+    def pfree_bounds(_, i):
+        b = net.buses[i]
+        return (b.free_p_min_mw / base, None) if b.free_p else (None, None)
+
+    m.pfree = pyo.Var(m.FREEP, bounds=pfree_bounds, initialize=0.0)
+    m.qgen = pyo.Var(m.FREEQ, initialize=0.0)
+
+    # network equations
+    g, bmat = ybus.real, ybus.imag
+    bank_at: dict[int, list[int]] = {}
+    for k, bk in enumerate(devs.banks):
+        bank_at.setdefault(idx[bk.bus], []).append(k)
+    svc_at: dict[int, list[int]] = {}
+    for s, sv in enumerate(devs.svcs):
+        svc_at.setdefault(idx[sv.bus], []).append(s)
+
+    def neighbours(i: int) -> list[tuple[int, float, float]]:
+        row = slice(ybus.indptr[i], ybus.indptr[i + 1])
+        cols = ybus.indices[row]
+        out = []
+        for j, gij, bij in zip(cols, g.data[row], bmat.data[row], strict=True):
+            if j not in inside:
+                raise ValueError(f"bus {net.buses[j].id} neighbours owned bus {net.buses[i].id} but is not in scope")
+            out.append((int(j), float(gij), float(bij)))
+        return out
+
+    nb = {i: neighbours(i) for i in owned}
+
+    def p_calc(mm, i):
+        terms = []
+        for j, gij, bij in nb[i]:
+            if j == i:
+                terms.append(mm.vm[i] ** 2 * gij)
+            else:
+                th = mm.va[i] - mm.va[j]
+                terms.append(mm.vm[i] * mm.vm[j] * (gij * pyo.cos(th) + bij * pyo.sin(th)))
+        return sum(terms)
+
+    def q_calc(mm, i):
+        terms = []
+        for j, gij, bij in nb[i]:
+            if j == i:
+                terms.append(-(mm.vm[i] ** 2) * bij)
+            else:
+                th = mm.va[i] - mm.va[j]
+                terms.append(mm.vm[i] * mm.vm[j] * (gij * pyo.sin(th) - bij * pyo.cos(th)))
+        return sum(terms)
+
+    def q_devices(mm, i):
+        q = sum(mm.n[k] * devs.banks[k].step_mvar / base for k in bank_at.get(i, []))
+        return q + sum(mm.qsvc[s] for s in svc_at.get(i, []))
+
+    def p_balance(mm, i):
+        inj = mm.p_sched[i] + (mm.pfree[i] if i in free_p else 0.0)
+        return p_calc(mm, i) == inj
+
+    def q_balance(mm, i):
+        inj = mm.q_sched[i] + q_devices(mm, i) + (mm.qgen[i] if i in free_q else 0.0)
+        return q_calc(mm, i) == inj
+
+    m.p_balance = pyo.Constraint(m.OWN, rule=p_balance)
+    m.q_balance = pyo.Constraint(m.OWN, rule=q_balance)
+    m.v_low = pyo.Constraint(m.OWN, rule=lambda mm, i: mm.vm[i] >= net.vmin_pu[i] - mm.eps[i])
+    m.v_high = pyo.Constraint(m.OWN, rule=lambda mm, i: mm.vm[i] <= net.vmax_pu[i] + mm.eps[i])
+
+    if stability_limit is not None:
+        regulated = {idx[sv.bus] for sv in devs.svcs}
+        _declare_stability(m, net, owned, nb, stability_limit, regulated)
+
+    # objective terms (each a named expression, so reports and agents can read and extend them)
+    def q_bank_dev(mm, k):
+        return mm.n[k] * devs.banks[k].step_mvar / devs.s_base_mva
+
+    m.cost_voltage = pyo.Expression(expr=sum(m.eps[i] ** 2 for i in owned))
+    m.cost_switch = pyo.Expression(expr=sum((q_bank_dev(m, k) - m.q_prev[k]) ** 2 for k in m.K))
+    m.cost_comp = pyo.Expression(expr=sum(q_bank_dev(m, k) ** 2 for k in m.K))
+    m.cost_svc = pyo.Expression(expr=sum((m.qsvc[s] * dscale) ** 2 for s in m.S))
+    m.cost_flat = pyo.Expression(expr=sum((m.vm[i] - 1.0) ** 2 for i in owned))
+    m.loss_pu = pyo.Expression(expr=_loss_expression(m, net, owned, boundary))
+    m.coordination = pyo.Expression(expr=0.0)  # zone agents set their consensus term here
+    m.objective = pyo.Objective(
+        expr=m.w_v * m.cost_voltage
+        + m.w_switch * m.cost_switch
+        + m.w_comp * m.cost_comp
+        + m.w_svc * m.cost_svc
+        + m.w_loss * m.loss_pu
+        + m.w_flat * m.cost_flat
+        + m.coordination,
+        sense=pyo.minimize,
+    )
+    return m
+
+
+def _declare_stability(
+    m: pyo.ConcreteModel, net: Network, owned: list[int], nb: dict, limit: float, regulated: set[int]
+) -> None:
+    """Keep the operating point on the stable branch of the power-flow solutions.
+
+    Variables s solve J(V, theta) s = e, with J the power-flow Jacobian of the
+    model's free voltages (angles of non-reference buses, magnitudes of PQ
+    buses) and e = 1 on every PQ bus's Q row: s_V is the voltage response to
+    1 pu of extra reactive injection at every PQ bus.  On the stable branch
+    s_V > 0; it grows without bound at the voltage-collapse point and changes
+    sign beyond it.  Requiring 0 <= s_V <= ``limit`` excludes the unstable
+    branch, which a soft voltage band would otherwise prefer on a stressed
+    grid, and keeps a margin to collapse.  SVC buses (``regulated``) count as
+    voltage-controlled: in the plant an SVC holds its bus voltage.
+    """
+    types = net.bus_types
+    theta_free = [i for i in owned if not m.va[i].fixed]
+    v_free = [i for i in owned if not m.vm[i].fixed and types[i] == BusType.PQ and i not in regulated]
+    if not v_free:
+        return  # every voltage is held: J s = e has the trivial answer s = 0
+    m.SA = pyo.Set(initialize=theta_free, ordered=True)
+    m.SV = pyo.Set(initialize=v_free, ordered=True)
+    m.s_va = pyo.Var(m.SA, initialize=0.0)
+    m.s_vm = pyo.Var(m.SV, bounds=(0.0, limit), initialize=0.2)
+    sa = set(theta_free)
+    sv = set(v_free)
+
+    def s_theta(i):
+        return m.s_va[i] if i in sa else 0.0
+
+    def s_v(i):
+        return m.s_vm[i] if i in sv else 0.0
+
+    def p_row(mm, i):
+        terms = []
+        for j, gij, bij in nb[i]:
+            if j == i:
+                terms.append(2 * mm.vm[i] * gij * s_v(i))
+                continue
+            th = mm.va[i] - mm.va[j]
+            a = gij * pyo.cos(th) + bij * pyo.sin(th)
+            c = gij * pyo.sin(th) - bij * pyo.cos(th)
+            terms.append(mm.vm[i] * mm.vm[j] * c * (s_theta(j) - s_theta(i)))
+            terms.append(a * (mm.vm[i] * s_v(j) + mm.vm[j] * s_v(i)))
+        return sum(terms) == 0.0
+
+    def q_row(mm, i):
+        terms = []
+        for j, gij, bij in nb[i]:
+            if j == i:
+                terms.append(-2 * mm.vm[i] * bij * s_v(i))
+                continue
+            th = mm.va[i] - mm.va[j]
+            a = gij * pyo.cos(th) + bij * pyo.sin(th)
+            c = gij * pyo.sin(th) - bij * pyo.cos(th)
+            terms.append(mm.vm[i] * mm.vm[j] * a * (s_theta(i) - s_theta(j)))
+            terms.append(c * (mm.vm[i] * s_v(j) + mm.vm[j] * s_v(i)))
+        return sum(terms) == 1.0
+
+    m.stab_p = pyo.Constraint(m.SA, rule=p_row)
+    m.stab_q = pyo.Constraint(m.SV, rule=q_row)
+
+
+def _loss_expression(m: pyo.ConcreteModel, net: Network, owned: list[int], boundary: list[int]):
+    """Real-power loss (pu).  Whole grid: the sum of all injections (linear in the free P).
+
+    A zone: the branch losses of its branches, tie lines counted half.
+    """
+    if not boundary:
+        return sum(m.p_sched[i] for i in owned) + sum(m.pfree[i] for i in m.FREEP)
+    yff, yft, ytf, ytt = branch_admittances(net)
+    f, t = net.branch_ends
+    own = set(owned)
+    terms = []
+    for k in range(len(f)):
+        i, j = int(f[k]), int(t[k])
+        share = (i in own) * 0.5 + (j in own) * 0.5
+        if share == 0:
+            continue
+        th = m.va[i] - m.va[j]
+        pf = m.vm[i] ** 2 * yff[k].real + m.vm[i] * m.vm[j] * (yft[k].real * pyo.cos(th) + yft[k].imag * pyo.sin(th))
+        pt = m.vm[j] ** 2 * ytt[k].real + m.vm[i] * m.vm[j] * (ytf[k].real * pyo.cos(th) - ytf[k].imag * pyo.sin(th))
+        terms.append(share * (pf + pt))
+    return sum(terms)
+
+
+def set_step_data(
+    m: pyo.ConcreteModel,
+    p_mw: np.ndarray,
+    q_mvar: np.ndarray,
+    prev_steps: np.ndarray,
+    weights: Weights,
+    first_step: bool,
+) -> None:
+    """Load one step: scheduled injections (MW, MVAr per network bus), the banks' previous steps."""
+    net: Network = m._net
+    devs: DeviceSet = m._devices
+    for i in m.OWN:
+        m.p_sched[i] = float(p_mw[i]) / net.base_mva
+        m.q_sched[i] = float(q_mvar[i]) / net.base_mva
+    for k in m.K:
+        m.q_prev[k] = float(prev_steps[k]) * devs.banks[k].step_mvar / devs.s_base_mva
+    for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
+        getattr(m, name).set_value(getattr(weights, name))
+    m.w_switch.set_value(weights.first_step_w_switch if first_step else weights.w_switch)
+
+
+def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float]) -> None:
+    """Hold the boundary buses (ids) at the given voltage magnitude (pu) and angle (rad)."""
+    idx = m._net.bus_index
+    for bus, v in vm.items():
+        m.vm[idx[bus]].fix(v)
+    for bus, a in va.items():
+        m.va[idx[bus]].fix(a)
+
+
+def extract(m: pyo.ConcreteModel) -> ModelSolution:
+    net: Network = m._net
+    base = net.base_mva
+    steps = np.array([int(round(pyo.value(m.n[k]))) for k in m.K], dtype=int)
+    svc = np.array([pyo.value(m.qsvc[s]) * base for s in m.S], dtype=float)
+    ids = net.bus_ids
+    p_free = {int(ids[i]): (pyo.value(m.p_sched[i]) + pyo.value(m.pfree[i])) * base for i in m.FREEP}
+    return ModelSolution(
+        bank_steps=steps,
+        svc_mvar=svc,
+        p_free_mw=p_free,
+        vm_pu={int(ids[i]): float(pyo.value(m.vm[i])) for i in m.BUS},
+        va_rad={int(ids[i]): float(pyo.value(m.va[i])) for i in m.BUS},
+        objective=float(pyo.value(m.objective)),
+    )
+
+
+def relax_integers(m: pyo.ConcreteModel, relax: bool = True) -> None:
+    """Make the bank steps continuous (``relax``) or integer again."""
+    for k in m.K:
+        m.n[k].domain = pyo.Reals if relax else pyo.Integers
+
+
+def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
+    """Fix the bank steps to ``steps`` (continuous re-solve), or free them (``None``)."""
+    for k in m.K:
+        if steps is None:
+            m.n[k].unfix()
+        else:
+            m.n[k].fix(int(steps[k]))
+
+
+def study_objective(
+    weights: Weights,
+    devices: DeviceSet,
+    vm_pu: np.ndarray,
+    vmin_pu: np.ndarray,
+    vmax_pu: np.ndarray,
+    steps: np.ndarray,
+    prev_steps: np.ndarray,
+    svc_mvar: np.ndarray,
+    first_step: bool,
+) -> float:
+    """The study's objective (no loss, no flatness term) evaluated at a decision and voltages (numpy)."""
+    eps = np.maximum(0.0, np.maximum(vmin_pu - vm_pu, vm_pu - vmax_pu))
+    step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
+    q = steps * step_pu if len(steps) else np.zeros(0)
+    qp = prev_steps * step_pu if len(steps) else np.zeros(0)
+    w_sw = weights.first_step_w_switch if first_step else weights.w_switch
+    qs = np.asarray(svc_mvar) / devices.s_base_mva
+    return float(
+        weights.w_v * np.sum(eps**2)
+        + w_sw * np.sum((q - qp) ** 2)
+        + weights.w_comp * np.sum(q**2)
+        + weights.w_svc * np.sum(qs**2)
+    )

@@ -1,0 +1,126 @@
+"""Objective weights and solver settings: one validated, documented place.
+
+Objective (all reactive powers in per unit of the device set's base, voltages in pu,
+losses in pu of the network base):
+
+    w_v * sum(eps^2) + w_switch * sum((Q - Q_prev)^2) + w_comp * sum(Q^2)
+    + w_svc * sum(Qsvc^2) + w_loss * P_loss + w_flat * sum((V - 1)^2)
+
+Default ``w_loss`` = 1.0 per pu (0.01 per MW on a 100 MVA base): one bank switching
+(w_switch * 1^2 = 0.1) is worth 10 MW of loss reduction, and 1 kV outside the band
+(w_v * (1/410)^2 = 5.9) outweighs 590 MW: the priority order stays voltage band >
+switching > losses.  ``w_loss=0, w_flat=0`` is the study's objective exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from voltzone.errors import InputError
+
+DEFAULT_W_LOSS = 1.0
+
+
+@dataclass(frozen=True)
+class Weights:
+    w_v: float = 1e6
+    """voltage-band deviation, per pu^2"""
+    w_switch: float = 0.1
+    """bank switching (Q - Q_prev)^2, per device-pu^2"""
+    w_comp: float = 1e-3
+    """banks in use Q^2, per device-pu^2"""
+    w_svc: float = 1.0
+    """SVC use Qsvc^2, per device-pu^2"""
+    w_loss: float = DEFAULT_W_LOSS
+    """real-power loss of the grid, per network-pu"""
+    w_flat: float = 0.0
+    """flat voltage profile (V - 1)^2, per pu^2 (the study's section 11.2.1)"""
+    first_step_w_switch: float = 0.0
+    """w_switch on the first step, where no previous decision exists"""
+
+    def validate(self, source: str = "--weights") -> Weights:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                raise InputError(source, f.name, v, "must be a finite number >= 0")
+        return self
+
+    @classmethod
+    def from_case(cls, data: Mapping[str, Any], source: str = "case") -> Weights:
+        """The case file's ``objective_weights`` (the study's), plus the default loss weight."""
+        raw = data.get("objective_weights", {})
+        names = {f.name for f in fields(cls)}
+        kwargs = {k: float(v) for k, v in raw.items() if k in names and isinstance(v, int | float)}
+        return cls(**kwargs).validate(f"{source}:objective_weights")
+
+    def with_overrides(self, spec: str | Mapping[str, float] | None, source: str = "--weights") -> Weights:
+        """Apply ``"w_loss=0,w_flat=0"`` (CLI) or a mapping (API)."""
+        if not spec:
+            return self
+        items: dict[str, Any] = {}
+        if isinstance(spec, str):
+            for part in spec.split(","):
+                if "=" not in part:
+                    raise InputError(source, "weights", part, "expected name=value")
+                k, v = (s.strip() for s in part.split("=", 1))
+                try:
+                    items[k] = float(v)
+                except ValueError:
+                    raise InputError(source, k, v, "not a number") from None
+        else:
+            items = dict(spec)
+        names = {f.name for f in fields(self)}
+        for k in items:
+            if k not in names:
+                raise InputError(source, k, items[k], f"unknown weight (known: {', '.join(sorted(names))})")
+        return replace(self, **items).validate(source)
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Termination rules and backend settings (defaults: the study's, from the case file)."""
+
+    solver: str = "bonmin"
+    absolute_gap: float = 0.00099
+    time_limit_s: float = 300.0
+    first_step_time_limit_s: float = 900.0
+    num_resolve_at_root: int = 10
+    node_comparison: str = "best-bound"
+    """BONMIN node selection: best-bound, depth-first, breadth-first, dynamic, best-guess"""
+    warm_start: bool = True
+    """start every step from the previous step's solution"""
+    extra: tuple[tuple[str, object], ...] = ()
+    """further raw solver options, e.g. (("bonmin.variable_selection", "most-fractional"),)"""
+
+    SOLVERS = ("bonmin", "scip", "ipopt")
+
+    def validate(self, source: str = "--solver") -> SolverOptions:
+        if self.solver not in self.SOLVERS:
+            raise InputError(source, "solver", self.solver, f"unknown solver (known: {', '.join(self.SOLVERS)})")
+        for name in ("absolute_gap", "time_limit_s", "first_step_time_limit_s"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0 or (name != "absolute_gap" and v == 0):
+                raise InputError(source, name, v, "must be a positive number")
+        if self.num_resolve_at_root < 0:
+            raise InputError(source, "num_resolve_at_root", self.num_resolve_at_root, "must be >= 0")
+        if self.node_comparison not in ("best-bound", "depth-first", "breadth-first", "dynamic", "best-guess"):
+            raise InputError(source, "node_comparison", self.node_comparison, "unknown BONMIN node comparison")
+        return self
+
+    @classmethod
+    def from_case(cls, data: Mapping[str, Any], **overrides: Any) -> SolverOptions:
+        raw = data.get("termination", {})
+        kwargs: dict[str, Any] = {}
+        for src, dst in (
+            ("absolute_gap", "absolute_gap"),
+            ("time_limit_s", "time_limit_s"),
+            ("first_step_time_limit_s", "first_step_time_limit_s"),
+            ("num_resolve_at_root", "num_resolve_at_root"),
+        ):
+            if src in raw:
+                kwargs[dst] = raw[src]
+        kwargs.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**kwargs).validate()

@@ -1,0 +1,165 @@
+"""A run: case + profile + controller -> verified step records -> files.
+
+``RunConfig`` is the validated set of options shared by ``voltzone run`` and
+``voltzone compare``; :func:`make_controller` is the one place controllers are built.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from voltzone.control.controllers import (
+    Controller,
+    NoneController,
+    OptimalController,
+    RelaxRoundController,
+    RuleController,
+)
+from voltzone.control.devices import DeviceSet, case_device_set
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.errors import InputError
+from voltzone.grid.cases import Case, load_case
+from voltzone.orchestrator.atomic import atomic_dir
+from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
+
+CONTROLLERS = ("centralized", "rule", "relax-round", "none")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    case: str = "south_norway16"
+    profile: str | None = "heavy"
+    controller: str = "centralized"
+    solver: str = "bonmin"
+    devices: str | None = None
+    """device set of the case, or a .json/.toml device file (default: the case's first set)"""
+    no_svc: bool = False
+    steps: int | None = None
+    weights: str | None = None
+    """overrides, e.g. "w_loss=0,w_flat=0" """
+    time_limit_s: float | None = None
+    first_step_time_limit_s: float | None = None
+    out: str | None = None
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Prepared:
+    case: Case
+    devices: DeviceSet
+    weights: Weights
+    options: SolverOptions
+    injections: list[tuple[np.ndarray, np.ndarray]]
+
+
+def prepare(cfg: RunConfig) -> Prepared:
+    """Load and validate everything a run needs, before anything is solved or written."""
+    if cfg.controller not in CONTROLLERS:
+        raise InputError("--controller", "controller", cfg.controller, f"known: {', '.join(CONTROLLERS)}")
+    case = load_case(cfg.case)
+    profile = cfg.profile if case.profiles else None
+    case.check_profile(profile)
+    devices = case_device_set(case, cfg.devices)
+    if cfg.no_svc:
+        devices = devices.without_svcs()
+    weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
+    options = SolverOptions.from_case(
+        case.data, solver=cfg.solver, time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s
+    )
+    n = case.n_steps(profile)
+    steps = n if cfg.steps is None else cfg.steps
+    if not 1 <= steps <= n:
+        raise InputError("--steps", "steps", cfg.steps, f"must be between 1 and {n}")
+    injections = [case.injections(profile, k) for k in range(steps)]
+    return Prepared(case, devices, weights, options, injections)
+
+
+def make_controller(kind: str, prep: Prepared) -> Controller:
+    net = prep.case.network
+    if kind == "centralized":
+        return OptimalController(net, prep.devices, prep.weights, prep.options)
+    if kind == "relax-round":
+        return RelaxRoundController(net, prep.devices, prep.weights, prep.options)
+    if kind == "rule":
+        return RuleController(net, prep.devices)
+    if kind == "none":
+        return NoneController(prep.devices)
+    raise InputError("--controller", "controller", kind, f"known: {', '.join(CONTROLLERS)}")
+
+
+def execute(cfg: RunConfig, prep: Prepared | None = None) -> tuple[list[StepRecord], dict]:
+    prep = prep or prepare(cfg)
+    controller = make_controller(cfg.controller, prep)
+    t0 = time.perf_counter()
+    records = simulate(prep.case.network, prep.devices, prep.weights, controller, prep.injections, cfg.progress)
+    summary = summarize(prep.case.network, records)
+    summary["wall_seconds"] = time.perf_counter() - t0
+    return records, summary
+
+
+def meta(cfg: RunConfig, prep: Prepared) -> dict:
+    return {
+        "case": prep.case.name,
+        "profile": cfg.profile if prep.case.profiles else None,
+        "controller": cfg.controller,
+        "solver": prep.options.solver,
+        "devices": prep.devices.name,
+        "weights": vars(prep.weights),
+        "termination": {
+            "absolute_gap": prep.options.absolute_gap,
+            "time_limit_s": prep.options.time_limit_s,
+            "first_step_time_limit_s": prep.options.first_step_time_limit_s,
+            "num_resolve_at_root": prep.options.num_resolve_at_root,
+        },
+    }
+
+
+def write_steps_csv(path: Path, prep: Prepared, records: list[StepRecord]) -> None:
+    net = prep.case.network
+    banks = [b.bus for b in prep.devices.banks]
+    svcs = [s.bus for s in prep.devices.svcs]
+    head = (["step", "status", "objective", "study_objective", "solve_s", "switches", "losses_mw", "max_violation_kv"]
+            + [f"v_kv_{b.id}" for b in net.buses] + [f"steps_{b}" for b in banks] + [f"svc_mvar_{s}" for s in svcs])
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(head)
+        for r in records:
+            solve_s = f"{r.seconds + r.overhead_seconds:.3f}"
+            w.writerow(
+                [r.step + 1, r.status, _fmt(r.objective), _fmt(r.study_objective), solve_s,
+                 r.switches, _fmt(r.losses_mw), _fmt(r.max_violation_kv)]
+                + [_fmt(r.plant_v_kv.get(b.id)) for b in net.buses]
+                + [r.bank_steps[b] for b in banks] + [_fmt(r.svc_mvar[s]) for s in svcs]
+            )
+
+
+def _fmt(x: float | None) -> str:
+    return "" if x is None else f"{x:.6g}"
+
+
+def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict) -> Path:
+    """Write steps.csv, summary.json and the figures into ``out`` atomically."""
+    from voltzone.orchestrator.figures import run_figures
+
+    with atomic_dir(out) as tmp:
+        write_steps_csv(tmp / "steps.csv", prep, records)
+        doc = {**meta(cfg, prep), "steps": [r.to_json() for r in records], "totals": _jsonable(summary)}
+        (tmp / "summary.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
+        run_figures(tmp, prep, records, title=f"{prep.case.name} {cfg.profile or ''} {cfg.controller}")
+    return Path(out)
+
+
+def _jsonable(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        out[k] = v
+    return out

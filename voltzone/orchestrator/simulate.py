@@ -1,0 +1,231 @@
+"""Time-stepped simulation: scenario -> controller -> plant power flow -> step record."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from voltzone.control.backends import Status
+from voltzone.control.controllers import Controller, Decision, StepInput
+from voltzone.control.devices import DeviceSet
+from voltzone.control.formulation import study_objective
+from voltzone.control.options import Weights
+from voltzone.errors import PowerFlowError
+from voltzone.grid.network import Network
+from voltzone.orchestrator.plant import plant_flow, verify
+
+VIOLATION_THRESHOLDS_KV = (0.1, 0.05, 0.01)
+
+
+@dataclass
+class StepRecord:
+    """One step as the plant saw it.  Per-bus maps are keyed by bus id (as strings in JSON)."""
+
+    step: int
+    status: str
+    objective: float | None
+    study_objective: float | None
+    seconds: float
+    overhead_seconds: float
+    nodes: int | None
+    bound: float | None
+    switches: int
+    bank_steps: dict[int, int]
+    svc_mvar: dict[int, float]
+    plant_v_kv: dict[int, float]
+    max_violation_kv: float
+    losses_mw: float | None
+    max_opt_plant_dv_pu: float | None
+    """largest |V optimiser - V plant| over the buses (pu)"""
+    max_svc_dev_mvar: float | None
+    """largest |Q_svc decided - Q_svc in the plant| (MVAr): the SVCs regulate voltage in the plant"""
+    plant_ok: bool
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        for key in ("bank_steps", "svc_mvar", "plant_v_kv"):
+            d[key] = {str(k): v for k, v in d[key].items()}
+        return d
+
+
+def violation_kv(net: Network, vm_pu: np.ndarray) -> np.ndarray:
+    """Distance outside the band per bus (kV, 0 inside)."""
+    below = net.vmin_pu - vm_pu
+    above = vm_pu - net.vmax_pu
+    return np.maximum(0.0, np.maximum(below, above)) * net.base_kv
+
+
+class Progress:
+    """One line per step on stderr (rewritten in place on a terminal): step, status, time, ETA."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True) -> None:
+        self.total, self.label, self.enabled = total, label, enabled
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, note: str) -> None:
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        eta = elapsed / done * (self.total - done) if done else 0.0
+        line = f"{self.label}: step {done}/{self.total}  {note}  elapsed {elapsed:.1f} s  ETA {eta:.1f} s"
+        if self.tty:
+            end = "\n" if done == self.total else ""
+            sys.stderr.write("\r" + line.ljust(100) + end)
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+
+def plant_voltmeter(net: Network, devices: DeviceSet, p_mw: np.ndarray, q_mvar: np.ndarray):
+    """The plant's bus voltages (pu) for given bank steps and SVC set points, at this step's loads."""
+    idle = np.zeros(len(devices.svcs))
+
+    def measure(steps: np.ndarray, setpoints: np.ndarray | None) -> np.ndarray:
+        return plant_flow(net, p_mw, q_mvar, devices, steps, idle, None, setpoints).pf.vm_pu
+
+    return measure
+
+
+def record_step(
+    net: Network,
+    devices: DeviceSet,
+    weights: Weights,
+    inp: StepInput,
+    decision: Decision,
+) -> StepRecord:
+    """Verify ``decision`` in the plant and turn it into a step record."""
+    banks = [b.bus for b in devices.banks]
+    svcs = [s.bus for s in devices.svcs]
+    switches = int(np.abs(decision.bank_steps - inp.prev_steps).sum())
+    try:
+        plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision)
+    except PowerFlowError as exc:
+        return StepRecord(
+            step=inp.step, status=str(decision.status), objective=decision.objective, study_objective=None,
+            seconds=decision.seconds, overhead_seconds=decision.overhead_seconds, nodes=decision.nodes,
+            bound=decision.bound, switches=switches,
+            bank_steps=dict(zip(banks, decision.bank_steps.tolist(), strict=True)),
+            svc_mvar=dict(zip(svcs, decision.svc_mvar.tolist(), strict=True)),
+            plant_v_kv={}, max_violation_kv=float("inf"), losses_mw=None, max_opt_plant_dv_pu=None,
+            max_svc_dev_mvar=None, plant_ok=False, message=f"{decision.message}; plant: {exc}".strip("; "),
+        )
+    pf = plant.pf
+    dv = None
+    if decision.predicted_vm:
+        dv = max(abs(decision.predicted_vm[b.id] - pf.vm_pu[i]) for i, b in enumerate(net.buses)
+                 if b.id in decision.predicted_vm)
+    study = study_objective(
+        weights, devices, pf.vm_pu, net.vmin_pu, net.vmax_pu, decision.bank_steps, inp.prev_steps,
+        plant.svc_mvar, first_step=inp.step == 0,
+    )
+    return StepRecord(
+        step=inp.step,
+        status=str(decision.status),
+        objective=decision.objective,
+        study_objective=study,
+        seconds=decision.seconds,
+        overhead_seconds=decision.overhead_seconds,
+        nodes=decision.nodes,
+        bound=decision.bound,
+        switches=switches,
+        bank_steps=dict(zip(banks, decision.bank_steps.tolist(), strict=True)),
+        svc_mvar=dict(zip(svcs, plant.svc_mvar.tolist(), strict=True)),
+        plant_v_kv={b.id: float(pf.v_kv[i]) for i, b in enumerate(net.buses)},
+        max_violation_kv=float(violation_kv(net, pf.vm_pu).max()),
+        losses_mw=pf.losses_mw,
+        max_opt_plant_dv_pu=dv,
+        max_svc_dev_mvar=float(np.max(np.abs(plant.svc_mvar - decision.svc_mvar), initial=0.0))
+        if decision.predicted_vm else None,
+        plant_ok=True,
+        message=decision.message,
+    )
+
+
+def simulate(
+    net: Network,
+    devices: DeviceSet,
+    weights: Weights,
+    controller: Controller,
+    injections: Sequence[tuple[np.ndarray, np.ndarray]],
+    progress: bool = True,
+    on_step: Callable[[StepRecord], None] | None = None,
+) -> list[StepRecord]:
+    """Run ``controller`` over the steps; every decision is verified by the plant flow."""
+    prev = devices.initial_steps()
+    prev_svc = np.zeros(len(devices.svcs))
+    prev_set: np.ndarray | None = None
+    bar = Progress(len(injections), controller.name, progress)
+    records = []
+    for k, (p, q) in enumerate(injections):
+        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
+                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+        decision = controller.decide(inp)
+        rec = record_step(net, devices, weights, inp, decision)
+        records.append(rec)
+        if on_step:
+            on_step(rec)
+        prev = decision.bank_steps.copy()
+        prev_set = decision.svc_setpoint_pu
+        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else decision.svc_mvar
+        bar.update(k + 1, f"{rec.status:<11} {rec.seconds:6.2f} s")
+    return records
+
+
+def totals(records: Sequence[StepRecord]) -> dict:
+    """Totals over a run (violation counts need the network: see :func:`summarize`)."""
+    ok = [r for r in records if r.plant_ok]
+    statuses: dict[str, int] = {}
+    for r in records:
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+    seconds = [r.seconds + r.overhead_seconds for r in records]
+    out = {
+        "steps": len(records),
+        "plant_failures": len(records) - len(ok),
+        "objective": float(sum(objs)) if (objs := [r.objective for r in records if r.objective is not None]) else None,
+        "study_objective": float(sum(r.study_objective for r in ok if r.study_objective is not None)),
+        "switches": int(sum(r.switches for r in records)),
+        "svc_mvar_abs": float(sum(sum(abs(v) for v in r.svc_mvar.values()) for r in ok)),
+        "losses_mw": float(sum(r.losses_mw for r in ok)),
+        "max_violation_kv": float(max((r.max_violation_kv for r in records), default=0.0)),
+        "max_opt_plant_dv_pu": max((r.max_opt_plant_dv_pu for r in ok if r.max_opt_plant_dv_pu is not None),
+                                   default=None),
+        "max_svc_dev_mvar": max((r.max_svc_dev_mvar for r in ok if r.max_svc_dev_mvar is not None), default=None),
+        "seconds_total": float(sum(seconds)),
+        "seconds_median": float(np.median(seconds)) if seconds else 0.0,
+        "solver_seconds": float(sum(r.seconds for r in records)),
+        "overhead_seconds": float(sum(r.overhead_seconds for r in records)),
+        "statuses": statuses,
+    }
+    return out
+
+
+def count_violations(net: Network, records: Sequence[StepRecord]) -> dict[str, int]:
+    """Bus-steps whose plant voltage is outside the band by more than each threshold (kV)."""
+    counts = {f"violations_above_{t}_kv": 0 for t in VIOLATION_THRESHOLDS_KV}
+    vmin_kv, vmax_kv = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
+    for r in records:
+        if not r.plant_ok:
+            for t in VIOLATION_THRESHOLDS_KV:
+                counts[f"violations_above_{t}_kv"] += net.n_bus  # a collapsed step violates everywhere
+            continue
+        v = np.array([r.plant_v_kv[b.id] for b in net.buses])
+        d = np.maximum(0.0, np.maximum(vmin_kv - v, v - vmax_kv))
+        for t in VIOLATION_THRESHOLDS_KV:
+            counts[f"violations_above_{t}_kv"] += int(np.sum(d > t))
+    return counts
+
+
+def summarize(net: Network, records: Sequence[StepRecord]) -> dict:
+    out = totals(records)
+    out.update(count_violations(net, records))
+    return out
+
+
+__all__ = ["StepRecord", "simulate", "summarize", "Status"]
