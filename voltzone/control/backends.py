@@ -97,97 +97,161 @@ _CBC_DONE = re.compile(r"took \d+ iterations and (\d+) nodes")
 _CBC_BOUND = re.compile(r"best possible (-?[0-9.eE+-]+)")
 
 
-@dataclass
-class _NlProblem:
-    builder: object
-    variables: list  # Pyomo VarData in NL order
+class _NlSession:
+    """A model exported once through NL and kept as casadi functions; solves only change bounds.
+
+    Valid while :func:`~voltzone.control.formulation.weight_key` of the model is unchanged:
+    step data live in variable bounds, so a new step reuses everything built here.
+    """
+
+    def __init__(self, model: pyo.ConcreteModel) -> None:
+        import casadi
+
+        t0 = time.perf_counter()
+        fd, path = tempfile.mkstemp(suffix=".nl", prefix="voltzone-")
+        os.close(fd)
+        try:
+            _, smap_id = model.write(
+                path, format="nl", io_options={"symbolic_solver_labels": False, "linear_presolve": False}
+            )
+            smap = model.solutions.symbol_map[smap_id]
+            n = sum(1 for s in smap.bySymbol if s.startswith("v"))
+            self.variables = [smap.bySymbol[f"v{i}"] for i in range(n)]
+            model.solutions.delete_symbol_map(smap_id)
+            builder = casadi.NlpBuilder()
+            builder.import_nl(path)
+        finally:
+            os.unlink(path)
+        x = casadi.vertcat(*builder.x)
+        g = casadi.vertcat(*builder.g) if len(builder.g) else casadi.MX(0, 1)
+        fg = casadi.Function("fg", [x], [builder.f, g]).expand()
+        self.x = casadi.SX.sym("x", x.shape[0])
+        self.f, self.g = fg(self.x)
+        self.lbg = np.asarray(builder.g_lb, dtype=float)
+        self.ubg = np.asarray(builder.g_ub, dtype=float)
+        self.discrete = np.asarray(builder.discrete, dtype=bool)
+        self.g_fun = casadi.Function("g", [self.x], [self.g])
+        self.position = {id(v): k for k, v in enumerate(self.variables)}
+        self.solvers: dict[tuple, object] = {}
+        self.build_seconds = time.perf_counter() - t0
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lb = np.array([-np.inf if v.lb is None else v.lb for v in self.variables], dtype=float)
+        ub = np.array([np.inf if v.ub is None else v.ub for v in self.variables], dtype=float)
+        return lb, ub
+
+    def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        x0 = np.array([0.0 if v.value is None else v.value for v in self.variables], dtype=float)
+        return np.clip(x0, lb, ub)
+
+    def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> float:
+        if not np.all(np.isfinite(x)):
+            return float("inf")
+        g = np.asarray(self.g_fun(x)).ravel()
+        worst = 0.0
+        if g.size:
+            worst = max(float(np.max(self.lbg - g)), float(np.max(g - self.ubg)), 0.0)
+        worst = max(worst, float(np.max(lbx - x, initial=0.0)), float(np.max(x - ubx, initial=0.0)))
+        if self.discrete.any():
+            worst = max(worst, float(np.max(np.abs(x[self.discrete] - np.round(x[self.discrete])))))
+        return worst
+
+    def solver(self, plugin: str, opts: SolverOptions, time_limit_s: float):
+        """The casadi solver for ``plugin``, built once per option set (BONMIN gets a cutoff row f <= c)."""
+        import casadi
+
+        if plugin == "bonmin":
+            extra = tuple((k, v) for k, v in opts.extra if k.startswith("bonmin."))
+            key = ("bonmin", time_limit_s, opts.absolute_gap, opts.num_resolve_at_root, opts.node_comparison, extra)
+        else:
+            key = ("ipopt", time_limit_s)
+        if key in self.solvers:
+            return self.solvers[key]
+        common = {"print_time": False}
+        if plugin == "bonmin":
+            options = {
+                **common,
+                "discrete": self.discrete.tolist(),
+                "bonmin.algorithm": "B-BB",
+                "bonmin.allowable_gap": opts.absolute_gap,
+                "bonmin.time_limit": time_limit_s,
+                "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
+                "bonmin.node_comparison": opts.node_comparison,
+                "bonmin.bb_log_level": 1,
+                "bonmin.nlp_log_level": 0,
+                "bonmin.fp_log_level": 0,
+                "bonmin.lp_log_level": 0,
+                "bonmin.milp_log_level": 0,
+                "bonmin.oa_log_level": 0,
+                "bonmin.print_level": 0,
+                "bonmin.sb": "yes",
+            }
+            options.update(dict(extra))
+            problem = {"x": self.x, "f": self.f, "g": casadi.vertcat(self.g, self.f)}
+        else:
+            options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_cpu_time": time_limit_s}
+            problem = {"x": self.x, "f": self.f, "g": self.g}
+        built = casadi.nlpsol("voltzone", plugin, problem, options)
+        self.solvers[key] = built
+        return built
 
 
-def _to_nl(model: pyo.ConcreteModel) -> _NlProblem:
-    import casadi
+def _session(model: pyo.ConcreteModel) -> tuple[_NlSession, float]:
+    """The model's NL session for its current structure (built on first use); seconds spent building."""
+    from voltzone.control.formulation import weight_key
 
-    fd, path = tempfile.mkstemp(suffix=".nl", prefix="voltzone-")
-    os.close(fd)
-    try:
-        _, smap_id = model.write(path, format="nl", io_options={"symbolic_solver_labels": False})
-        smap = model.solutions.symbol_map[smap_id]
-        n = sum(1 for s in smap.bySymbol if s.startswith("v"))
-        variables = [smap.bySymbol[f"v{i}"] for i in range(n)]
-        model.solutions.delete_symbol_map(smap_id)
-        builder = casadi.NlpBuilder()
-        builder.import_nl(path)
-    finally:
-        os.unlink(path)
-    return _NlProblem(builder=builder, variables=variables)
+    cache = model.__dict__.setdefault("_nl_sessions", {})
+    key = weight_key(model)
+    if key not in cache:
+        if len(cache) > 4:
+            cache.clear()
+        cache[key] = _NlSession(model)
+        return cache[key], cache[key].build_seconds
+    return cache[key], 0.0
 
 
-def _violation(nlp: _NlProblem, g_fun, x: np.ndarray) -> float:
-    b = nlp.builder
-    g = np.asarray(g_fun(x)).ravel() if g_fun is not None else np.zeros(0)
-    lbg, ubg = np.asarray(b.g_lb), np.asarray(b.g_ub)
-    lbx, ubx = np.asarray(b.x_lb), np.asarray(b.x_ub)
-    worst = 0.0
-    if g.size:
-        worst = max(worst, float(np.max(np.maximum(lbg - g, 0.0))), float(np.max(np.maximum(g - ubg, 0.0))))
-    worst = max(worst, float(np.max(np.maximum(lbx - x, 0.0), initial=0.0)),
-                float(np.max(np.maximum(x - ubx, 0.0), initial=0.0)))
-    disc = np.asarray(b.discrete, dtype=bool)
-    if disc.any():
-        worst = max(worst, float(np.max(np.abs(x[disc] - np.round(x[disc])))))
-    return worst
-
-
-def _casadi_solve(model: pyo.ConcreteModel, plugin: str, opts: SolverOptions, time_limit_s: float) -> SolveResult:
-    import casadi
-
+def _casadi_solve(
+    model: pyo.ConcreteModel,
+    plugin: str,
+    opts: SolverOptions,
+    time_limit_s: float,
+    fixed: dict[int, float] | None = None,
+    cutoff: float | None = None,
+) -> SolveResult:
+    """Solve through the cached NL session.  ``fixed``: NL position -> value (integer steps held)."""
     t0 = time.perf_counter()
-    nlp = _to_nl(model)
-    b = nlp.builder
-    x = casadi.vertcat(*b.x)
-    g = casadi.vertcat(*b.g) if len(b.g) else casadi.MX(0, 1)
-    problem = {"x": x, "f": b.f, "g": g}
-    common = {"print_time": False, "expand": True}
-    if plugin == "bonmin":
-        options = {
-            **common,
-            "discrete": b.discrete,
-            "bonmin.algorithm": "B-BB",
-            "bonmin.allowable_gap": opts.absolute_gap,
-            "bonmin.time_limit": time_limit_s,
-            "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
-            "bonmin.node_comparison": opts.node_comparison,
-            "bonmin.bb_log_level": 1,
-            "bonmin.nlp_log_level": 0,
-            "bonmin.fp_log_level": 0,
-            "bonmin.lp_log_level": 0,
-            "bonmin.milp_log_level": 0,
-            "bonmin.oa_log_level": 0,
-            "bonmin.print_level": 0,
-            "bonmin.sb": "yes",
-        }
-        options.update({k: v for k, v in opts.extra if k.startswith("bonmin.")})
-    else:
-        options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_cpu_time": time_limit_s}
+    sess, build = _session(model)
+    lbx, ubx = sess.bounds()
+    if fixed:
+        pos = np.fromiter(fixed.keys(), dtype=int)
+        vals = np.fromiter(fixed.values(), dtype=float)
+        lbx[pos] = vals
+        ubx[pos] = vals
+    x0 = sess.start(lbx, ubx)
     try:
-        solver = casadi.nlpsol("voltzone", plugin, problem, options)
-        g_fun = casadi.Function("g", [x], [g]).expand() if len(b.g) else None
-        x0 = np.array([v.value if v.value is not None else 0.0 for v in nlp.variables], dtype=float)
-        x0 = np.clip(x0, np.asarray(b.x_lb), np.asarray(b.x_ub))
-        build = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        with _captured_fds() as log:
-            out = solver(x0=x0, lbx=b.x_lb, ubx=b.x_ub, lbg=b.g_lb, ubg=b.g_ub)
-        seconds = time.perf_counter() - t1
+        solver = sess.solver(plugin, opts, time_limit_s)
     except RuntimeError as exc:
         return SolveResult(Status.ERROR, None, None, 0.0, time.perf_counter() - t0, None, plugin, str(exc)[:200])
+    lbg, ubg = sess.lbg, sess.ubg
+    if plugin == "bonmin":
+        lbg = np.r_[lbg, -np.inf]
+        ubg = np.r_[ubg, np.inf if cutoff is None else cutoff]
+    prep = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    try:
+        with _captured_fds() as log:
+            out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    except RuntimeError as exc:
+        return SolveResult(Status.ERROR, None, None, time.perf_counter() - t1, prep, None, plugin, str(exc)[:200])
+    seconds = time.perf_counter() - t1
     t2 = time.perf_counter()
     stats = solver.stats()
     xs = np.asarray(out["x"]).ravel()
     ret = str(stats.get("return_status", ""))
-    worst = _violation(nlp, g_fun, xs) if np.all(np.isfinite(xs)) else float("inf")
+    worst = sess.violation(xs, lbx, ubx)
     feasible = worst <= FEAS_TOL
     if os.environ.get("VOLTZONE_DEBUG"):
-        print(f"[{plugin}] {ret} violation {worst:.3g}", file=sys.stderr)
+        print(f"[{plugin}] {ret} violation {worst:.3g} in {seconds:.3f} s", file=sys.stderr)
     if plugin == "bonmin":
         ok = ret == "SUCCESS"
         limited = ret in ("LIMIT_EXCEEDED", "USER_INTERRUPT")
@@ -206,8 +270,8 @@ def _casadi_solve(model: pyo.ConcreteModel, plugin: str, opts: SolverOptions, ti
         status = Status.ERROR
     objective = None
     if status in (Status.OPTIMAL, Status.INTERRUPTED):
-        for var, val in zip(nlp.variables, xs, strict=True):
-            var.set_value(float(round(val)) if var.is_integer() else float(val), skip_validation=True)
+        for var, val, disc in zip(sess.variables, xs, sess.discrete, strict=True):
+            var.set_value(float(round(val)) if disc else float(val), skip_validation=True)
         objective = float(pyo.value(model.objective))
     nodes = bound = None
     text = log[0] if log else ""
@@ -216,7 +280,7 @@ def _casadi_solve(model: pyo.ConcreteModel, plugin: str, opts: SolverOptions, ti
         nodes = int(found[-1]) if found else None
         bounds = _CBC_BOUND.findall(text)
         bound = float(bounds[-1]) if bounds else None
-    overhead = build + time.perf_counter() - t2
+    overhead = prep + build + time.perf_counter() - t2
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret)
 
 
@@ -246,6 +310,7 @@ def _scip_solve(model: pyo.ConcreteModel, opts: SolverOptions, time_limit_s: flo
     wall = time.perf_counter() - t0
     seconds = float(res.timing_info.scip_time or wall)
     nodes = res.extra_info.get("NNodes") if hasattr(res, "extra_info") else None
+    nodes = int(nodes) if isinstance(nodes, int | float) else None
     bound = res.objective_bound
     tc = res.termination_condition
     has = res.solution_status in (SolutionStatus.optimal, SolutionStatus.feasible)
@@ -265,13 +330,38 @@ def _scip_solve(model: pyo.ConcreteModel, opts: SolverOptions, time_limit_s: flo
                        max(wall - seconds, 0.0), nodes, "scip", str(tc.name if tc else ""))
 
 
-def solve(model: pyo.ConcreteModel, opts: SolverOptions, time_limit_s: float, solver: str | None = None) -> SolveResult:
-    """Solve ``model`` with the chosen backend; on success its variables hold the solution."""
+def solve(
+    model: pyo.ConcreteModel,
+    opts: SolverOptions,
+    time_limit_s: float,
+    solver: str | None = None,
+    *,
+    fixed_steps: np.ndarray | None = None,
+    cutoff: float | None = None,
+) -> SolveResult:
+    """Solve ``model``; on success its variables hold the solution.
+
+    ``fixed_steps`` holds the bank steps (``model.n``) at the given integers: a continuous
+    re-solve.  ``cutoff`` (BONMIN) prunes every node whose objective cannot go below it.
+    ``solver="ipopt"`` solves the continuous relaxation.
+    """
     name = solver or opts.solver
-    if name == "bonmin":
-        return _casadi_solve(model, "bonmin", opts, time_limit_s)
-    if name == "ipopt":
-        return _casadi_solve(model, "ipopt", opts, time_limit_s)
+    if name in ("bonmin", "ipopt"):
+        fixed = None
+        if fixed_steps is not None:
+            sess, _ = _session(model)
+            fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in model.K
+                     if id(model.n[k]) in sess.position}
+            name = "ipopt"
+        return _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff)
     if name == "scip":
-        return _scip_solve(model, opts, time_limit_s)
+        from voltzone.control.formulation import fix_steps
+
+        if fixed_steps is not None:
+            fix_steps(model, fixed_steps)
+        try:
+            return _scip_solve(model, opts, time_limit_s)
+        finally:
+            if fixed_steps is not None:
+                fix_steps(model, None)
     raise SolverError(f"unknown solver backend {name!r}")

@@ -117,52 +117,57 @@ class OptimalController:
         self.build_seconds = time.perf_counter() - t
 
     def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float]:
+        """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved)."""
         m, opts = self.model, self.options
         best: tuple[float | None, _ModelSnapshot | None] = (None, None)
         spent = 0.0
         candidates = []
         if inp.step > 0:
-            candidates.append(("hold", inp.prev_steps))
-        F.relax_integers(m, True)
+            candidates.append(self._local(inp.prev_steps))
         r = solve(m, opts, opts.time_limit_s, "ipopt")
         spent += r.seconds + r.overhead_seconds
-        F.relax_integers(m, False)
         if r.has_solution:
-            lo = np.array([b.min_steps for b in m._devices.banks])
-            hi = np.array([b.max_steps for b in m._devices.banks])
-            candidates.append(("round", np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)))
-        for _, steps in candidates:
-            F.fix_steps(m, steps)
-            r = solve(m, opts, opts.time_limit_s, "ipopt")
-            F.fix_steps(m, None)
+            candidates.append(self._rounded())
+        for steps in candidates:
+            r = solve(m, opts, opts.time_limit_s, fixed_steps=steps)
             spent += r.seconds + r.overhead_seconds
             if r.has_solution and (best[0] is None or r.objective < best[0]):
                 best = (r.objective, _ModelSnapshot(m))
         return best[0], best[1], spent
 
+    def _rounded(self) -> np.ndarray:
+        """The model's current (relaxed) steps rounded into their limits."""
+        m = self.model
+        lo = np.array([b.min_steps for b in m._devices.banks])
+        hi = np.array([b.max_steps for b in m._devices.banks])
+        return np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)
+
+    def _local(self, full_steps: np.ndarray) -> np.ndarray:
+        """The model's banks' entries of a full-device-set step vector."""
+        pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
+        return np.array([full_steps[pos[b.bus]] for b in self.model._devices.banks], dtype=int)
+
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
         F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
-        t0 = time.perf_counter()
         ub, incumbent, ub_seconds = (None, None, 0.0)
         if opts.solver == "bonmin" and self.model._devices.banks:
             ub, incumbent, ub_seconds = self._upper_bound(inp)
             if incumbent is not None:
                 incumbent.restore()
         run = opts
+        cutoff = None
         if opts.solver == "bonmin":
-            extra = [("bonmin.warm_start", "optimum")]
-            if ub is not None:
-                extra.append(("bonmin.cutoff", ub + opts.absolute_gap))
             resolve = opts.num_resolve_at_root if inp.step == 0 else 0
-            run = dataclasses.replace(opts, num_resolve_at_root=resolve, extra=tuple(extra) + opts.extra)
-        remaining = max(limit - (time.perf_counter() - t0), 1.0)
-        res = solve(m, run, remaining, opts.solver)
+            extra = (("bonmin.warm_start", "optimum"), *opts.extra)
+            run = dataclasses.replace(opts, num_resolve_at_root=resolve, extra=extra)
+            cutoff = None if ub is None else ub + opts.absolute_gap
+        res = solve(m, run, limit, opts.solver, cutoff=cutoff)
         if not res.has_solution and opts.solver == "bonmin" and incumbent is None and inp.step > 0:
             # warm start failed and nothing to fall back on: retry cold, with the root resolves
             run = dataclasses.replace(run, num_resolve_at_root=opts.num_resolve_at_root)
-            res = solve(m, run, max(limit - (time.perf_counter() - t0), 1.0), opts.solver)
+            res = solve(m, run, limit, opts.solver)
         status, message = res.status, res.message
         if not res.has_solution and incumbent is not None:
             # BONMIN found nothing below the cutoff: the bounding point is optimal within the gap
@@ -194,9 +199,7 @@ class OptimalController:
         if not len(m.K):
             return 0.0
         keep = _ModelSnapshot(m)
-        F.fix_steps(m, np.array([int(round(m.n[k].value)) for k in m.K]))
-        r = solve(m, self.options, self.options.time_limit_s, "ipopt")
-        F.fix_steps(m, None)
+        r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self._rounded())
         if not r.has_solution:
             keep.restore()
         return r.seconds + r.overhead_seconds
@@ -236,17 +239,10 @@ class RelaxRoundController(OptimalController):
         m, opts = self.model, self.options
         F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
-        F.relax_integers(m, True)
         relaxed = solve(m, opts, limit, "ipopt")
-        F.relax_integers(m, False)
         if not relaxed.has_solution:
             return _hold(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held", relaxed)
-        lo = np.array([b.min_steps for b in self.devices.banks])
-        hi = np.array([b.max_steps for b in self.devices.banks])
-        steps = np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)
-        F.fix_steps(m, steps)
-        res = solve(m, opts, limit, "ipopt")
-        F.fix_steps(m, None)
+        res = solve(m, opts, limit, "ipopt", fixed_steps=self._rounded())
         if not res.has_solution:
             return _hold(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
         sol = F.extract(m)

@@ -107,13 +107,17 @@ def build_model(
     m.K = pyo.RangeSet(0, len(devs.banks) - 1) if devs.banks else pyo.Set(initialize=[])
     m.S = pyo.RangeSet(0, len(devs.svcs) - 1) if devs.svcs else pyo.Set(initialize=[])
 
-    # parameters (mutable: one model is re-solved step after step)
-    m.p_sched = pyo.Param(m.OWN, initialize=0.0, mutable=True)
-    m.q_sched = pyo.Param(m.OWN, initialize=0.0, mutable=True)
-    m.q_prev = pyo.Param(m.K, initialize={k: b.initial_steps * b.step_mvar / devs.s_base_mva
-                                          for k, b in enumerate(devs.banks)}, mutable=True)
+    # Step data: variables held by equal bounds (set_step_data), not Params.  The NL a solver
+    # receives then keeps its structure from step to step and its casadi functions are reused;
+    # only bounds change.  Weights are mutable Params (they change rarely).
+    m.p_sched = pyo.Var(m.OWN, bounds=(0.0, 0.0), initialize=0.0)
+    m.q_sched = pyo.Var(m.OWN, bounds=(0.0, 0.0), initialize=0.0)
+    m.q_prev = pyo.Var(m.K, initialize=0.0)
+    for k, b in enumerate(devs.banks):
+        hold(m.q_prev[k], b.initial_steps * b.step_mvar / devs.s_base_mva)
     for name in ("w_v", "w_switch", "w_comp", "w_svc", "w_loss", "w_flat"):
         setattr(m, name, pyo.Param(initialize=getattr(weights, name), mutable=True))
+    m._structure_version = 0
 
     # variables
     def vm_init(_, i):
@@ -127,8 +131,8 @@ def build_model(
         if types[i] == BusType.REF:
             m.va[i].fix(np.deg2rad(net.buses[i].va_deg))
     for i in boundary:
-        m.vm[i].fix(1.0)
-        m.va[i].fix(0.0)
+        hold(m.vm[i], 1.0)
+        hold(m.va[i], 0.0)
     m.eps = pyo.Var(m.OWN, bounds=(0.0, None), initialize=0.0)
     m.n = pyo.Var(
         m.K, domain=pyo.Integers, bounds=lambda _, k: (devs.banks[k].min_steps, devs.banks[k].max_steps),
@@ -246,8 +250,8 @@ def _declare_stability(
     voltage-controlled: in the plant an SVC holds its bus voltage.
     """
     types = net.bus_types
-    theta_free = [i for i in owned if not m.va[i].fixed]
-    v_free = [i for i in owned if not m.vm[i].fixed and types[i] == BusType.PQ and i not in regulated]
+    theta_free = [i for i in owned if types[i] != BusType.REF]
+    v_free = [i for i in owned if types[i] == BusType.PQ and i not in regulated]
     if not v_free:
         return  # every voltage is held: J s = e has the trivial answer s = 0
     m.SA = pyo.Set(initialize=theta_free, ordered=True)
@@ -328,10 +332,10 @@ def set_step_data(
     net: Network = m._net
     devs: DeviceSet = m._devices
     for i in m.OWN:
-        m.p_sched[i] = float(p_mw[i]) / net.base_mva
-        m.q_sched[i] = float(q_mvar[i]) / net.base_mva
+        hold(m.p_sched[i], float(p_mw[i]) / net.base_mva)
+        hold(m.q_sched[i], float(q_mvar[i]) / net.base_mva)
     for k in m.K:
-        m.q_prev[k] = float(prev_steps[k]) * devs.banks[k].step_mvar / devs.s_base_mva
+        hold(m.q_prev[k], float(prev_steps[k]) * devs.banks[k].step_mvar / devs.s_base_mva)
     for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
         getattr(m, name).set_value(getattr(weights, name))
     m.w_switch.set_value(weights.first_step_w_switch if first_step else weights.w_switch)
@@ -341,9 +345,9 @@ def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float
     """Hold the boundary buses (ids) at the given voltage magnitude (pu) and angle (rad)."""
     idx = m._net.bus_index
     for bus, v in vm.items():
-        m.vm[idx[bus]].fix(v)
+        hold(m.vm[idx[bus]], v)
     for bus, a in va.items():
-        m.va[idx[bus]].fix(a)
+        hold(m.va[idx[bus]], a)
 
 
 def extract(m: pyo.ConcreteModel) -> ModelSolution:
@@ -352,7 +356,7 @@ def extract(m: pyo.ConcreteModel) -> ModelSolution:
     steps = np.array([int(round(pyo.value(m.n[k]))) for k in m.K], dtype=int)
     svc = np.array([pyo.value(m.qsvc[s]) * base for s in m.S], dtype=float)
     ids = net.bus_ids
-    p_free = {int(ids[i]): (pyo.value(m.p_sched[i]) + pyo.value(m.pfree[i])) * base for i in m.FREEP}
+    p_free = {int(ids[i]): (m.p_sched[i].value + m.pfree[i].value) * base for i in m.FREEP}
     return ModelSolution(
         bank_steps=steps,
         svc_mvar=svc,
@@ -363,19 +367,35 @@ def extract(m: pyo.ConcreteModel) -> ModelSolution:
     )
 
 
+def hold(var: pyo.Var, value: float) -> None:
+    """Hold a step-data variable at ``value`` through equal bounds (it stays in the NL structure)."""
+    var.setlb(value)
+    var.setub(value)
+    var.set_value(value, skip_validation=True)
+
+
 def relax_integers(m: pyo.ConcreteModel, relax: bool = True) -> None:
-    """Make the bank steps continuous (``relax``) or integer again."""
+    """Make the bank steps continuous (``relax``) or integer again (Pyomo-side, for SCIP)."""
     for k in m.K:
         m.n[k].domain = pyo.Reals if relax else pyo.Integers
+    m._structure_version += 1
 
 
 def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
-    """Fix the bank steps to ``steps`` (continuous re-solve), or free them (``None``)."""
+    """Fix the bank steps to ``steps``, or free them (``None``) (Pyomo-side, for SCIP)."""
     for k in m.K:
         if steps is None:
             m.n[k].unfix()
         else:
             m.n[k].fix(int(steps[k]))
+    m._structure_version += 1
+
+
+def weight_key(m: pyo.ConcreteModel) -> tuple:
+    """What, besides bounds, the NL of ``m`` depends on: the weights and the fixed-variable pattern."""
+    return tuple(pyo.value(getattr(m, w)) for w in ("w_v", "w_switch", "w_comp", "w_svc", "w_loss", "w_flat")) + (
+        m._structure_version,
+    )
 
 
 def study_objective(

@@ -1,0 +1,79 @@
+"""A 3-bus radial case whose optimal bank step follows from the closed-form two-bus voltage."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from voltzone.control import formulation as F
+from voltzone.control.backends import Status, solve
+from voltzone.control.devices import Bank, DeviceSet
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.grid.network import Branch, Bus, BusType, Load, Network
+
+P_LOAD, Q_LOAD = 1.0, 0.5  # pu on 100 MVA
+X_TOTAL = 0.1  # two lossless lines of 0.05 pu in series
+STEP_MVAR = 10.0
+VMIN3 = 0.95
+
+
+def receiving_voltage(q_bank_pu: float) -> float:
+    """Upper solution of V^4 + (2 Q x - 1) V^2 + x^2 (P^2 + Q^2) = 0 (sending end 1 pu, lossless line)."""
+    q = Q_LOAD - q_bank_pu
+    b = 2 * q * X_TOTAL - 1.0
+    c = X_TOTAL**2 * (P_LOAD**2 + q**2)
+    return math.sqrt((-b + math.sqrt(b * b - 4 * c)) / 2)
+
+
+def network() -> Network:
+    buses = (
+        Bus(1, "source", 400.0, BusType.REF, vm_pu=1.0, vmin_pu=0.9, vmax_pu=1.1),
+        Bus(2, "middle", 400.0, vmin_pu=0.8, vmax_pu=1.2),
+        Bus(3, "load", 400.0, vmin_pu=VMIN3, vmax_pu=1.05),
+    )
+    branches = (Branch(1, 1, 2, 0.0, 0.05), Branch(2, 2, 3, 0.0, 0.05))
+    return Network("hand3", 100.0, buses, branches, loads=(Load(3, P_LOAD * 100, Q_LOAD * 100),))
+
+
+def expected_steps() -> int:
+    for n in range(0, 31):
+        if receiving_voltage(n * STEP_MVAR / 100) >= VMIN3:
+            return n
+    raise AssertionError("no step count reaches the band")
+
+
+@pytest.mark.parametrize("solver", ["bonmin", "scip"])
+def test_optimal_step_matches_hand_calculation(solver: str) -> None:
+    n_star = expected_steps()
+    assert 1 <= n_star < 30
+    # the step below leaves a violation whose cost dwarfs the extra bank's w_comp cost
+    w = Weights(w_loss=0.0)
+    short = VMIN3 - receiving_voltage((n_star - 1) * STEP_MVAR / 100)
+    assert w.w_v * short**2 > 10 * w.w_comp * (2 * n_star - 1) * (STEP_MVAR / 100) ** 2
+    devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
+    net = network()
+    m = F.build_model(net, devices, w)
+    p, q = net.scheduled_mw_mvar()
+    F.set_step_data(m, p, q, np.zeros(1, dtype=int), w, first_step=True)
+    # a tight gap: the hand answer is a matter of w_comp differences of 1e-5 (the default gap is 1e-3)
+    res = solve(m, SolverOptions(solver=solver, absolute_gap=1e-9), 60.0)
+    assert res.status == Status.OPTIMAL
+    sol = F.extract(m)
+    assert sol.bank_steps[0] == n_star
+    assert sol.vm_pu[3] == pytest.approx(receiving_voltage(n_star * STEP_MVAR / 100), abs=1e-6)
+    expected_obj = w.w_comp * (n_star * STEP_MVAR / 100) ** 2
+    assert res.objective == pytest.approx(expected_obj, abs=1e-7)  # solver tolerance on eps
+
+
+def test_bonmin_and_scip_agree_within_gap() -> None:
+    w = Weights(w_loss=0.0)
+    devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
+    objs = []
+    for solver in ("bonmin", "scip"):
+        m = F.build_model(network(), devices, w)
+        p, q = network().scheduled_mw_mvar()
+        F.set_step_data(m, p, q, np.zeros(1, dtype=int), w, first_step=True)
+        objs.append(solve(m, SolverOptions(solver=solver), 60.0).objective)
+    assert abs(objs[0] - objs[1]) <= SolverOptions().absolute_gap

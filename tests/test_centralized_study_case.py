@@ -1,0 +1,57 @@
+"""The centralized controller on the study's network, verified by the plant flow."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voltzone.control.controllers import OptimalController, StepInput
+from voltzone.orchestrator.runs import RunConfig, execute, prepare
+
+
+@pytest.fixture(scope="module", params=["light", "heavy"])
+def run(request):
+    cfg = RunConfig(profile=request.param, controller="centralized", progress=False)
+    prep = prepare(cfg)
+    records, summary = execute(cfg, prep)
+    return prep, records, summary
+
+
+def test_no_plant_violation_and_plant_agrees(run) -> None:
+    _, records, summary = run
+    assert summary["plant_failures"] == 0
+    assert summary["violations_above_0.1_kv"] == 0
+    assert all(r.status in ("optimal", "interrupted") for r in records)
+    for r in records:
+        assert r.max_opt_plant_dv_pu <= 1e-4
+        assert r.max_svc_dev_mvar <= 1e-2  # the SVCs, regulating in the plant, give what the optimiser planned
+
+
+def test_first_step_switching_is_free_and_later_steps_pay(run) -> None:
+    prep, records, _ = run
+    w = prep.weights
+    assert w.first_step_w_switch == 0.0 and w.w_switch == 0.1
+    first = records[0]
+    # the study objective of step 1 has no switching term although banks were coupled from zero
+    steps = np.array(list(first.bank_steps.values()))
+    assert first.switches == int(np.abs(steps).sum())
+
+
+def test_first_step_weight_in_the_model() -> None:
+    cfg = RunConfig(profile="light", controller="centralized", steps=2, progress=False)
+    prep = prepare(cfg)
+    c = OptimalController(prep.case.network, prep.devices, prep.weights, prep.options)
+    p, q = prep.injections[0]
+    zeros = np.zeros(len(prep.devices.banks), dtype=int)
+    c.decide(StepInput(0, p, q, zeros, np.zeros(len(prep.devices.svcs))))
+    assert c.model.w_switch.value == 0.0
+    c.decide(StepInput(1, p, q, zeros, np.zeros(len(prep.devices.svcs))))
+    assert c.model.w_switch.value == pytest.approx(0.1)
+
+
+def test_study_weights_make_the_objective_the_studys() -> None:
+    """With w_loss = w_flat = 0 the model objective is the study's objective evaluated at the plant."""
+    cfg = RunConfig(profile="light", controller="centralized", steps=3, weights="w_loss=0,w_flat=0", progress=False)
+    records, _ = execute(cfg)
+    for r in records:
+        assert r.objective == pytest.approx(r.study_objective, abs=1e-6)
