@@ -156,13 +156,19 @@ class _NlSession:
             worst = max(worst, float(np.max(np.abs(x[self.discrete] - np.round(x[self.discrete])))))
         return worst
 
-    def solver(self, plugin: str, opts: SolverOptions, time_limit_s: float):
-        """The casadi solver for ``plugin``, built once per option set (BONMIN gets a cutoff row f <= c)."""
+    def solver(self, plugin: str, opts: SolverOptions, time_limit_s: float, cutoff: float | None = None):
+        """The casadi solver for ``plugin``, built once per option set.
+
+        BONMIN's ``cutoff`` is an option (a constraint f <= c would make Ipopt prove
+        infeasibility at every pruned node, which is slower), so a BONMIN solver with a
+        cutoff is built for its call only.
+        """
         import casadi
 
         if plugin == "bonmin":
             extra = tuple((k, v) for k, v in opts.extra if k.startswith("bonmin."))
-            key = ("bonmin", time_limit_s, opts.absolute_gap, opts.num_resolve_at_root, opts.node_comparison, extra)
+            key = ("bonmin", time_limit_s, opts.absolute_gap, opts.num_resolve_at_root, opts.node_comparison, extra,
+                   cutoff)
         else:
             key = ("ipopt", time_limit_s)
         if key in self.solvers:
@@ -187,12 +193,15 @@ class _NlSession:
                 "bonmin.sb": "yes",
             }
             options.update(dict(extra))
-            problem = {"x": self.x, "f": self.f, "g": casadi.vertcat(self.g, self.f)}
+            if cutoff is not None:
+                options["bonmin.cutoff"] = cutoff
+            problem = {"x": self.x, "f": self.f, "g": self.g}
         else:
             options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_cpu_time": time_limit_s}
             problem = {"x": self.x, "f": self.f, "g": self.g}
         built = casadi.nlpsol("voltzone", plugin, problem, options)
-        self.solvers[key] = built
+        if cutoff is None:
+            self.solvers[key] = built
         return built
 
 
@@ -229,13 +238,10 @@ def _casadi_solve(
         ubx[pos] = vals
     x0 = sess.start(lbx, ubx)
     try:
-        solver = sess.solver(plugin, opts, time_limit_s)
+        solver = sess.solver(plugin, opts, time_limit_s, cutoff if plugin == "bonmin" else None)
     except RuntimeError as exc:
         return SolveResult(Status.ERROR, None, None, 0.0, time.perf_counter() - t0, None, plugin, str(exc)[:200])
     lbg, ubg = sess.lbg, sess.ubg
-    if plugin == "bonmin":
-        lbg = np.r_[lbg, -np.inf]
-        ubg = np.r_[ubg, np.inf if cutoff is None else cutoff]
     prep = time.perf_counter() - t0
     t1 = time.perf_counter()
     try:
