@@ -106,14 +106,15 @@ class OptimalController:
     """
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
-                 scope: F.Scope | None = None, name: str = "centralized") -> None:
+                 scope: F.Scope | None = None, name: str = "centralized",
+                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
         self.name = name
         self.net = net
         self.devices = devices
         self.weights = weights
         self.options = options
         t = time.perf_counter()
-        self.model = F.build_model(net, devices, weights, scope)
+        self.model = F.build_model(net, devices, weights, scope, stability_limit=stability_limit)
         self.build_seconds = time.perf_counter() - t
 
     def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float]:
@@ -232,8 +233,9 @@ class OptimalController:
 class RelaxRoundController(OptimalController):
     """Solve the continuous relaxation, round the steps, re-solve the continuous part (Ipopt)."""
 
-    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions) -> None:
-        super().__init__(net, devices, weights, options, name="relax-round")
+    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
+                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
+        super().__init__(net, devices, weights, options, name="relax-round", stability_limit=stability_limit)
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options

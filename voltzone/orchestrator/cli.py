@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.cases import case_listing, load_case
@@ -109,6 +110,12 @@ def _positive(kind: type, name: str):
     return parse
 
 
+def _limit(text: str) -> float | None:
+    if text == "off":
+        return None
+    return _positive(float, "--stability-limit")(text)
+
+
 def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
     return RunConfig(
         case=args.case,
@@ -123,6 +130,7 @@ def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
         first_step_time_limit_s=args.first_time_limit,
         out=args.out,
         progress=not args.quiet,
+        stability_limit=args.stability_limit,
     )
 
 
@@ -197,6 +205,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="solver time limit of the first step (s)")
     p.add_argument("--out", help="write steps.csv, summary.json and figures into this folder")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--stability-limit", type=_limit, default=DEFAULT_STABILITY_LIMIT,
+                   help="voltage-stability constraint: largest dV/dQ response, pu/pu (default %(default)s; 'off')")
 
 
 def build_parser() -> argparse.ArgumentParser:

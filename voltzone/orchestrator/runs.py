@@ -22,6 +22,7 @@ from voltzone.control.controllers import (
     RuleController,
 )
 from voltzone.control.devices import DeviceSet, case_device_set
+from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
@@ -47,6 +48,8 @@ class RunConfig:
     first_step_time_limit_s: float | None = None
     out: str | None = None
     progress: bool = True
+    stability_limit: float | None = DEFAULT_STABILITY_LIMIT
+    """voltage-stability constraint of the formulation (pu/pu); None switches it off"""
     extra: dict = field(default_factory=dict)
 
 
@@ -57,6 +60,7 @@ class Prepared:
     weights: Weights
     options: SolverOptions
     injections: list[tuple[np.ndarray, np.ndarray]]
+    stability_limit: float | None = DEFAULT_STABILITY_LIMIT
 
 
 def prepare(cfg: RunConfig) -> Prepared:
@@ -78,15 +82,18 @@ def prepare(cfg: RunConfig) -> Prepared:
     if not 1 <= steps <= n:
         raise InputError("--steps", "steps", cfg.steps, f"must be between 1 and {n}")
     injections = [case.injections(profile, k) for k in range(steps)]
-    return Prepared(case, devices, weights, options, injections)
+    if cfg.stability_limit is not None and not cfg.stability_limit > 0:
+        raise InputError("--stability-limit", "stability_limit", cfg.stability_limit, "must be positive (or 'off')")
+    return Prepared(case, devices, weights, options, injections, cfg.stability_limit)
 
 
 def make_controller(kind: str, prep: Prepared) -> Controller:
     net = prep.case.network
     if kind == "centralized":
-        return OptimalController(net, prep.devices, prep.weights, prep.options)
+        return OptimalController(net, prep.devices, prep.weights, prep.options,
+                                 stability_limit=prep.stability_limit)
     if kind == "relax-round":
-        return RelaxRoundController(net, prep.devices, prep.weights, prep.options)
+        return RelaxRoundController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
     if kind == "rule":
         return RuleController(net, prep.devices)
     if kind == "none":
