@@ -212,7 +212,9 @@ def case_device_set(case: Case, name: str | None = None) -> DeviceSet:
     sets = case.data.get("devices", {})
     if name is None:
         if not sets:
-            raise InputError("--devices", "devices", None, f"case {case.name} has no device set; pass a device file")
+            from voltzone.control.placement import default_devices
+
+            return validate_devices(default_devices(case.network), case.network, f"{case.name}:default devices")
         name = next(iter(sets))
     if name in sets:
         return device_set_from_case_spec(sets[name], case.network, name, f"{case.name}:devices")

@@ -214,13 +214,17 @@ def load_case(name: str) -> Case:
     if name in BUNDLED_PYPOWER:
         net = network_from_ppc(pypower_case(name), name=name, source=f"pypower:{name}")
         return Case(name=name, network=net, description=f"IEEE {name} from the PYPOWER package")
+    from voltzone.grid.pegase import PANDAPOWER_CASES, load_pandapower_case
+
+    if name in PANDAPOWER_CASES:
+        return load_pandapower_case(name)
     path = Path(name)
     if path.suffix == ".m":
         net = load_matpower(path)
         return Case(name=net.name, network=net, description=f"MATPOWER case file {path}")
     if path.suffix == ".json":
         return load_study_json(path)
-    known = ", ".join(BUILTIN + BUNDLED_PYPOWER)
+    known = ", ".join(BUILTIN + BUNDLED_PYPOWER + PANDAPOWER_CASES)
     raise InputError("--case", "case", name, f"unknown case (known: {known}; or a path to a .m or .json file)")
 
 

@@ -23,6 +23,11 @@ GEN_BUS, PG, QG, QMAX, QMIN, VG, GEN_STATUS = 0, 1, 2, 3, 4, 5, 7
 F_BUS, T_BUS, BR_R, BR_X, BR_B, TAP, SHIFT, BR_STATUS = 0, 1, 2, 3, 4, 8, 9, 10
 
 _MIN_COLS = {"bus": 13, "gen": 8, "branch": 11}
+_USED = {  # columns voltzone reads; the others (ratings, costs, areas) may hold anything
+    "bus": [BUS_I, BUS_TYPE, PD, QD, GS, BS, VM, VA, BASE_KV, VMAX, VMIN],
+    "gen": [GEN_BUS, PG, QG, QMAX, QMIN, VG, GEN_STATUS],
+    "branch": [F_BUS, T_BUS, BR_R, BR_X, BR_B, TAP, SHIFT, BR_STATUS],
+}
 
 
 def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
@@ -34,10 +39,15 @@ def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
         raise InputError(source, key, str(ppc[key])[:40], "not a numeric matrix") from None
     if arr.size and arr.shape[1] < _MIN_COLS[key]:
         raise InputError(source, f"{key}.columns", arr.shape[1], f"need at least {_MIN_COLS[key]} columns")
-    bad = np.argwhere(~np.isfinite(arr))
+    used = arr[:, _USED[key]]
+    limits = [k for k, col in enumerate(_USED[key]) if key == "gen" and col in (QMAX, QMIN)]
+    finite = np.isfinite(used)
+    finite[:, limits] = ~np.isnan(used[:, limits])  # reactive limits may be +-Inf (unlimited)
+    bad = np.argwhere(~finite)
     if bad.size:
         r, c = bad[0]
-        raise InputError(source, f"{key}[{r + 1}][{c + 1}]", float(arr[r, c]), "must be a finite number")
+        col = _USED[key][c]
+        raise InputError(source, f"{key}[{r + 1}][{col + 1}]", float(arr[r, col]), "must be a finite number")
     return arr
 
 

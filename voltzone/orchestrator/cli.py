@@ -209,6 +209,47 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="voltage-stability constraint: largest dV/dQ response, pu/pu (default %(default)s; 'off')")
 
 
+def _k_arg(text: str) -> int | str:
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--k={text!r}: an integer or 'auto'") from None
+
+
+def cmd_zones(args: argparse.Namespace) -> int:
+    from voltzone.control.devices import case_device_set
+    from voltzone.grid.powerflow import run_pf
+    from voltzone.zones.figure import zones_figure
+    from voltzone.zones.model import load_zones, make_zones, write_zones
+
+    case = load_case(args.case)
+    devices = case_device_set(case, args.devices)
+    profile = args.profile if case.profiles else None
+    case.check_profile(profile)
+    pf = run_pf(case.network, *case.injections(profile, 0))
+    if args.zones:
+        zoning = load_zones(args.zones, case.network, devices, pf)
+    else:
+        zoning = make_zones(case.network, devices, args.k, method=args.method, max_share=args.max_share,
+                            seed=args.seed, pf=pf)
+    rows = [(z.id, len(z.buses), " ".join(map(str, z.buses)) if len(z.buses) <= 20 else f"{z.buses[0]}..",
+             len(z.banks), len(z.svcs), len(z.boundary_buses), " ".join(map(str, z.tie_lines)) or "-")
+            for z in zoning.zones]
+    print(f"{case.name}: {len(zoning.zones)} zones ({zoning.method}, seed {zoning.seed}), "
+          f"coupling index {zoning.coupling_index:.4f}")
+    print(format_table(["zone", "buses", "bus ids", "banks", "svcs", "boundary", "tie lines"], rows))
+    if args.out:
+        from voltzone.orchestrator.atomic import atomic_dir
+
+        with atomic_dir(args.out) as tmp:
+            write_zones(zoning, tmp / "zones.json")
+            zones_figure(case.network, zoning, tmp / "zones.png", seed=args.seed)
+        print(f"written {args.out}/zones.json and {args.out}/zones.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="voltzone", description="Optimal voltage control of transmission grids.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -227,6 +268,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--controller", default="centralized", choices=CONTROLLERS)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("zones", help="partition a grid into weakly coupled voltage-control zones")
+    p.add_argument("--case", default="south_norway16")
+    p.add_argument("--k", type=_k_arg, default=3, help="number of zones, or 'auto' (default 3)")
+    p.add_argument("--method", default="greedy", help="greedy (default), spectral or louvain")
+    p.add_argument("--max-share", type=float, default=0.6, help="largest zone as a share of the buses (0.6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--devices", help="device set of the case or a device file")
+    p.add_argument("--profile", default="light", help="operating point for the sensitivities (profile step 1)")
+    p.add_argument("--zones", help="load and check a zones.json instead of partitioning")
+    p.add_argument("--out", help="write zones.json and zones.png into this folder")
+    p.set_defaults(func=cmd_zones)
 
     p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
     p.add_argument("--out", default="out/demo", help="output folder")

@@ -1,0 +1,144 @@
+"""Zoning: constraints, coupling index against random partitions, and invalid requests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from voltzone.control.devices import Bank, DeviceSet, case_device_set
+from voltzone.errors import InputError
+from voltzone.grid.cases import load_case
+from voltzone.grid.network import Branch, Bus, BusType, Load, Network
+from voltzone.grid.powerflow import run_pf
+from voltzone.orchestrator.cli import main
+from voltzone.zones.coupling import coupling_index, sensitivity
+from voltzone.zones.model import load_zones, make_zones
+from voltzone.zones.partition import branch_graph, random_connected_partition
+
+
+def two_clusters() -> Network:
+    """Two meshed 4-bus clusters (strong lines) joined by one weak tie (branch 99)."""
+    buses = [Bus(i, f"b{i}", 400.0, BusType.REF if i == 1 else BusType.PQ) for i in range(1, 9)]
+    strong = []
+    k = 1
+    for group in ((1, 2, 3, 4), (5, 6, 7, 8)):
+        for a in group:
+            for b in group:
+                if a < b:
+                    strong.append(Branch(k, a, b, 0.001, 0.01))
+                    k += 1
+    tie = Branch(99, 4, 5, 0.02, 0.5)
+    loads = tuple(Load(i, 10.0, 5.0) for i in range(2, 9))
+    return Network("clusters", 100.0, tuple(buses), tuple(strong) + (tie,), loads=loads)
+
+
+def test_two_clusters_cut_exactly_the_weak_tie() -> None:
+    net = two_clusters()
+    devs = DeviceSet("d", 100.0, (Bank(2, 10, -2, 2), Bank(7, 10, -2, 2)), ())
+    for method in ("greedy", "spectral", "louvain"):
+        z = make_zones(net, devs, 2, method=method, pf=run_pf(net))
+        assert {frozenset(x.buses) for x in z.zones} == {frozenset({1, 2, 3, 4}), frozenset({5, 6, 7, 8})}
+        assert all(x.tie_lines == (99,) for x in z.zones)
+        assert z.zones[0].boundary_buses in ((5,), (4,))
+
+
+def _check(net: Network, devs: DeviceSet, zoning, k: int) -> None:
+    g = nx.Graph()
+    g.add_nodes_from(b.id for b in net.buses)
+    g.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
+    assert len(zoning.zones) == k
+    assert sorted(b for z in zoning.zones for b in z.buses) == sorted(b.id for b in net.buses)
+    dev = set(devs.bank_buses) | set(devs.svc_buses)
+    for z in zoning.zones:
+        assert nx.is_connected(g.subgraph(z.buses))
+        assert set(z.buses) & dev
+        assert len(z.buses) <= int(0.6 * net.n_bus)
+
+
+def _random_ci(net: Network, coupling, sizes: list[int], seeds=range(5)) -> float:
+    g = branch_graph(net)
+    values = []
+    for seed in seeds:
+        zone_of = np.zeros(net.n_bus, dtype=int)
+        for z, part in enumerate(random_connected_partition(g, sizes, seed)):
+            assert nx.is_connected(g.subgraph(part)) and len(part) == sizes[z]
+            zone_of[list(part)] = z
+        values.append(coupling_index(coupling, zone_of))
+    return float(np.mean(values))
+
+
+CASES = [("south_norway16", k) for k in (2, 3, 4)] + [(c, k) for c in ("case118", "case300") for k in range(2, 9)]
+
+
+@pytest.mark.parametrize(("name", "k"), CASES)
+def test_zones_respect_constraints_and_beat_random(name: str, k: int) -> None:
+    case = load_case(name)
+    net = case.network
+    devs = case_device_set(case)
+    pf = run_pf(net, *case.injections("light" if case.profiles else None, 0))
+    zoning = make_zones(net, devs, k, pf=pf)
+    _check(net, devs, zoning, k)
+    assert 0.0 <= zoning.coupling_index <= 1.0
+    rnd = _random_ci(net, sensitivity(net, pf), [len(z.buses) for z in zoning.zones])
+    assert zoning.coupling_index < rnd
+
+
+def test_deterministic_for_a_seed() -> None:
+    case = load_case("case118")
+    devs = case_device_set(case)
+    a = make_zones(case.network, devs, 5, method="louvain", seed=3)
+    b = make_zones(case.network, devs, 5, method="louvain", seed=3)
+    assert a.to_json() == b.to_json()
+
+
+@pytest.mark.parametrize(("k", "fragment"), [(0, "k=0: must be an integer >= 1"),
+                                             (17, "k=17: larger than the number of buses with devices (16)")])
+def test_invalid_k(k: int, fragment: str) -> None:
+    case = load_case("south_norway16")
+    with pytest.raises(InputError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        make_zones(case.network, case_device_set(case), k)
+
+
+def test_invalid_k_on_the_cli(capsys) -> None:
+    assert main(["zones", "--k", "17"]) == 2
+    assert "larger than the number of buses with devices" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["zones", "--k", "three"])
+    assert exc.value.code == 2
+
+
+def _zone_file(tmp_path: Path, zones: list[list[int]]) -> Path:
+    p = tmp_path / "zones.json"
+    p.write_text(json.dumps({"zones": [{"id": i, "buses": b} for i, b in enumerate(zones)]}))
+    return p
+
+
+@pytest.mark.parametrize(("zones", "fragment"), [
+    ([[1, 2, 3, 99], list(range(4, 17))], "zones[0].buses=99: unknown bus"),
+    ([[1, 2, 3], list(range(4, 16))], "zones=[16]: 1 bus(es) assigned to no zone"),
+    ([[1, 2, 3, 4], list(range(4, 17))], "zones[1].buses=4: bus already in zone 0"),
+    ([[1, 12], [2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14, 15, 16]], "zones[0].buses=[1, 12]: zone is not connected"),
+])
+def test_bad_zone_files(tmp_path: Path, capsys, zones, fragment: str) -> None:
+    path = _zone_file(tmp_path, zones)
+    assert main(["zones", "--zones", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err and fragment in err, err
+
+
+def test_zone_file_round_trip(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "z"
+    assert main(["zones", "--k", "3", "--out", str(out)]) == 0
+    assert (out / "zones.png").stat().st_size > 10_000
+    raw = json.loads((out / "zones.json").read_text())
+    assert set(raw) == {"zones", "coupling_index", "method", "seed"}
+    assert set(raw["zones"][0]) == {"id", "buses", "boundary_buses", "tie_lines", "devices"}
+    case = load_case("south_norway16")
+    again = load_zones(out / "zones.json", case.network, case_device_set(case),
+                       run_pf(case.network, *case.injections("light", 0)))
+    assert again.to_json()["zones"] == raw["zones"]
+    assert again.coupling_index == pytest.approx(raw["coupling_index"])

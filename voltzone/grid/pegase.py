@@ -1,0 +1,35 @@
+"""Large test grids from the optional ``pandapower`` package (extra ``pegase``), e.g. case1354pegase."""
+
+from __future__ import annotations
+
+from voltzone.errors import InputError
+from voltzone.grid.cases import Case
+from voltzone.grid.matpower import network_from_ppc
+
+PANDAPOWER_CASES = ("case1354pegase", "case2869pegase", "case9241pegase")
+
+
+def available() -> bool:
+    try:
+        import pandapower  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def load_pandapower_case(name: str) -> Case:
+    """Convert a pandapower network function's grid to a voltzone case (through its PYPOWER form)."""
+    if not available():
+        hint = "needs the optional pandapower package: pip install 'voltzone[pegase]'"
+        raise InputError("--case", "case", name, hint)
+    import pandapower.networks as pn
+    from pandapower.converter.pypower.to_ppc import to_ppc
+
+    net = getattr(pn, name)()
+    ppc = to_ppc(net, init="flat", calculate_voltage_angles=True)
+    ppc = {k: ppc[k] for k in ("baseMVA", "bus", "gen", "branch")}
+    ppc["bus"] = ppc["bus"][:, :13]
+    ppc["gen"] = ppc["gen"][:, :21]
+    ppc["branch"] = ppc["branch"][:, :13]
+    network = network_from_ppc(ppc, name=name, source=f"pandapower:{name}")
+    return Case(name=name, network=network, description=f"{name} from the pandapower package")

@@ -1,0 +1,157 @@
+"""Zone descriptions for the agents, their JSON form, and their validation."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+from voltzone.control.devices import DeviceSet
+from voltzone.errors import InputError
+from voltzone.grid.network import Network
+from voltzone.grid.powerflow import PowerFlowResult
+from voltzone.zones.coupling import Coupling, coupling_index, sensitivity
+from voltzone.zones.partition import partition
+
+
+@dataclass(frozen=True)
+class Zone:
+    """One zone: owned buses, the neighbours' buses adjacent to them, tie lines and devices (bus ids)."""
+
+    id: int
+    buses: tuple[int, ...]
+    boundary_buses: tuple[int, ...]
+    tie_lines: tuple[int, ...]
+    banks: tuple[int, ...]
+    svcs: tuple[int, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "buses": list(self.buses),
+            "boundary_buses": list(self.boundary_buses),
+            "tie_lines": list(self.tie_lines),
+            "devices": {"banks": list(self.banks), "svcs": list(self.svcs)},
+        }
+
+
+@dataclass(frozen=True)
+class Zoning:
+    zones: tuple[Zone, ...]
+    coupling_index: float
+    method: str
+    seed: int
+
+    def zone_of(self, bus: int) -> int:
+        for z in self.zones:
+            if bus in z.buses:
+                return z.id
+        raise KeyError(bus)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "zones": [z.to_json() for z in self.zones],
+            "coupling_index": self.coupling_index,
+            "method": self.method,
+            "seed": self.seed,
+        }
+
+
+def describe(net: Network, devices: DeviceSet, groups: Sequence[set[int] | Sequence[int]], coupling: Coupling,
+             method: str, seed: int) -> Zoning:
+    """Turn groups of bus *ids* into zone descriptions with boundary, ties, devices and the coupling index."""
+    zone_of_id = {b: z for z, grp in enumerate(groups) for b in grp}
+    zones = []
+    for z, grp in enumerate(groups):
+        owned = set(grp)
+        boundary: set[int] = set()
+        ties = []
+        for br in net.in_service_branches:
+            a, b = br.from_bus in owned, br.to_bus in owned
+            if a != b:
+                ties.append(br.id)
+                boundary.add(br.to_bus if a else br.from_bus)
+        zones.append(Zone(
+            id=z,
+            buses=tuple(sorted(owned)),
+            boundary_buses=tuple(sorted(boundary)),
+            tie_lines=tuple(sorted(ties)),
+            banks=tuple(sorted(b.bus for b in devices.banks if b.bus in owned)),
+            svcs=tuple(sorted(s.bus for s in devices.svcs if s.bus in owned)),
+        ))
+    positions = np.array([zone_of_id[int(b)] for b in net.bus_ids])
+    return Zoning(tuple(zones), coupling_index(coupling, positions), method, seed)
+
+
+def make_zones(
+    net: Network,
+    devices: DeviceSet,
+    k: int | str,
+    method: str = "greedy",
+    max_share: float = 0.6,
+    seed: int = 0,
+    pf: PowerFlowResult | None = None,
+) -> Zoning:
+    """Partition ``net`` into zones (see :mod:`voltzone.zones.partition`)."""
+    if k == "auto":
+        method = "louvain"  # the number of zones is Louvain's choice
+    coupling = sensitivity(net, pf)
+    device_buses = set(devices.bank_buses) | set(devices.svc_buses)
+    w = coupling.similarity(net)
+    groups = partition(net, w, device_buses, k, method=method, max_share=max_share, seed=seed)
+    ids = net.bus_ids
+    return describe(net, devices, [{int(ids[i]) for i in g} for g in groups], coupling, method, seed)
+
+
+def write_zones(zoning: Zoning, path: str | Path) -> None:
+    from voltzone.orchestrator.atomic import atomic_file
+
+    with atomic_file(path) as fh:
+        json.dump(zoning.to_json(), fh, indent=1)
+
+
+def load_zones(path: str | Path, net: Network, devices: DeviceSet, pf: PowerFlowResult | None = None) -> Zoning:
+    """Read a zones.json; the bus assignment is validated and everything else recomputed from the network."""
+    src = str(path)
+    try:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(src, "file", src, exc.strerror or "cannot be read") from None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise InputError(src, "json", "…", "not valid JSON") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("zones"), list) or not raw["zones"]:
+        raise InputError(src, "zones", None, "expected a non-empty list of zones")
+    known = set(net.bus_index)
+    seen: dict[int, int] = {}
+    groups = []
+    for z, entry in enumerate(raw["zones"]):
+        buses = entry.get("buses") if isinstance(entry, dict) else None
+        if not isinstance(buses, list) or not buses:
+            raise InputError(src, f"zones[{z}].buses", buses, "expected a non-empty list of bus ids")
+        for b in buses:
+            if isinstance(b, bool) or not isinstance(b, int) or b not in known:
+                raise InputError(src, f"zones[{z}].buses", b, f"unknown bus of {net.name}")
+            if b in seen:
+                raise InputError(src, f"zones[{z}].buses", b, f"bus already in zone {seen[b]}")
+            seen[b] = z
+        groups.append(set(buses))
+    missing = sorted(known - set(seen))
+    if missing:
+        raise InputError(src, "zones", missing[:5], f"{len(missing)} bus(es) assigned to no zone")
+    graph = nx.Graph()
+    graph.add_nodes_from(known)
+    graph.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
+    dev = set(devices.bank_buses) | set(devices.svc_buses)
+    for z, grp in enumerate(groups):
+        if not nx.is_connected(graph.subgraph(grp)):
+            raise InputError(src, f"zones[{z}].buses", sorted(grp)[:5], "zone is not connected")
+        if not grp & dev:
+            raise InputError(src, f"zones[{z}].buses", sorted(grp)[:5], "zone holds no controllable device")
+    method = str(raw.get("method", "file"))
+    seed = int(raw.get("seed", 0)) if isinstance(raw.get("seed", 0), int) else 0
+    return describe(net, devices, groups, sensitivity(net, pf), method, seed)
