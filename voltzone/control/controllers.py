@@ -63,6 +63,8 @@ class Decision:
     message: str = ""
     svc_setpoint_pu: np.ndarray | None = None
     """voltage set point per SVC: the SVCs regulate their bus to it in the plant, within their limits"""
+    extra: dict | None = None
+    """controller-specific figures for the step record (e.g. coordination rounds and messages)"""
 
 
 class Controller(Protocol):
@@ -178,20 +180,26 @@ class OptimalController:
         elif not res.has_solution:
             return _hold(inp, res.status, f"no solution ({res.message}): previous steps held", res)
         polish = self._polish()
+        return self.decision_from_model(inp, res, status=status, message=message, extra_seconds=ub_seconds + polish)
+
+    def decision_from_model(self, inp: StepInput, res: SolveResult, status: Status | None = None,
+                            message: str | None = None, extra_seconds: float = 0.0) -> Decision:
+        """The decision held in the model's variables after a successful solve."""
+        m = self.model
         sol = F.extract(m)
         return Decision(
             bank_steps=self._full_steps(sol.bank_steps, inp.prev_steps),
             svc_mvar=self._full_svc(sol.svc_mvar, inp.prev_svc_mvar),
-            status=status,
+            status=res.status if status is None else status,
             p_free_mw=sol.p_free_mw,
             predicted_vm=sol.vm_pu,
             svc_setpoint_pu=self._setpoints(sol.vm_pu, inp),
             objective=float(pyo.value(m.objective)),
             bound=res.bound,
-            seconds=res.seconds + ub_seconds + polish,
+            seconds=res.seconds + extra_seconds,
             overhead_seconds=res.overhead_seconds,
             nodes=res.nodes,
-            message=message,
+            message=res.message if message is None else message,
         )
 
     def _polish(self) -> float:

@@ -398,6 +398,23 @@ def weight_key(m: pyo.ConcreteModel) -> tuple:
     )
 
 
+def grid_objective(
+    weights: Weights,
+    devices: DeviceSet,
+    vm_pu: np.ndarray,
+    vmin_pu: np.ndarray,
+    vmax_pu: np.ndarray,
+    steps: np.ndarray,
+    prev_steps: np.ndarray,
+    svc_mvar: np.ndarray,
+    first_step: bool,
+    injection_sum_pu: float,
+) -> float:
+    """The whole objective (loss and flatness terms included) evaluated at a decision and the plant's state."""
+    base = study_objective(weights, devices, vm_pu, vmin_pu, vmax_pu, steps, prev_steps, svc_mvar, first_step)
+    return float(base + weights.w_loss * injection_sum_pu + weights.w_flat * np.sum((vm_pu - 1.0) ** 2))
+
+
 def study_objective(
     weights: Weights,
     devices: DeviceSet,

@@ -12,7 +12,7 @@ import numpy as np
 from voltzone.control.backends import Status
 from voltzone.control.controllers import Controller, Decision, StepInput
 from voltzone.control.devices import DeviceSet
-from voltzone.control.formulation import study_objective
+from voltzone.control.formulation import grid_objective, study_objective
 from voltzone.control.options import Weights
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
@@ -45,6 +45,8 @@ class StepRecord:
     """largest |Q_svc decided - Q_svc in the plant| (MVAr): the SVCs regulate voltage in the plant"""
     plant_ok: bool
     message: str = ""
+    grid_objective: float | None = None
+    """the whole objective evaluated at the plant's state: comparable across controllers"""
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -115,16 +117,17 @@ def record_step(
             svc_mvar=dict(zip(svcs, decision.svc_mvar.tolist(), strict=True)),
             plant_v_kv={}, max_violation_kv=float("inf"), losses_mw=None, max_opt_plant_dv_pu=None,
             max_svc_dev_mvar=None, plant_ok=False, message=f"{decision.message}; plant: {exc}".strip("; "),
+            extra=dict(decision.extra or {}),
         )
     pf = plant.pf
     dv = None
     if decision.predicted_vm:
         dv = max(abs(decision.predicted_vm[b.id] - pf.vm_pu[i]) for i, b in enumerate(net.buses)
                  if b.id in decision.predicted_vm)
-    study = study_objective(
-        weights, devices, pf.vm_pu, net.vmin_pu, net.vmax_pu, decision.bank_steps, inp.prev_steps,
-        plant.svc_mvar, first_step=inp.step == 0,
-    )
+    args = (weights, devices, pf.vm_pu, net.vmin_pu, net.vmax_pu, decision.bank_steps, inp.prev_steps,
+            plant.svc_mvar, inp.step == 0)
+    study = study_objective(*args)
+    whole = grid_objective(*args, float(pf.p_mw.sum()) / net.base_mva)
     return StepRecord(
         step=inp.step,
         status=str(decision.status),
@@ -145,6 +148,8 @@ def record_step(
         if decision.predicted_vm else None,
         plant_ok=True,
         message=decision.message,
+        grid_objective=whole,
+        extra=dict(decision.extra or {}),
     )
 
 
@@ -190,6 +195,7 @@ def totals(records: Sequence[StepRecord]) -> dict:
         "plant_failures": len(records) - len(ok),
         "objective": float(sum(objs)) if (objs := [r.objective for r in records if r.objective is not None]) else None,
         "study_objective": float(sum(r.study_objective for r in ok if r.study_objective is not None)),
+        "grid_objective": float(sum(r.grid_objective for r in ok if r.grid_objective is not None)),
         "switches": int(sum(r.switches for r in records)),
         "svc_mvar_abs": float(sum(sum(abs(v) for v in r.svc_mvar.values()) for r in ok)),
         "losses_mw": float(sum(r.losses_mw for r in ok)),

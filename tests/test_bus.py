@@ -1,0 +1,134 @@
+"""The message bus: codec, in-process and Zenoh transports, fault injection."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from voltzone.bus.codec import REJECTED, DecodeError, Message, decode, encode
+from voltzone.bus.faults import FaultSpec, FaultyTransport
+from voltzone.bus.transport import InProcessHub, InProcessTransport, ZenohSettings, ZenohTransport, key, wait_alive
+
+EXAMPLES = {
+    "step": {"p_mw": [1.0, -2.5], "q_mvar": [0.0, 0.0], "prev_steps": [1, -2], "prev_svc_mvar": [0.0],
+             "boundary_vm": {3: 1.01}, "boundary_va": {3: -0.1}, "deadline_s": 60.0},
+    "boundary": {"vm": {3: 1.0}, "va": {3: 0.0}, "steps": {3: 2}, "residual": 1e-3, "stable": 1},
+    "decision": {"bank_steps": {3: 1}, "svc_mvar": {5: 10.0}, "svc_setpoint_pu": {5: 1.0}, "p_free_mw": {},
+                 "vm": {3: 1.0}, "status": "optimal", "objective": 1.5, "rounds": 4, "mismatch": 1e-5,
+                 "seconds": 0.3},
+    "heartbeat": {},
+    "stop": {},
+}
+
+
+@pytest.mark.parametrize("kind", sorted(EXAMPLES))
+def test_round_trip(kind: str) -> None:
+    msg = Message(kind, "run1", 3, 2, 1, 17, EXAMPLES[kind])
+    assert decode(encode(msg)) == msg
+
+
+def _raw(**changes) -> bytes:
+    base = {"v": 1, "kind": "boundary", "run": "r", "step": 0, "round": 1, "sender": 0, "seq": 1,
+            "payload": EXAMPLES["boundary"]}
+    base.update(changes)
+    for k in [k for k, v in changes.items() if v is None]:
+        del base[k]
+    return msgpack.packb(base)
+
+
+@pytest.mark.parametrize(("data", "reason"), [
+    (_raw(v=2), "version 2"),
+    (_raw(kind="gossip"), "kind 'gossip'"),
+    (_raw(seq=None), "missing seq"),
+    (_raw(step="3"), "type of step"),
+    (_raw(payload={"vm": {3: 1.0}}), "boundary: missing va"),
+    (_raw(payload={**EXAMPLES["boundary"], "vm": {3: "high"}}), "boundary: vm must map bus ids to numbers"),
+    (encode(Message("step", "r", 0, 0, -1, 1, EXAMPLES["step"]))[:-7], "unpack"),
+    (b"\x92\x01\x02", "not a map"),
+])
+def test_malformed_messages_are_rejected_and_counted(data: bytes, reason: str) -> None:
+    before = sum(REJECTED.values())
+    with pytest.raises(DecodeError, match=reason):
+        decode(data)
+    assert sum(REJECTED.values()) == before + 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=400))
+def test_random_bytes_never_crash_the_decoder(data: bytes) -> None:
+    try:
+        decode(data)
+    except DecodeError:
+        pass
+
+
+def test_in_process_transport_patterns_and_liveliness() -> None:
+    hub = InProcessHub()
+    a, b = InProcessTransport(hub), InProcessTransport(hub)
+    sub = b.subscribe(key("r", "zone", "*", "boundary"))
+    a.publish(key("r", "zone", 2, "boundary"), b"x")
+    a.publish(key("r", "zone", 2, "decision"), b"y")
+    a.publish(key("other", "zone", 2, "boundary"), b"z")
+    assert sub.queue.get_nowait() == ("voltzone/r/zone/2/boundary", b"x")
+    assert sub.queue.empty()
+    a.declare_alive("zone2", "r")
+    assert b.alive("r") == {"zone2"} and b.alive("other") == set()
+    a.close()
+    assert b.alive("r") == set()
+
+
+def test_fault_injection_rates_and_kinds() -> None:
+    hub = InProcessHub()
+    sink = InProcessTransport(hub).subscribe("t/**")
+    f = FaultyTransport(InProcessTransport(hub), FaultSpec(drop=0.3, seed=1))
+    for i in range(1000):
+        f.publish("t/x", bytes([i % 256]))
+    assert 250 <= f.counts["dropped"] <= 350 and sink.queue.qsize() == 1000 - f.counts["dropped"]
+
+    sink2 = InProcessTransport(hub).subscribe("u/**")
+    g = FaultyTransport(InProcessTransport(hub), FaultSpec(duplicate=1.0))
+    g.publish("u/x", b"a")
+    assert sink2.queue.qsize() == 2
+
+    sink3 = InProcessTransport(hub).subscribe("w/**")
+    h = FaultyTransport(InProcessTransport(hub), FaultSpec(reorder=1.0, seed=0))
+    h.publish("w/x", b"1")
+    h.publish("w/x", b"2")
+    assert [sink3.queue.get_nowait()[1] for _ in range(2)] == [b"2", b"1"]
+
+    sink4 = InProcessTransport(hub).subscribe("c/**")
+    c = FaultyTransport(InProcessTransport(hub), FaultSpec(corrupt=1.0, seed=0))
+    msg = encode(Message("boundary", "r", 0, 1, 0, 1, EXAMPLES["boundary"]))
+    c.publish("c/x", msg)
+    got = sink4.queue.get_nowait()[1]
+    assert got != msg and len(got) == len(msg)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_zenoh_peers_on_loopback() -> None:
+    p = _free_port()
+    a = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{p}",)))
+    b = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{_free_port()}",), connect=(f"tcp/127.0.0.1:{p}",)))
+    try:
+        sub = a.subscribe(key("zt", "zone", "*", "boundary"))
+        b.declare_alive("zone1", "zt")
+        assert wait_alive(a, "zt", {"zone1"}, 10.0) == set()
+        deadline = time.monotonic() + 10
+        while sub.queue.empty() and time.monotonic() < deadline:  # first messages may precede discovery
+            b.publish(key("zt", "zone", 1, "boundary"), b"hello")
+            time.sleep(0.1)
+        k, data = sub.queue.get(timeout=5)
+        assert k == "voltzone/zt/zone/1/boundary" and data == b"hello"
+    finally:
+        b.close()
+        a.close()

@@ -1,0 +1,259 @@
+"""A zone agent: the zonal MINLP (the same formulation as the centralized controller) plus coordination.
+
+Lifecycle hooks are kept apart from the maths: :meth:`ZoneAgent.start` (subscribe, declare the
+liveliness token), :meth:`ZoneAgent.poll` (take in messages and advance: solve a round, publish,
+wait for the other zones' round), :meth:`ZoneAgent.converged`, :meth:`ZoneAgent.stop`.  The
+transport and the clock are injected, so tests drive several agents in one process
+deterministically (:func:`drive`), and ``voltzone agent`` runs one per process over Zenoh.
+
+Methods: ``independent`` (the study's scheme: boundary voltages held at the values measured at
+the start of the step, one solve) and ``exchange`` (consensus rounds on the shared boundary
+voltages, :mod:`voltzone.agents.coordination`; integers frozen after ``freeze_after`` rounds,
+then only the continuous part is re-solved).  All zones wait for every zone's message of a round,
+so they all see the same residuals and stop at the same round.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pyomo.environ as pyo
+
+from voltzone.agents.coordination import (
+    RHO0,
+    ConsensusState,
+    add_consensus_terms,
+    free_boundary,
+    load_consensus,
+    update,
+)
+from voltzone.bus.codec import DecodeError, Message, decode, encode
+from voltzone.bus.transport import Transport, key
+from voltzone.control import formulation as F
+from voltzone.control.backends import solve
+from voltzone.control.controllers import OptimalController, StepInput
+from voltzone.control.devices import DeviceSet
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.grid.network import Network
+from voltzone.zones.model import Zoning
+
+METHODS = ("independent", "exchange")
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    method: str = "exchange"
+    tol_vm_pu: float = 1e-4
+    tol_va_rad: float = 1e-4
+    max_rounds: int = 60
+    freeze_after: int = 4
+    """rounds with integer steps free; afterwards they are frozen and only the continuous part moves"""
+    round_timeout_s: float = 30.0
+    """how long to wait for the other zones' messages of a round before going on with what arrived"""
+    rho0: float = RHO0
+    """initial consensus penalty (see voltzone.agents.coordination)"""
+
+
+class ZoneAgent:
+    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
+                 zone_id: int, transport: Transport, run: str, settings: AgentSettings | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.settings = settings or AgentSettings()
+        self.zone = zoning.zones[zone_id]
+        self.zone_ids = [z.id for z in zoning.zones]
+        self.net, self.devices, self.options = net, devices, options
+        self.transport, self.run, self.clock = transport, run, clock
+        scope = F.Scope(owned=self.zone.buses, boundary=self.zone.boundary_buses)
+        self.controller = OptimalController(net, devices, weights, options, scope, name=f"zone{zone_id}")
+        self.model = self.controller.model
+        ties = {t for t in self.zone.tie_lines}
+        border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
+        self.shared = sorted(border | set(self.zone.boundary_buses))
+        idx = net.bus_index
+        if self.settings.method == "exchange":
+            add_consensus_terms(self.model, [idx[b] for b in self.shared])
+            free_boundary(self.model)
+        self.seq = 0
+        self.state = "idle"
+        self.step = -1
+        self.round = 0
+        self.inbox: dict[tuple[int, int], dict[int, Message]] = {}
+        self.decisions_sent = 0
+        self.rejected = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self.sub_step = self.transport.subscribe(key(self.run, "step"))
+        self.sub_bnd = self.transport.subscribe(key(self.run, "zone", "*", "boundary"))
+        self.transport.declare_alive(f"zone{self.zone.id}", self.run)
+
+    def stop(self) -> None:
+        self.sub_step.close()
+        self.sub_bnd.close()
+
+    def converged(self) -> bool:
+        return self.state == "idle"
+
+    # ------------------------------------------------------------------ messages
+    def _send(self, kind: str, k: str, payload: dict) -> None:
+        self.seq += 1
+        msg = Message(kind, self.run, self.step, self.round, self.zone.id, self.seq, payload)
+        self.transport.publish(k, encode(msg))
+
+    def _drain(self, sub) -> list[Message]:
+        out = []
+        while not sub.queue.empty():
+            _, data = sub.queue.get_nowait()
+            try:
+                msg = decode(data)
+            except DecodeError:
+                self.rejected += 1
+                continue
+            if msg.run != self.run:
+                self.rejected += 1
+                continue
+            out.append(msg)
+        return out
+
+    def poll(self) -> bool:
+        """Take in messages and advance as far as possible; True if anything happened."""
+        acted = False
+        for msg in self._drain(self.sub_step):
+            if msg.kind == "step" and msg.step > self.step:
+                self._begin(msg)
+                acted = True
+        for msg in self._drain(self.sub_bnd):
+            if msg.kind == "boundary" and msg.step == self.step and msg.round >= self.round:
+                self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
+        if self.state == "solve":
+            self._solve_round()
+            acted = True
+        if self.state == "wait":
+            got = self.inbox.get((self.step, self.round), {})
+            if len(got) == len(self.zone_ids) or self.clock() > self.wait_deadline:
+                self._end_round(got)
+                acted = True
+        return acted
+
+    # ------------------------------------------------------------------ the step
+    def _begin(self, msg: Message) -> None:
+        p = msg.payload
+        self.step = msg.step
+        self.round = 0
+        self.t0 = self.clock()
+        self.inp = StepInput(step=msg.step, p_mw=np.asarray(p["p_mw"]), q_mvar=np.asarray(p["q_mvar"]),
+                             prev_steps=np.asarray(p["prev_steps"], dtype=int),
+                             prev_svc_mvar=np.asarray(p["prev_svc_mvar"], dtype=float))
+        vm, va = p["boundary_vm"], p["boundary_va"]
+        if self.settings.method == "independent":
+            F.set_boundary(self.model, {b: vm[b] for b in self.zone.boundary_buses},
+                           {b: va[b] for b in self.zone.boundary_buses})
+        else:
+            self.cons = ConsensusState(self.shared, {b: vm[b] for b in self.shared}, {b: va[b] for b in self.shared},
+                                       dict.fromkeys(self.shared, 0.0), dict.fromkeys(self.shared, 0.0),
+                                       rho=self.settings.rho0)
+            idx = self.net.bus_index
+            for b in self.shared:  # start from the measured state
+                self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
+                self.model.va[idx[b]].set_value(va[b], skip_validation=True)
+        self.residual = float("inf")
+        self.stable = 0
+        self.last_steps: np.ndarray | None = None
+        self.frozen: np.ndarray | None = None
+        self.decision = None
+        self.state = "solve"
+        self.round = 1
+
+    def _solve_round(self) -> None:
+        m = self.model
+        if self.settings.method == "exchange":
+            load_consensus(m, self.cons)
+        if self.frozen is None:
+            self.decision = self.controller.decide(self.inp)
+        else:
+            F.set_step_data(m, self.inp.p_mw, self.inp.q_mvar, self.inp.prev_steps, self.controller.weights,
+                            first_step=self.inp.step == 0)
+            r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.frozen)
+            if r.has_solution:
+                self.decision = self.controller.decision_from_model(self.inp, r)
+        steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
+        self.stable = self.stable + 1 if self.last_steps is not None and np.array_equal(steps, self.last_steps) else 0
+        self.last_steps = steps
+        if self.settings.method == "independent":
+            self._publish_decision(rounds=1, mismatch=0.0)
+            return
+        if self.round >= self.settings.freeze_after and self.frozen is None:
+            self.frozen = steps
+        idx = self.net.bus_index
+        self.mine = {b: (float(m.vm[idx[b]].value), float(m.va[idx[b]].value)) for b in self.shared}
+        self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), {
+            "vm": {b: v for b, (v, _) in self.mine.items()},
+            "va": {b: a for b, (_, a) in self.mine.items()},
+            "steps": {b.bus: int(n) for b, n in zip(m._devices.banks, steps, strict=True)},
+            "residual": self.residual if np.isfinite(self.residual) else 1e9,
+            "stable": self.stable,
+        })
+        self.wait_deadline = self.clock() + self.settings.round_timeout_s
+        self.state = "wait"
+
+    def _end_round(self, got: dict[int, Message]) -> None:
+        others = [{b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
+                  for z, msg in sorted(got.items()) if z != self.zone.id]
+        s = self.settings
+        # every zone sees the same messages of this round, so every zone takes the same decision to stop
+        everyone_done = len(got) == len(self.zone_ids) and all(
+            msg.payload["residual"] <= min(s.tol_vm_pu, s.tol_va_rad) and msg.payload["stable"] >= 2
+            for msg in got.values())
+        primal, _ = update(self.cons, self.mine, others)
+        self.residual = primal
+        if everyone_done or self.round >= s.max_rounds:
+            self._publish_decision(rounds=self.round, mismatch=primal)
+            return
+        self.inbox.pop((self.step, self.round), None)
+        self.round += 1
+        self.state = "solve"
+
+    def _publish_decision(self, rounds: int, mismatch: float) -> None:
+        d = self.decision
+        m = self.model
+        banks = [b.bus for b in m._devices.banks]
+        svcs = [sv.bus for sv in m._devices.svcs]
+        full_pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
+        svc_pos = {sv.bus: k for k, sv in enumerate(self.devices.svcs)}
+        if d is None:
+            steps = {b: int(self.inp.prev_steps[full_pos[b]]) for b in banks}
+            svc = {b: float(self.inp.prev_svc_mvar[svc_pos[b]]) for b in svcs}
+            setp, pfree, vm, status, obj = {}, {}, {}, "error", float("nan")
+        else:
+            steps = {b: int(d.bank_steps[full_pos[b]]) for b in banks}
+            svc = {b: float(d.svc_mvar[svc_pos[b]]) for b in svcs}
+            setp = {b: float(d.svc_setpoint_pu[svc_pos[b]]) for b in svcs} if d.svc_setpoint_pu is not None else {}
+            pfree = {b: float(v) for b, v in (d.p_free_mw or {}).items()}
+            vm = {b: float(v) for b, v in (d.predicted_vm or {}).items() if b in self.zone.buses}
+            status, obj = str(d.status), float(d.objective if d.objective is not None else float("nan"))
+        self._send("decision", key(self.run, "zone", self.zone.id, "decision"), {
+            "bank_steps": steps, "svc_mvar": svc, "svc_setpoint_pu": setp, "p_free_mw": pfree, "vm": vm,
+            "status": status, "objective": obj, "rounds": rounds, "mismatch": mismatch,
+            "seconds": self.clock() - self.t0,
+        })
+        self.decisions_sent += 1
+        self.state = "idle"
+
+
+def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float = 600.0) -> None:
+    """Advance in-process agents round-robin (one thread, deterministic) until ``until()``."""
+    deadline = time.monotonic() + timeout_s
+    while not until():
+        acted = False
+        for a in agents:
+            acted = a.poll() or acted
+        if not acted:
+            if time.monotonic() > deadline:
+                raise TimeoutError("agents made no progress")
+            time.sleep(0.001)
+
+
+__all__ = ["ZoneAgent", "AgentSettings", "drive", "METHODS", "pyo"]

@@ -1,0 +1,109 @@
+"""Versioned msgpack records of the message bus, decoded then validated; never pickle, never eval.
+
+Every message carries ``v`` (format version), ``kind``, ``run`` (run id), ``step``,
+``round``, ``sender`` (zone id, or -1 for the orchestrator), ``seq`` (the sender's
+application sequence number) and a ``payload`` map whose fields depend on the kind:
+
+Payload fields by kind:
+
+* ``step``: ``p_mw``, ``q_mvar`` (per bus), ``prev_steps`` (per bank), ``prev_svc_mvar``,
+  ``boundary_vm``, ``boundary_va`` (measured voltages, per bus id), ``deadline_s``.
+* ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
+  steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
+  steps have not changed).
+* ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
+  ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``.
+* ``heartbeat``, ``stop``: empty.
+
+Malformed input raises :class:`DecodeError` and is counted in :data:`REJECTED`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+VERSION = 1
+KINDS = ("step", "boundary", "decision", "heartbeat", "stop")
+REJECTED: Counter[str] = Counter()
+"""reason -> count of rejected messages in this process"""
+
+_PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "step": {"p_mw": list, "q_mvar": list, "prev_steps": list, "prev_svc_mvar": list, "boundary_vm": dict,
+             "boundary_va": dict, "deadline_s": (int, float)},
+    "boundary": {"vm": dict, "va": dict, "steps": dict, "residual": (int, float), "stable": int},
+    "decision": {"bank_steps": dict, "svc_mvar": dict, "svc_setpoint_pu": dict, "p_free_mw": dict, "vm": dict,
+                 "status": str, "objective": (int, float), "rounds": int, "mismatch": (int, float),
+                 "seconds": (int, float)},
+    "heartbeat": {},
+    "stop": {},
+}
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid voltzone message."""
+
+
+@dataclass(frozen=True)
+class Message:
+    kind: str
+    run: str
+    step: int
+    round: int
+    sender: int
+    seq: int
+    payload: dict[str, Any] = field(default_factory=dict)
+    v: int = VERSION
+
+
+def encode(msg: Message) -> bytes:
+    return msgpack.packb(
+        {"v": msg.v, "kind": msg.kind, "run": msg.run, "step": msg.step, "round": msg.round, "sender": msg.sender,
+         "seq": msg.seq, "payload": msg.payload},
+        use_bin_type=True,
+    )
+
+
+def _reject(reason: str) -> DecodeError:
+    REJECTED[reason] += 1
+    return DecodeError(reason)
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def decode(data: bytes) -> Message:
+    """Decode and validate; raise :class:`DecodeError` (counted) on anything malformed."""
+    try:
+        raw = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several types for truncated or garbage input
+        raise _reject(f"unpack: {type(exc).__name__}") from None
+    if not isinstance(raw, dict):
+        raise _reject("not a map")
+    if raw.get("v") != VERSION:
+        raise _reject(f"version {raw.get('v')!r}")
+    for name, kind in (("kind", str), ("run", str), ("step", int), ("round", int), ("sender", int), ("seq", int),
+                       ("payload", dict)):
+        if name not in raw:
+            raise _reject(f"missing {name}")
+        if not isinstance(raw[name], kind) or isinstance(raw[name], bool):
+            raise _reject(f"type of {name}")
+    if raw["kind"] not in KINDS:
+        raise _reject(f"kind {raw['kind']!r}")
+    payload = raw["payload"]
+    for name, kind in _PAYLOAD_FIELDS[raw["kind"]].items():
+        if name not in payload:
+            raise _reject(f"{raw['kind']}: missing {name}")
+        value = payload[name]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise _reject(f"{raw['kind']}: type of {name}")
+        if isinstance(value, list) and not all(_number(x) for x in value):
+            raise _reject(f"{raw['kind']}: {name} holds a non-number")
+        if isinstance(value, dict) and not all(isinstance(k, int) and _number(x) for k, x in value.items()):
+            raise _reject(f"{raw['kind']}: {name} must map bus ids to numbers")
+    return Message(kind=raw["kind"], run=raw["run"], step=raw["step"], round=raw["round"], sender=raw["sender"],
+                   seq=raw["seq"], payload=payload)

@@ -1,0 +1,197 @@
+"""Transports with one interface: publish bytes on a key, receive them from a subscription queue.
+
+* :class:`InProcessTransport` - a hub shared by the agents of one process (unit tests, in-memory runs).
+* :class:`ZenohTransport` - Eclipse Zenoh.  Defaults keep a run on this machine: peer mode,
+  explicit ``tcp/127.0.0.1:PORT`` endpoints, multicast scouting off.  ``connect``/``listen``
+  endpoints, client mode towards a router, or a full Zenoh JSON5 config file serve
+  multi-machine deployments (TLS and user/password authentication live in that file).
+
+Design rules for Zenoh: subscriber callbacks only enqueue (blocking there stalls delivery);
+sessions are opened in the process that uses them (never inherited through fork); close()
+undeclares first and runs under a watchdog; a caller waits for every peer's liveliness token
+before the first publication (earlier ones are lost while peers discover each other).
+
+Keys, namespaced by run: ``voltzone/<run>/step``, ``voltzone/<run>/zone/<z>/boundary``,
+``voltzone/<run>/zone/<z>/decision``, ``voltzone/<run>/zone/<z>/heartbeat``, and the
+liveliness tokens ``voltzone/<run>/alive/<name>``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+
+def key(run: str, *parts: object) -> str:
+    return "/".join(["voltzone", run, *map(str, parts)])
+
+
+class Subscription(Protocol):
+    queue: queue.Queue
+
+    def close(self) -> None: ...
+
+
+class Transport(Protocol):
+    def publish(self, key: str, data: bytes) -> None: ...
+
+    def subscribe(self, pattern: str) -> Subscription: ...
+
+    def declare_alive(self, name: str, run: str) -> None: ...
+
+    def alive(self, run: str) -> set[str]: ...
+
+    def close(self) -> None: ...
+
+
+def _matches(pattern: str, k: str) -> bool:
+    """Zenoh-style: ``*`` one chunk, ``**`` any number of chunks."""
+    return fnmatch.fnmatchcase(k, pattern.replace("**", "\0").replace("*", "[!/]*").replace("\0", "*"))
+
+
+@dataclass
+class _QueueSubscription:
+    queue: queue.Queue
+    pattern: str
+    hub: InProcessHub | None = None
+
+    def close(self) -> None:
+        if self.hub is not None:
+            self.hub.remove(self)
+
+
+class InProcessHub:
+    """Shared message switch of the in-process transports."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subs: list[_QueueSubscription] = []
+        self.tokens: set[str] = set()
+
+    def remove(self, sub: _QueueSubscription) -> None:
+        with self.lock:
+            if sub in self.subs:
+                self.subs.remove(sub)
+
+    def deliver(self, k: str, data: bytes) -> None:
+        with self.lock:
+            targets = [s for s in self.subs if _matches(s.pattern, k)]
+        for s in targets:
+            s.queue.put((k, data))
+
+
+class InProcessTransport:
+    def __init__(self, hub: InProcessHub) -> None:
+        self.hub = hub
+        self.my_tokens: set[str] = set()
+
+    def publish(self, key: str, data: bytes) -> None:
+        self.hub.deliver(key, data)
+
+    def subscribe(self, pattern: str) -> _QueueSubscription:
+        sub = _QueueSubscription(queue.Queue(), pattern, self.hub)
+        with self.hub.lock:
+            self.hub.subs.append(sub)
+        return sub
+
+    def declare_alive(self, name: str, run: str) -> None:
+        token = key(run, "alive", name)
+        self.my_tokens.add(token)
+        with self.hub.lock:
+            self.hub.tokens.add(token)
+
+    def alive(self, run: str) -> set[str]:
+        prefix = key(run, "alive", "")
+        with self.hub.lock:
+            return {t[len(prefix):] for t in self.hub.tokens if t.startswith(prefix)}
+
+    def close(self) -> None:
+        with self.hub.lock:
+            self.hub.tokens -= self.my_tokens
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    """a full Zenoh JSON5 config (multi-machine: routers, TLS, authentication); overrides the rest"""
+    multicast_scouting: bool = False
+
+
+class _ZenohSubscription:
+    def __init__(self, session, pattern: str) -> None:
+        self.queue: queue.Queue = queue.Queue()
+        q = self.queue
+        self._sub = session.declare_subscriber(pattern, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class ZenohTransport:
+    def __init__(self, settings: ZenohSettings) -> None:
+        import zenoh
+
+        if settings.config_file:
+            conf = zenoh.Config.from_file(settings.config_file)
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", f'"{settings.mode}"')
+            conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
+            if settings.listen:
+                conf.insert_json5("listen/endpoints", "[" + ",".join(f'"{e}"' for e in settings.listen) + "]")
+            if settings.connect:
+                conf.insert_json5("connect/endpoints", "[" + ",".join(f'"{e}"' for e in settings.connect) + "]")
+        self.session = zenoh.open(conf)
+        self.publishers: dict[str, object] = {}
+        self.subs: list[_ZenohSubscription] = []
+        self.tokens: list[object] = []
+
+    def publish(self, key: str, data: bytes) -> None:
+        pub = self.publishers.get(key)
+        if pub is None:
+            pub = self.publishers[key] = self.session.declare_publisher(key)
+        pub.put(data)
+
+    def subscribe(self, pattern: str) -> _ZenohSubscription:
+        sub = _ZenohSubscription(self.session, pattern)
+        self.subs.append(sub)
+        return sub
+
+    def declare_alive(self, name: str, run: str) -> None:
+        self.tokens.append(self.session.liveliness().declare_token(key(run, "alive", name)))
+
+    def alive(self, run: str) -> set[str]:
+        prefix = key(run, "alive", "")
+        out = set()
+        for reply in self.session.liveliness().get(key(run, "alive", "**"), timeout=1.0):
+            if reply.ok is not None:
+                out.add(str(reply.ok.key_expr)[len(prefix):])
+        return out
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Undeclare everything, then close the session under a watchdog thread."""
+        for item in [*self.subs, *self.tokens, *self.publishers.values()]:
+            try:
+                (item.close if isinstance(item, _ZenohSubscription) else item.undeclare)()
+            except Exception:  # noqa: BLE001 - a dead peer must not keep us from closing
+                pass
+        closer = threading.Thread(target=self.session.close, daemon=True)
+        closer.start()
+        closer.join(timeout_s)
+
+
+def wait_alive(transport: Transport, run: str, names: set[str], timeout_s: float) -> set[str]:
+    """Wait until every name's liveliness token is visible; return the ones still missing."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        missing = names - transport.alive(run)
+        if not missing or time.monotonic() > deadline:
+            return missing
+        time.sleep(0.05)
