@@ -55,3 +55,11 @@ def test_study_weights_make_the_objective_the_studys() -> None:
     records, _ = execute(cfg)
     for r in records:
         assert r.objective == pytest.approx(r.study_objective, abs=1e-6)
+
+
+def test_whole_objective_at_the_plant_equals_the_optimisers() -> None:
+    """Default weights: the objective re-evaluated from the plant's state (losses included) matches."""
+    cfg = RunConfig(profile="light", controller="centralized", steps=3, progress=False)
+    records, _ = execute(cfg)
+    for r in records:
+        assert r.grid_objective == pytest.approx(r.objective, rel=1e-6, abs=1e-7)

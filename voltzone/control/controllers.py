@@ -224,18 +224,19 @@ class OptimalController:
 
     # a zone model holds a subset of the devices: map back to the full device set
     def _full_steps(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        out = prev.copy()
-        pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
-        for b, n in zip(self.model._devices.banks, sub, strict=True):
-            out[pos[b.bus]] = n
-        return out
+        return _scatter(self.devices.banks, self.model._devices.banks, sub, prev)
 
     def _full_svc(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        out = prev.copy()
-        pos = {s.bus: k for k, s in enumerate(self.devices.svcs)}
-        for s, q in zip(self.model._devices.svcs, sub, strict=True):
-            out[pos[s.bus]] = q
-        return out
+        return _scatter(self.devices.svcs, self.model._devices.svcs, sub, prev)
+
+
+def _scatter(full: tuple, subset: tuple, values: np.ndarray, default: np.ndarray) -> np.ndarray:
+    """Values of the devices in ``subset`` placed at their positions in ``full`` (others from ``default``)."""
+    out = default.copy()
+    pos = {d.bus: k for k, d in enumerate(full)}
+    for d, v in zip(subset, values, strict=True):
+        out[pos[d.bus]] = v
+    return out
 
 
 class RelaxRoundController(OptimalController):

@@ -398,23 +398,6 @@ def weight_key(m: pyo.ConcreteModel) -> tuple:
     )
 
 
-def grid_objective(
-    weights: Weights,
-    devices: DeviceSet,
-    vm_pu: np.ndarray,
-    vmin_pu: np.ndarray,
-    vmax_pu: np.ndarray,
-    steps: np.ndarray,
-    prev_steps: np.ndarray,
-    svc_mvar: np.ndarray,
-    first_step: bool,
-    injection_sum_pu: float,
-) -> float:
-    """The whole objective (loss and flatness terms included) evaluated at a decision and the plant's state."""
-    base = study_objective(weights, devices, vm_pu, vmin_pu, vmax_pu, steps, prev_steps, svc_mvar, first_step)
-    return float(base + weights.w_loss * injection_sum_pu + weights.w_flat * np.sum((vm_pu - 1.0) ** 2))
-
-
 def study_objective(
     weights: Weights,
     devices: DeviceSet,
@@ -425,17 +408,26 @@ def study_objective(
     prev_steps: np.ndarray,
     svc_mvar: np.ndarray,
     first_step: bool,
+    injection_sum_pu: float | None = None,
 ) -> float:
-    """The study's objective (no loss, no flatness term) evaluated at a decision and voltages (numpy)."""
+    """The objective evaluated at a decision and voltages (numpy).
+
+    Without ``injection_sum_pu``: the study's objective (no loss, no flatness term).  With it
+    (the plant's sum of injections, pu = its losses): the whole objective, comparable across
+    controllers.
+    """
     eps = np.maximum(0.0, np.maximum(vmin_pu - vm_pu, vm_pu - vmax_pu))
     step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
     q = steps * step_pu if len(steps) else np.zeros(0)
     qp = prev_steps * step_pu if len(steps) else np.zeros(0)
     w_sw = weights.first_step_w_switch if first_step else weights.w_switch
     qs = np.asarray(svc_mvar) / devices.s_base_mva
-    return float(
+    value = (
         weights.w_v * np.sum(eps**2)
         + w_sw * np.sum((q - qp) ** 2)
         + weights.w_comp * np.sum(q**2)
         + weights.w_svc * np.sum(qs**2)
     )
+    if injection_sum_pu is not None:
+        value += weights.w_loss * injection_sum_pu + weights.w_flat * np.sum((vm_pu - 1.0) ** 2)
+    return float(value)

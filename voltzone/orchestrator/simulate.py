@@ -12,7 +12,7 @@ import numpy as np
 from voltzone.control.backends import Status
 from voltzone.control.controllers import Controller, Decision, StepInput
 from voltzone.control.devices import DeviceSet
-from voltzone.control.formulation import grid_objective, study_objective
+from voltzone.control.formulation import study_objective
 from voltzone.control.options import Weights
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
@@ -127,7 +127,7 @@ def record_step(
     args = (weights, devices, pf.vm_pu, net.vmin_pu, net.vmax_pu, decision.bank_steps, inp.prev_steps,
             plant.svc_mvar, inp.step == 0)
     study = study_objective(*args)
-    whole = grid_objective(*args, float(pf.p_mw.sum()) / net.base_mva)
+    whole = study_objective(*args, injection_sum_pu=float(pf.p_mw.sum()) / net.base_mva)
     return StepRecord(
         step=inp.step,
         status=str(decision.status),
