@@ -23,11 +23,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench
 
 study: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow || test $$? -eq 5  # exit 5: no slow study collected yet
 
 bench: $(STAMP)
 	$(BIN)/python bench/pf.py
 	$(BIN)/python bench/centralized.py
+	$(BIN)/python bench/zones.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
