@@ -83,6 +83,7 @@ class ZoneAgent:
         self.inbox: dict[tuple[int, int], dict[int, Message]] = {}
         self.decisions_sent = 0
         self.rejected = 0
+        self.stopped = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -125,6 +126,8 @@ class ZoneAgent:
             if msg.kind == "step" and msg.step > self.step:
                 self._begin(msg)
                 acted = True
+            elif msg.kind == "stop":
+                self.stopped = True
         for msg in self._drain(self.sub_bnd):
             if msg.kind == "boundary" and msg.step == self.step and msg.round >= self.round:
                 self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg

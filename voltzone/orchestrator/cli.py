@@ -250,6 +250,49 @@ def cmd_zones(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from voltzone.orchestrator import compare as C
+
+    cfg = _run_config(args, "centralized")
+    prep = prepare(cfg)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds)
+    print(f"\n{prep.case.name}, {cfg.profile}, {len(prep.injections)} steps, {args.zones} zones:")
+    print(format_table(["KPI", *out["results"]], C.table(out)))
+    if cfg.out:
+        C.write(cfg.out, cfg, prep, out)
+        print(f"written {cfg.out}/compare.json and figures per method")
+    return 0
+
+
+def cmd_agents(args: argparse.Namespace) -> int:
+    """One agent process per zone, kept until they stop (the orchestrator's ``stop``) or Ctrl-C."""
+    from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
+    from voltzone.control.devices import case_device_set
+
+    case = load_case(args.case)
+    zoning = zoning_for(case, case_device_set(case, args.devices), args.zones)
+    cfg = AgentConfig(case=args.case, zones=args.zones, zone=-1, run=args.run, method=args.method,
+                      connect=tuple(args.endpoint or ()), max_rounds=args.max_rounds, devices=args.devices)
+    procs = launch(cfg, [z.id for z in zoning.zones])
+    print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}")
+    try:
+        for p in procs:
+            p.wait()
+    finally:
+        terminate(procs)
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from voltzone.agents.process import AgentConfig, run_agent
+
+    return run_agent(AgentConfig(case=args.case, zones=args.zones, zone=args.zone, run=args.run, method=args.method,
+                                 connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                                 zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
+                                 weights=args.weights))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="voltzone", description="Optimal voltage control of transmission grids.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -280,6 +323,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zones", help="load and check a zones.json instead of partitioning")
     p.add_argument("--out", help="write zones.json and zones.png into this folder")
     p.set_defaults(func=cmd_zones)
+
+    p = sub.add_parser("compare", help="run several methods on the same steps and compare them")
+    _add_run_options(p)
+    p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="number of zones (default 3)")
+    p.add_argument("--methods", default="centralized,independent,exchange,rule",
+                   help="comma-separated: centralized, independent, exchange, rule, relax-round, none")
+    p.add_argument("--transport", default="inprocess", choices=["inprocess", "zenoh"],
+                   help="zone agents in this process, or one process each over Zenoh on 127.0.0.1")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("agents", help="launch one zone agent process per zone (each its own Zenoh peer)")
+    p.add_argument("--case", default="south_norway16")
+    p.add_argument("--zones", default="3", help="number of zones or a zones.json")
+    p.add_argument("--run", required=True, help="run id shared with the orchestrator")
+    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
+    p.add_argument("--endpoint", action="append", help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.add_argument("--devices")
+    p.set_defaults(func=cmd_agents)
+
+    p = sub.add_parser("agent", help="run one zone agent over Zenoh (started by hand or by the orchestrator)")
+    p.add_argument("--case", default="south_norway16")
+    p.add_argument("--zones", default="3", help="number of zones or a zones.json (the same in every agent)")
+    p.add_argument("--zone", type=int, required=True, help="this agent's zone id")
+    p.add_argument("--run", required=True, help="run id shared by the orchestrator and its agents")
+    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
+    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
+    p.add_argument("--zenoh-config", help="a full Zenoh JSON5 config (routers, TLS, authentication)")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.add_argument("--devices")
+    p.add_argument("--weights")
+    p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
     p.add_argument("--out", default="out/demo", help="output folder")

@@ -15,7 +15,7 @@ import numpy as np
 
 from voltzone.agents.zone_agent import AgentSettings, ZoneAgent, drive
 from voltzone.bus.codec import DecodeError, Message, decode, encode
-from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key
+from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.backends import Status
 from voltzone.control.controllers import Decision, StepInput
 from voltzone.control.devices import DeviceSet
@@ -87,9 +87,14 @@ class DecentralizedController:
         if self.agents is not None:
             drive(self.agents, collect, self.timeout)
         else:
+            resend = time.monotonic() + 5.0
             while not collect():
-                if time.monotonic() > deadline:
+                now = time.monotonic()
+                if now > deadline:
                     break
+                if boundary_msgs == 0 and not got and now > resend:  # the step may have been lost: send again
+                    self.transport.publish(key(self.run, "step"), encode(msg))
+                    resend = now + 5.0
                 time.sleep(0.005)
         return self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0)
 
@@ -129,7 +134,16 @@ class DecentralizedController:
                    "missing_zones": missing},
         )
 
+    def wait_for_agents(self, timeout_s: float = 60.0) -> None:
+        """Block until every zone agent's liveliness token is visible (publications before are lost)."""
+        missing = wait_alive(self.transport, self.run, {f"zone{z.id}" for z in self.zoning.zones}, timeout_s)
+        if missing:
+            raise VoltzoneError(f"zone agents not reachable after {timeout_s:.0f} s: {sorted(missing)}")
+
     def close(self) -> None:
+        """Tell the agents to stop, then release the subscriptions."""
+        self.seq += 1
+        self.transport.publish(key(self.run, "step"), encode(Message("stop", self.run, -1, 0, -1, self.seq, {})))
         self.sub_dec.close()
         self.sub_bnd.close()
 

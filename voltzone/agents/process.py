@@ -1,0 +1,100 @@
+"""A zone agent as its own process over Zenoh (``voltzone agent``), and the launcher of several.
+
+The agent opens its Zenoh session in its own process (a session inherited through fork is
+dead), declares its liveliness token, and loops: take in messages, advance, until the
+orchestrator publishes ``stop`` or its parent process is gone.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+from voltzone.agents.zone_agent import AgentSettings, ZoneAgent
+from voltzone.bus.transport import ZenohSettings, ZenohTransport
+from voltzone.control.devices import case_device_set
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.grid.cases import load_case
+from voltzone.grid.powerflow import run_pf
+from voltzone.zones.model import Zoning, load_zones, make_zones
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    case: str
+    zones: str
+    """a number of zones (partitioned here, deterministically) or a zones.json"""
+    zone: int
+    run: str
+    method: str = "exchange"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    zenoh_config: str | None = None
+    max_rounds: int = 60
+    devices: str | None = None
+    weights: str | None = None
+
+
+def zoning_for(case, devices, zones: str) -> Zoning:
+    """The same zoning in every process: a zone file, or the deterministic partition for k zones."""
+    profile = "light" if "light" in case.profiles else (next(iter(case.profiles), None))
+    pf = run_pf(case.network, *case.injections(profile, 0)) if profile or not case.profiles else None
+    if zones.isdigit():
+        return make_zones(case.network, devices, int(zones), pf=pf)
+    return load_zones(zones, case.network, devices, pf)
+
+
+def run_agent(cfg: AgentConfig) -> int:
+    case = load_case(cfg.case)
+    devices = case_device_set(case, cfg.devices)
+    weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
+    options = SolverOptions.from_case(case.data)
+    zoning = zoning_for(case, devices, cfg.zones)
+    transport = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
+    agent = ZoneAgent(case.network, devices, weights, options, zoning, cfg.zone, transport, cfg.run,
+                      AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds))
+    agent.start()
+    parent = os.getppid()
+    try:
+        while not agent.stopped and os.getppid() == parent:
+            if not agent.poll():
+                time.sleep(0.002)
+    finally:
+        agent.stop()
+        transport.close()
+    return 0
+
+
+def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
+    """Start one ``voltzone agent`` process per zone (spawned fresh, never forked with a session)."""
+    procs = []
+    for z in zone_ids:
+        argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "agent", "--case", cfg.case, "--zones", cfg.zones,
+                "--zone", str(z), "--run", cfg.run, "--method", cfg.method, "--max-rounds", str(cfg.max_rounds)]
+        for e in cfg.connect:
+            argv += ["--connect", e]
+        if cfg.zenoh_config:
+            argv += ["--zenoh-config", cfg.zenoh_config]
+        if cfg.devices:
+            argv += ["--devices", cfg.devices]
+        if cfg.weights:
+            argv += ["--weights", cfg.weights]
+        procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL))
+    return procs
+
+
+def terminate(procs: list[subprocess.Popen], timeout_s: float = 10.0) -> None:
+    """End every process by its own id: SIGTERM, then SIGKILL after ``timeout_s``."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)

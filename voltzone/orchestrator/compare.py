@@ -1,0 +1,129 @@
+"""``voltzone compare``: every method on the same steps, verified by the plant, side by side."""
+
+from __future__ import annotations
+
+import json
+import socket
+import statistics
+import time
+import uuid
+from pathlib import Path
+
+from voltzone.agents.process import AgentConfig, launch, terminate
+from voltzone.agents.zone_agent import AgentSettings
+from voltzone.bus.transport import ZenohSettings, ZenohTransport
+from voltzone.errors import InputError
+from voltzone.grid.powerflow import run_pf
+from voltzone.orchestrator.atomic import atomic_dir
+from voltzone.orchestrator.decentralized import DecentralizedController, in_process
+from voltzone.orchestrator.figures import run_figures
+from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, meta
+from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
+from voltzone.zones.model import Zoning, make_zones
+
+DECENTRALIZED = ("independent", "exchange")
+METHODS = CONTROLLERS + DECENTRALIZED
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zoning_of(prep: Prepared, k: int) -> Zoning:
+    case = prep.case
+    profile = "light" if "light" in case.profiles else None
+    pf = run_pf(case.network, *case.injections(profile, 0)) if (profile or not case.profiles) else None
+    return make_zones(case.network, prep.devices, k, pf=pf)
+
+
+def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
+               max_rounds: int) -> list[StepRecord]:
+    net = prep.case.network
+    if method not in DECENTRALIZED:
+        return simulate(net, prep.devices, prep.weights, make_controller(method, prep), prep.injections, cfg.progress)
+    if transport == "inprocess":
+        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, method,
+                          AgentSettings(method=method, max_rounds=max_rounds))
+        try:
+            return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
+        finally:
+            ctrl.close()
+    run = uuid.uuid4().hex[:8]
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+    ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
+    procs = launch(AgentConfig(case=cfg.case, zones=str(len(zoning.zones)), zone=-1, run=run, method=method,
+                               connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
+                               weights=cfg.weights), [z.id for z in zoning.zones])
+    try:
+        ctrl.wait_for_agents(120)
+        return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
+    finally:
+        ctrl.close()
+        terminate(procs)
+        zt.close()
+
+
+def compare(cfg: RunConfig, prep: Prepared, methods: list[str], k: int, transport: str = "inprocess",
+            max_rounds: int = 60) -> dict:
+    for m in methods:
+        if m not in METHODS:
+            raise InputError("--methods", "methods", m, f"known: {', '.join(METHODS)}")
+    if transport not in ("inprocess", "zenoh"):
+        raise InputError("--transport", "transport", transport, "inprocess or zenoh")
+    zoning = zoning_of(prep, k) if any(m in DECENTRALIZED for m in methods) else None
+    results = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        records = run_method(m, prep, zoning, transport, cfg, max_rounds)
+        summary = summarize(prep.case.network, records)
+        summary["wall_seconds_per_step"] = (time.perf_counter() - t0) / len(records)
+        summary["rounds_per_step"] = statistics.mean(r.extra.get("rounds", 0) for r in records)
+        summary["messages_per_step"] = statistics.mean(r.extra.get("messages", 0) for r in records)
+        results[m] = {"records": records, "summary": summary}
+    return {"zoning": zoning, "results": results}
+
+
+ROWS = [
+    ("objective (whole, at plant)", "grid_objective", ".4f"),
+    ("violations > 0.1 kV", "violations_above_0.1_kv", "d"),
+    ("violations > 0.05 kV", "violations_above_0.05_kv", "d"),
+    ("violations > 0.01 kV", "violations_above_0.01_kv", "d"),
+    ("switchings", "switches", "d"),
+    ("SVC MVAr used (sum |Q|)", "svc_mvar_abs", ".1f"),
+    ("losses MW (sum)", "losses_mw", ".1f"),
+    ("plant failures", "plant_failures", "d"),
+    ("wall s per step", "wall_seconds_per_step", ".2f"),
+    ("rounds per step", "rounds_per_step", ".1f"),
+    ("messages per step", "messages_per_step", ".1f"),
+]
+
+
+def table(out: dict) -> list[list[object]]:
+    rows = []
+    for label, k, fmt in ROWS:
+        row: list[object] = [label]
+        for res in out["results"].values():
+            v = res["summary"].get(k)
+            row.append("-" if v is None else (str(int(v)) if fmt == "d" else format(v, fmt)))
+        rows.append(row)
+    return rows
+
+
+def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> None:
+    with atomic_dir(out_dir) as tmp:
+        doc = {**meta(cfg, prep), "zoning": out["zoning"].to_json() if out["zoning"] else None, "methods": {}}
+        for m, res in out["results"].items():
+            steps = []
+            for r in res["records"]:
+                d = r.to_json()
+                d["rounds"] = r.extra.get("rounds", 0)
+                d["messages"] = r.extra.get("messages", 0)
+                steps.append(d)
+            summary = {k: v for k, v in res["summary"].items()}
+            doc["methods"][m] = {"steps": steps, "totals": summary}
+            (tmp / m).mkdir()
+            run_figures(tmp / m, prep, res["records"], title=f"{prep.case.name} {cfg.profile or ''} {m}")
+        (tmp / "compare.json").write_text(json.dumps(doc, indent=1, default=float))
