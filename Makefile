@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/pf.py
 	$(BIN)/python bench/centralized.py
 	$(BIN)/python bench/zones.py
+	$(BIN)/python bench/decentralized.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
