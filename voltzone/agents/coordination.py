@@ -23,8 +23,10 @@ import pyomo.environ as pyo
 
 from voltzone.control.formulation import V_BOUNDS_PU, hold
 
-RHO0 = 1000.0
-"""initial penalty (objective units per pu^2 or rad^2)"""
+RHO0 = 1e5
+"""initial penalty (objective units per pu^2 or rad^2).  Large: a zone's copies of its neighbours'
+voltages must stay near the measured state while its integer steps are decided in the first rounds
+(with 1e3 the zones bent the copies and coupled far more banks than the centralized optimum)."""
 RHO_MAX = 1e6
 
 

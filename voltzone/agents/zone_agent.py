@@ -177,7 +177,8 @@ class ZoneAgent:
         if self.frozen is None:
             self.decision = self.controller.decide(self.inp)
         else:
-            F.set_step_data(m, self.inp.p_mw, self.inp.q_mvar, self.inp.prev_steps, self.controller.weights,
+            F.set_step_data(m, self.inp.p_mw, self.inp.q_mvar, self.controller._local(self.inp.prev_steps),
+                            self.controller.weights,
                             first_step=self.inp.step == 0)
             r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.frozen)
             if r.has_solution:

@@ -152,7 +152,8 @@ class OptimalController:
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self._local(inp.prev_steps), self.weights,
+                        first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         ub, incumbent, ub_seconds = (None, None, 0.0)
         if opts.solver == "bonmin" and self.model._devices.banks:
@@ -248,7 +249,8 @@ class RelaxRoundController(OptimalController):
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, inp.prev_steps, self.weights, first_step=inp.step == 0)
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self._local(inp.prev_steps), self.weights,
+                        first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         relaxed = solve(m, opts, limit, "ipopt")
         if not relaxed.has_solution:

@@ -328,7 +328,8 @@ def set_step_data(
     weights: Weights,
     first_step: bool,
 ) -> None:
-    """Load one step: scheduled injections (MW, MVAr per network bus), the banks' previous steps."""
+    """Load one step: scheduled injections (MW, MVAr per network bus), the previous steps of the
+    model's own banks (a zone model's subset, in its order)."""
     net: Network = m._net
     devs: DeviceSet = m._devices
     for i in m.OWN:
