@@ -39,3 +39,23 @@ def test_every_zone_decides_and_the_plant_verifies(setup, method: str) -> None:
         assert all(r.extra["rounds"] == 1 for r in records)
     for a in ctrl.agents:
         assert a.rejected == 0 and a.decisions_sent == len(records)
+
+
+def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
+    """Regression: a zone's q_prev must be its own banks' entries of the full previous-steps vector."""
+    import numpy as np
+
+    from voltzone.control import formulation as F
+    from voltzone.control.controllers import OptimalController, StepInput
+
+    prep, zoning = setup
+    zone = zoning.zones[-1]
+    net = prep.case.network
+    c = OptimalController(net, prep.devices, prep.weights, prep.options,
+                          F.Scope(owned=zone.buses, boundary=zone.boundary_buses))
+    prev = np.arange(len(prep.devices.banks)) % 5 - 2  # distinct, within every bank's range
+    p, q = prep.injections[0]
+    c.decide(StepInput(1, p, q, prev, np.zeros(len(prep.devices.svcs))))
+    full = {b.bus: int(n) for b, n in zip(prep.devices.banks, prev, strict=True)}
+    for k, bank in enumerate(c.model._devices.banks):
+        assert c.model.q_prev[k].value == full[bank.bus] * bank.step_mvar / prep.devices.s_base_mva
