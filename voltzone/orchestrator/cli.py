@@ -22,7 +22,7 @@ from voltzone.grid.cases import case_listing, load_case
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, prepare, write_run
-from voltzone.orchestrator.tables import format_table
+from voltzone.orchestrator.tables import format_table, kpi_rows
 
 
 class _Parser(argparse.ArgumentParser):
@@ -154,13 +154,7 @@ SUMMARY_ROWS = [
 
 def summary_table(columns: dict[str, dict]) -> str:
     """KPI rows, one column per run."""
-    rows = []
-    for label, key, fmt in SUMMARY_ROWS:
-        row: list[object] = [label]
-        for summary in columns.values():
-            v = summary.get(key)
-            row.append("-" if v is None else format(v, fmt) if fmt != "d" else str(int(v)))
-        rows.append(row)
+    rows = kpi_rows(SUMMARY_ROWS, list(columns.values()))
     statuses = [", ".join(f"{k} {v}" for k, v in s["statuses"].items()) for s in columns.values()]
     rows.append(["statuses", *statuses])
     return format_table(["KPI", *columns], rows)

@@ -19,6 +19,7 @@ from voltzone.orchestrator.decentralized import DecentralizedController, in_proc
 from voltzone.orchestrator.figures import run_figures
 from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
+from voltzone.orchestrator.tables import kpi_rows
 from voltzone.zones.model import Zoning, make_zones
 
 DECENTRALIZED = ("independent", "exchange")
@@ -102,14 +103,7 @@ ROWS = [
 
 
 def table(out: dict) -> list[list[object]]:
-    rows = []
-    for label, k, fmt in ROWS:
-        row: list[object] = [label]
-        for res in out["results"].values():
-            v = res["summary"].get(k)
-            row.append("-" if v is None else (str(int(v)) if fmt == "d" else format(v, fmt)))
-        rows.append(row)
-    return rows
+    return kpi_rows(ROWS, [res["summary"] for res in out["results"].values()])
 
 
 def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> None:

@@ -19,3 +19,15 @@ def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]], float
     out = [line, "-" * len(line)]
     out += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in text]
     return "\n".join(out)
+
+
+def kpi_rows(spec: Sequence[tuple[str, str, str]], columns: Sequence[dict]) -> list[list[object]]:
+    """One row per (label, key, format) of ``spec``, one column per summary dict ("-" where missing)."""
+    rows = []
+    for label, k, fmt in spec:
+        row: list[object] = [label]
+        for summary in columns:
+            v = summary.get(k)
+            row.append("-" if v is None else str(int(v)) if fmt == "d" else format(v, fmt))
+        rows.append(row)
+    return rows
