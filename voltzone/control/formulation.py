@@ -115,8 +115,11 @@ def build_model(
     m.q_prev = pyo.Var(m.K, initialize=0.0)
     for k, b in enumerate(devs.banks):
         hold(m.q_prev[k], b.initial_steps * b.step_mvar / devs.s_base_mva)
-    for name in ("w_v", "w_switch", "w_comp", "w_svc", "w_loss", "w_flat"):
+    for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
         setattr(m, name, pyo.Param(initialize=getattr(weights, name), mutable=True))
+    # w_switch changes between the first step and the others: held by bounds like the step data
+    m.w_switch = pyo.Var(initialize=weights.first_step_w_switch)
+    hold(m.w_switch, weights.first_step_w_switch)
     m._structure_version = 0
 
     # variables
@@ -339,7 +342,7 @@ def set_step_data(
         hold(m.q_prev[k], float(prev_steps[k]) * devs.banks[k].step_mvar / devs.s_base_mva)
     for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
         getattr(m, name).set_value(getattr(weights, name))
-    m.w_switch.set_value(weights.first_step_w_switch if first_step else weights.w_switch)
+    hold(m.w_switch, weights.first_step_w_switch if first_step else weights.w_switch)
 
 
 def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float]) -> None:
@@ -394,7 +397,7 @@ def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
 
 def weight_key(m: pyo.ConcreteModel) -> tuple:
     """What, besides bounds, the NL of ``m`` depends on: the weights and the fixed-variable pattern."""
-    return tuple(pyo.value(getattr(m, w)) for w in ("w_v", "w_switch", "w_comp", "w_svc", "w_loss", "w_flat")) + (
+    return tuple(pyo.value(getattr(m, w)) for w in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat")) + (
         m._structure_version,
     )
 
