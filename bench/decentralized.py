@@ -19,10 +19,11 @@ def main() -> None:
     ap.add_argument("--profile", default="heavy")
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--zones", type=int, default=3)
+    ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
     args = ap.parse_args()
     cfg = RunConfig(profile=args.profile, steps=args.steps, progress=False)
     prep = prepare(cfg)
-    out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport="zenoh")
+    out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
     cen, exc = out["results"]["centralized"], out["results"]["exchange"]
     print(f"{'step':>4} {'cen obj':>10} {'exc obj':>10} {'gap %':>7} {'cen s':>6} {'exc s':>6} {'rounds':>6} "
           f"{'msgs':>5} {'plant':>6}")

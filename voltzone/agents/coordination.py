@@ -74,6 +74,25 @@ def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
     hold(m.rho, state.rho)
 
 
+def spread(states: list[dict[int, tuple[float, float]]]) -> tuple[float, float]:
+    """Largest |x - mean of the holders' x| over all shared buses, for V (pu) and theta (rad).
+
+    Computed from every zone's boundary message of a round, so every zone gets the same number.
+    """
+    by_bus: dict[int, list[tuple[float, float]]] = {}
+    for st in states:
+        for b, va in st.items():
+            by_bus.setdefault(b, []).append(va)
+    pv = pa = 0.0
+    for vals in by_bus.values():
+        if len(vals) < 2:
+            continue
+        arr = np.asarray(vals)
+        dev = np.abs(arr - arr.mean(axis=0)).max(axis=0)
+        pv, pa = max(pv, float(dev[0])), max(pa, float(dev[1]))
+    return pv, pa
+
+
 def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
            others: list[dict[int, tuple[float, float]]]) -> tuple[float, float]:
     """One ADMM update from this zone's values and the holders' values; returns (primal, dual) residuals."""

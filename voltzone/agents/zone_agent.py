@@ -8,13 +8,17 @@ deterministically (:func:`drive`), and ``voltzone agent`` runs one per process o
 
 Methods: ``independent`` (the study's scheme: boundary voltages held at the values measured at
 the start of the step, one solve) and ``exchange`` (consensus rounds on the shared boundary
-voltages, :mod:`voltzone.agents.coordination`; integers frozen after ``freeze_after`` rounds,
-then only the continuous part is re-solved).  All zones wait for every zone's message of a round,
-so they all see the same residuals and stop at the same round.
+voltages, :mod:`voltzone.agents.coordination`, in three phases: relaxed rounds with the bank
+steps continuous until the boundary copies roughly agree, ``integer_rounds`` rounds of the zonal
+MINLP, then the steps frozen and only the continuous part re-solved until they agree exactly).
+All zones wait for every zone's message of a round, so they all see the same residuals, change
+phase and stop at the same round.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +32,7 @@ from voltzone.agents.coordination import (
     add_consensus_terms,
     free_boundary,
     load_consensus,
+    spread,
     update,
 )
 from voltzone.bus.codec import DecodeError, Message, decode, encode
@@ -41,6 +46,7 @@ from voltzone.grid.network import Network
 from voltzone.zones.model import Zoning
 
 METHODS = ("independent", "exchange")
+_DEBUG = bool(os.environ.get("VOLTZONE_DEBUG"))
 
 
 @dataclass(frozen=True)
@@ -49,12 +55,28 @@ class AgentSettings:
     tol_vm_pu: float = 1e-4
     tol_va_rad: float = 1e-4
     max_rounds: int = 60
-    freeze_after: int = 4
-    """rounds with integer steps free; afterwards they are frozen and only the continuous part moves"""
+    relax_rounds: int = 30
+    """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
+    relax_tol: float = 1e-3
+    """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
+    integer_rounds: int = 1
+    """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     rho0: float = RHO0
     """initial consensus penalty (see voltzone.agents.coordination)"""
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        if self.max_rounds < self.integer_rounds + 3:
+            raise ValueError(f"max_rounds={self.max_rounds}: needs at least {self.integer_rounds + 3} "
+                             "(a relaxed, the integer and two polishing rounds)")
+
+    @property
+    def relax_limit(self) -> int:
+        """Relaxed rounds allowed: ``relax_rounds``, but at most half of ``max_rounds``."""
+        return max(1, min(self.relax_rounds, self.max_rounds // 2))
 
 
 class ZoneAgent:
@@ -162,6 +184,10 @@ class ZoneAgent:
             for b in self.shared:  # start from the measured state
                 self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
                 self.model.va[idx[b]].set_value(va[b], skip_validation=True)
+        F.set_step_data(self.model, self.inp.p_mw, self.inp.q_mvar, self.controller._local(self.inp.prev_steps),
+                        self.controller.weights, first_step=self.inp.step == 0)
+        self.phase = "relax" if self.settings.method == "exchange" else "integer"
+        self.phase_round = 0
         self.residual = float("inf")
         self.stable = 0
         self.last_steps: np.ndarray | None = None
@@ -171,32 +197,33 @@ class ZoneAgent:
         self.round = 1
 
     def _solve_round(self) -> None:
+        """One round: relaxed (steps continuous), integer (the zonal MINLP) or polish (steps frozen)."""
         m = self.model
+        self.phase_round += 1
         if self.settings.method == "exchange":
             load_consensus(m, self.cons)
-        if self.frozen is None:
+        if self.phase == "relax":
+            solve(m, self.options, self.options.time_limit_s, "ipopt")  # on failure the last point stays
+        elif self.phase == "integer":
             self.decision = self.controller.decide(self.inp)
         else:
-            F.set_step_data(m, self.inp.p_mw, self.inp.q_mvar, self.controller._local(self.inp.prev_steps),
-                            self.controller.weights,
-                            first_step=self.inp.step == 0)
             r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.frozen)
             if r.has_solution:
                 self.decision = self.controller.decision_from_model(self.inp, r)
         steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
-        self.stable = self.stable + 1 if self.last_steps is not None and np.array_equal(steps, self.last_steps) else 0
-        self.last_steps = steps
+        same = self.phase != "relax" and self.last_steps is not None and np.array_equal(steps, self.last_steps)
+        self.stable = self.stable + 1 if same else 0
+        self.last_steps = steps if self.phase != "relax" else None
         if self.settings.method == "independent":
             self._publish_decision(rounds=1, mismatch=0.0)
             return
-        if self.round >= self.settings.freeze_after and self.frozen is None:
-            self.frozen = steps
         idx = self.net.bus_index
         self.mine = {b: (float(m.vm[idx[b]].value), float(m.va[idx[b]].value)) for b in self.shared}
         self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), {
             "vm": {b: v for b, (v, _) in self.mine.items()},
             "va": {b: a for b, (_, a) in self.mine.items()},
             "steps": {b.bus: int(n) for b, n in zip(m._devices.banks, steps, strict=True)},
+            "phase": self.phase,
             "residual": self.residual if np.isfinite(self.residual) else 1e9,
             "stable": self.stable,
         })
@@ -204,17 +231,33 @@ class ZoneAgent:
         self.state = "wait"
 
     def _end_round(self, got: dict[int, Message]) -> None:
-        others = [{b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
-                  for z, msg in sorted(got.items()) if z != self.zone.id]
+        def values(msg: Message) -> dict[int, tuple[float, float]]:
+            return {b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
+
+        others = [values(msg) for z, msg in sorted(got.items()) if z != self.zone.id]
         s = self.settings
-        # every zone sees the same messages of this round, so every zone takes the same decision to stop
-        everyone_done = len(got) == len(self.zone_ids) and all(
-            msg.payload["residual"] <= min(s.tol_vm_pu, s.tol_va_rad) and msg.payload["stable"] >= 2
-            for msg in got.values())
-        primal, _ = update(self.cons, self.mine, others)
-        self.residual = primal
-        if everyone_done or self.round >= s.max_rounds:
-            self._publish_decision(rounds=self.round, mismatch=primal)
+        # every zone sees the same messages of a round, so every zone computes the same spread and
+        # takes the same decisions (phase change, stop)
+        pv, pa = spread([values(msg) for msg in got.values()] if got else [self.mine])
+        self.residual, _ = update(self.cons, self.mine, others)
+        mismatch = max(pv, pa)
+        if _DEBUG and self.zone.id == 0:
+            print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
+                  f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}", file=sys.stderr)
+        if self.phase == "relax":
+            if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
+                self.phase, self.phase_round = "integer", 0
+        elif self.phase == "integer":
+            if self.phase_round >= s.integer_rounds:
+                self.phase, self.phase_round = "polish", 0
+                self.frozen = self.last_steps
+        else:
+            everyone_done = len(got) == len(self.zone_ids) and all(msg.payload["stable"] >= 2 for msg in got.values())
+            if everyone_done and pv <= s.tol_vm_pu and pa <= s.tol_va_rad:
+                self._publish_decision(rounds=self.round, mismatch=mismatch)
+                return
+        if self.round >= s.max_rounds:
+            self._publish_decision(rounds=self.round, mismatch=mismatch)
             return
         self.inbox.pop((self.step, self.round), None)
         self.round += 1

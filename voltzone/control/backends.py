@@ -144,7 +144,8 @@ class _NlSession:
         x0 = np.array([0.0 if v.value is None else v.value for v in self.variables], dtype=float)
         return np.clip(x0, lb, ub)
 
-    def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> float:
+    def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, integral: bool = True) -> float:
+        """Largest constraint, bound or (``integral``) integrality violation of ``x``."""
         if not np.all(np.isfinite(x)):
             return float("inf")
         g = np.asarray(self.g_fun(x)).ravel()
@@ -152,7 +153,7 @@ class _NlSession:
         if g.size:
             worst = max(float(np.max(self.lbg - g)), float(np.max(g - self.ubg)), 0.0)
         worst = max(worst, float(np.max(lbx - x, initial=0.0)), float(np.max(x - ubx, initial=0.0)))
-        if self.discrete.any():
+        if integral and self.discrete.any():
             worst = max(worst, float(np.max(np.abs(x[self.discrete] - np.round(x[self.discrete])))))
         return worst
 
@@ -254,7 +255,8 @@ def _casadi_solve(
     stats = solver.stats()
     xs = np.asarray(out["x"]).ravel()
     ret = str(stats.get("return_status", ""))
-    worst = sess.violation(xs, lbx, ubx)
+    relaxed = plugin == "ipopt" and not fixed  # Ipopt without held steps: the continuous relaxation
+    worst = sess.violation(xs, lbx, ubx, integral=not relaxed)
     feasible = worst <= FEAS_TOL
     if os.environ.get("VOLTZONE_DEBUG"):
         print(f"[{plugin}] {ret} violation {worst:.3g} in {seconds:.3f} s", file=sys.stderr)
@@ -277,7 +279,7 @@ def _casadi_solve(
     objective = None
     if status in (Status.OPTIMAL, Status.INTERRUPTED):
         for var, val, disc in zip(sess.variables, xs, sess.discrete, strict=True):
-            var.set_value(float(round(val)) if disc else float(val), skip_validation=True)
+            var.set_value(float(round(val)) if disc and not relaxed else float(val), skip_validation=True)
         objective = float(pyo.value(model.objective))
     nodes = bound = None
     text = log[0] if log else ""
