@@ -22,8 +22,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench
 
+# the full Monte Carlo study (100 cases x 12 steps, every model; resumes an interrupted run)
 study: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow || test $$? -eq 5  # exit 5: no slow study collected yet
+	$(BIN)/voltzone study --cases 100 --steps 12 --seed 1 --out out/study
+	$(BIN)/python -m pytest -q -m slow || test $$? -eq 5  # exit 5: no slow test collected
 
 bench: $(STAMP)
 	$(BIN)/python bench/pf.py

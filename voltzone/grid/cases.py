@@ -59,7 +59,12 @@ class Case:
         if profile is None:
             return self.network.scheduled_mw_mvar()
         self.check_profile(profile, step)
-        p = np.nan_to_num(self.profiles[profile][step], nan=0.0).astype(float)
+        return self.injections_of(self.profiles[profile][step])
+
+    def injections_of(self, p_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Injections (MW, MVAr) for a profile-like row of real power (NaN at free-P buses: 0 MW
+        scheduled); reactive injections are the network's own."""
+        p = np.nan_to_num(np.asarray(p_mw, dtype=float), nan=0.0)
         _, q = self.network.scheduled_mw_mvar()
         return p, q
 

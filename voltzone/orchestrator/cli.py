@@ -287,6 +287,35 @@ def cmd_agent(args: argparse.Namespace) -> int:
                                  weights=args.weights))
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    """Run (or resume) a Monte Carlo study, then write its report from every case on disk."""
+    from voltzone.orchestrator import report as R
+    from voltzone.orchestrator import study as S
+
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    cfg = S.StudyConfig(case=args.case, cases=args.cases, steps=args.steps, seed=args.seed, models=models,
+                        zones=args.zones, jobs=args.jobs, out=args.out, time_limit_s=args.time_limit,
+                        first_step_time_limit_s=args.first_time_limit, progress=not args.quiet)
+    if not args.report_only:
+        done = S.run_study(cfg)
+        print(f"ran {done['ran']} cases ({done['failed']} failed) in {done['seconds']:.1f} s on {done['jobs']} "
+              f"workers; {cfg.out}/cases holds every finished case")
+    else:
+        S.check(cfg)
+    prep, _ = S.prepare_model(cfg, models[0])
+    results = S.load_results(cfg.out, models)
+    if not results:
+        raise InputError(cfg.out, "cases", None, "no finished cases to report on")
+    meta = {"case": prep.case.name, "cases": cfg.cases, "steps": cfg.steps, "seed": cfg.seed, "zones": cfg.zones}
+    specs = {m: S.MODELS[m] for m in results}
+    ranked = {m for m, sp in specs.items() if sp.family == specs[models[0]].family}
+    without_svc = {m for m, sp in specs.items() if sp.no_svc}
+    kpis = R.write_report(cfg.out, prep.case.network, prep.weights, results, meta, ranked, without_svc)
+    print(R.terminal_table(kpis))
+    print(f"written {cfg.out}/report.md, {cfg.out}/kpis.json and figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="voltzone", description="Optimal voltage control of transmission grids.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -351,6 +380,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices")
     p.add_argument("--weights")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("study", help="Monte Carlo study of several models (parallel, resumable) and its report")
+    p.add_argument("--case", default="south_norway16")
+    p.add_argument("--cases", type=_positive(int, "--cases"), default=100, help="random days per model (100)")
+    p.add_argument("--steps", type=_positive(int, "--steps"), default=12, help="steps per day (12)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--models", default="centralized,centralized-nosvc,variant,exchange,independent,rule",
+                   help="comma-separated: centralized, centralized-nosvc, variant, exchange, independent, "
+                        "relax-round, rule, none")
+    p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="zones of the decentralized models")
+    p.add_argument("--jobs", type=int, default=0, help="worker processes (default: one per core)")
+    p.add_argument("--out", default="out/study", help="study folder (a second run resumes it)")
+    p.add_argument("--time-limit", type=float, help="solver time limit per step (s)")
+    p.add_argument("--first-time-limit", type=float, help="solver time limit of the first step (s)")
+    p.add_argument("--report-only", action="store_true", help="only (re)write the report from the cases on disk")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
     p.add_argument("--out", default="out/demo", help="output folder")

@@ -1,0 +1,264 @@
+"""Key numbers of a Monte Carlo study in the form of the study's Tables 7.1-7.3, and the report.
+
+All counters work on the case files' step records (plant-verified voltages, bank steps, SVC
+outputs, statuses), so they can be checked by hand on a small result.  A step whose plant flow
+failed counts as a violation at every bus (the grid has collapsed) and as a high-cost step.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from voltzone.control.options import Weights
+from voltzone.grid.network import Network
+from voltzone.orchestrator.atomic import atomic_file
+from voltzone.orchestrator.simulate import VIOLATION_THRESHOLDS_KV
+from voltzone.orchestrator.tables import format_table
+
+COST_LEVELS = ("no", "low", "medium", "high")
+STATUSES = ("optimal", "interrupted", "infeasible", "error", "not-optimised")
+
+
+def cost_level(cost: float | None, weights: Weights) -> str:
+    """The study's levels: no < w_switch <= low < w_svc <= medium < 10 w_svc <= high."""
+    if cost is None or not np.isfinite(cost):
+        return "high"
+    if cost < weights.w_switch:
+        return "no"
+    if cost < weights.w_svc:
+        return "low"
+    if cost < 10 * weights.w_svc:
+        return "medium"
+    return "high"
+
+
+def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
+    """Every number of the key-number table, the distributions and the per-simulation series."""
+    ok_cases = [c for c in cases if "records" in c]
+    vmin_kv, vmax_kv = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
+    ids = [b.id for b in net.buses]
+    viol = dict.fromkeys(VIOLATION_THRESHOLDS_KV, 0)
+    statuses = dict.fromkeys(STATUSES, 0)
+    costs = dict.fromkeys(COST_LEVELS, 0)
+    max_cap = max_reac = both = optimizations = plant_failures = 0
+    per_sim: dict[str, list[float]] = {k: [] for k in (
+        "switchings", "svc_generation_mvar", "svc_consumption_mvar", "losses_mwh", "seconds", "mean_voltage_kv",
+        "capacitors", "reactors", "grid_objective")}
+    voltages: list[float] = []
+    largest_cap_bus: dict[int, int] = {}
+    largest_reac_bus: dict[int, int] = {}
+    for c in ok_cases:
+        sw = gen = cons = loss = secs = obj = 0.0
+        vsum, vcount, caps, reacs = 0.0, 0, 0, 0
+        for r in c["records"]:
+            optimizations += 1
+            statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+            steps = {int(b): int(n) for b, n in r["bank_steps"].items()}
+            pos = [n for n in steps.values() if n > 0]
+            neg = [-n for n in steps.values() if n < 0]
+            max_cap = max(max_cap, max(pos, default=0))
+            max_reac = max(max_reac, max(neg, default=0))
+            for b, n in steps.items():
+                largest_cap_bus[b] = max(largest_cap_bus.get(b, 0), max(n, 0))
+                largest_reac_bus[b] = max(largest_reac_bus.get(b, 0), max(-n, 0))
+            both += bool(pos) and bool(neg)
+            caps += sum(pos)
+            reacs += sum(neg)
+            sw += r["switches"]
+            secs += r["seconds"] + r["overhead_seconds"]
+            if not r["plant_ok"]:
+                plant_failures += 1
+                for t in viol:
+                    viol[t] += net.n_bus
+                costs["high"] += 1
+                continue
+            v = np.array([r["plant_v_kv"][str(b)] for b in ids])
+            d = np.maximum(0.0, np.maximum(vmin_kv - v, v - vmax_kv))
+            for t in viol:
+                viol[t] += int(np.sum(d > t))
+            voltages.extend(v.tolist())
+            vsum += float(v.sum())
+            vcount += len(v)
+            q = np.array(list(r["svc_mvar"].values()), dtype=float)
+            gen += float(q[q > 0].sum())
+            cons += float(-q[q < 0].sum())
+            loss += r["losses_mw"] or 0.0
+            obj += r["grid_objective"] or 0.0
+            costs[cost_level(r["study_objective"], weights)] += 1
+        for k, v in (("switchings", sw), ("svc_generation_mvar", gen), ("svc_consumption_mvar", cons),
+                     ("losses_mwh", loss), ("seconds", secs), ("capacitors", caps), ("reactors", reacs),
+                     ("grid_objective", obj)):
+            per_sim[k].append(v)
+        per_sim["mean_voltage_kv"].append(vsum / vcount if vcount else float("nan"))
+    levels = optimizations * net.n_bus
+    out = {
+        "cases": len(cases),
+        "cases_failed": len(cases) - len(ok_cases),
+        "errors": [c["error"] for c in cases if "error" in c],
+        "total_optimizations": optimizations,
+        "voltage_levels_controlled": levels,
+        "plant_failures": plant_failures,
+        "highest_capacitors_one_bus": max_cap,
+        "highest_reactors_one_bus": max_reac,
+        "both_coupled": both,
+        "both_coupled_rate": both / optimizations if optimizations else 0.0,
+        "statuses": {k: v for k, v in statuses.items() if v or k in STATUSES[:3]},
+        "cost_levels": costs,
+        "per_simulation": per_sim,
+        "largest_capacitors_per_bus": {str(b): n for b, n in sorted(largest_cap_bus.items())},
+        "largest_reactors_per_bus": {str(b): n for b, n in sorted(largest_reac_bus.items())},
+        "voltage_histogram": _histogram(voltages, vmin_kv.min(), vmax_kv.max()),
+    }
+    for t in VIOLATION_THRESHOLDS_KV:
+        out[f"violations_above_{t}_kv"] = viol[t]
+        out[f"violation_rate_above_{t}_kv"] = viol[t] / levels if levels else 0.0
+    for k, series in per_sim.items():
+        out[f"mean_{k}"] = float(np.mean(series)) if series else None
+    return out
+
+
+def _histogram(values: list[float], lo: float, hi: float) -> dict:
+    if not values:
+        return {"edges": [], "counts": []}
+    span = hi - lo
+    edges = np.linspace(min(min(values), lo - 0.25 * span), max(max(values), hi + 0.25 * span), 61)
+    counts, edges = np.histogram(values, bins=edges)
+    return {"edges": edges.tolist(), "counts": counts.tolist()}
+
+
+KEY_ROWS = (
+    ("Voltage violations > 0.1 kV", "violations_above_0.1_kv", "rate"),
+    ("Voltage violations > 0.05 kV", "violations_above_0.05_kv", "rate"),
+    ("Voltage violations > 0.01 kV", "violations_above_0.01_kv", "rate"),
+    ("Highest number of capacitors in one bus", "highest_capacitors_one_bus", "d"),
+    ("Highest number of reactors in one bus", "highest_reactors_one_bus", "d"),
+    ("Total optimizations", "total_optimizations", "d"),
+    ("Total number of voltage levels controlled", "voltage_levels_controlled", "d"),
+    ("Optimizations with reactors and capacitors coupled at once", "both_coupled", "both"),
+    ("Plant power flow failures (collapsed steps)", "plant_failures", "d"),
+)
+
+COMPARE_ROWS = (
+    ("violations > 0.1 kV", "violations_above_0.1_kv", "d", "low"),
+    ("violations > 0.01 kV", "violations_above_0.01_kv", "d", "low"),
+    ("plant failures", "plant_failures", "d", "low"),
+    ("switchings per simulation", "mean_switchings", ".1f", "low"),
+    ("SVC generation MVAr per simulation", "mean_svc_generation_mvar", ".0f", "low"),
+    ("SVC consumption MVAr per simulation", "mean_svc_consumption_mvar", ".0f", "low"),
+    ("losses MWh per simulation", "mean_losses_mwh", ".1f", "low"),
+    ("objective per simulation (at plant)", "mean_grid_objective", ".3f", "low"),
+    ("seconds per simulation", "mean_seconds", ".1f", "low"),
+    ("reactors+capacitors coupled at once", "both_coupled", "d", "low"),
+    ("failed cases", "cases_failed", "d", "low"),
+)
+
+
+def key_table(k: dict) -> str:
+    rows = []
+    for label, key, kind in KEY_ROWS:
+        v = k[key]
+        if kind == "rate":
+            text = f"{v} / {k['voltage_levels_controlled']} = {100 * v / max(k['voltage_levels_controlled'], 1):.3g} %"
+        elif kind == "both":
+            text = f"{v} / {k['total_optimizations']} = {100 * k['both_coupled_rate']:.3g} %"
+        else:
+            text = str(v)
+        rows.append(f"| {label} | {text} |")
+    return "| Key number | Value |\n| --- | --- |\n" + "\n".join(rows)
+
+
+def winners(kpis: dict[str, dict], ranked: set[str] | None = None,
+            without_svc: set[str] = frozenset()) -> list[tuple[str, str, str]]:
+    """(KPI, best model(s), value) for every comparison row; ties list every model.
+
+    Only the ``ranked`` models (those on the same scenarios) compete; models ``without_svc``
+    do not compete on SVC use.
+    """
+    out = []
+    for label, key, fmt, _ in COMPARE_ROWS:
+        vals = {m: k.get(key) for m, k in kpis.items() if k.get(key) is not None
+                and (ranked is None or m in ranked) and not (m in without_svc and "svc" in key)}
+        if not vals:
+            continue
+        best = min(vals.values())
+        names = [m for m, v in vals.items() if v <= best + 1e-9 * max(1.0, abs(best))]
+        out.append((label, ", ".join(names), format(best, fmt) if fmt != "d" else str(int(best))))
+    return out
+
+
+def compare_table(kpis: dict[str, dict]) -> tuple[list[str], list[list[object]]]:
+    models = list(kpis)
+    rows = []
+    for label, key, fmt, _ in COMPARE_ROWS:
+        row: list[object] = [label]
+        for m in models:
+            v = kpis[m].get(key)
+            row.append("-" if v is None else str(int(v)) if fmt == "d" else format(v, fmt))
+        rows.append(row)
+    return ["KPI", *models], rows
+
+
+def _md_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + " --- |" * len(headers)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def write_report(out: str | Path, net: Network, weights: Weights, results: dict[str, list[dict]],
+                 meta: dict, ranked: set[str] | None = None, without_svc: set[str] = frozenset()) -> dict:
+    """Write ``report.md``, ``kpis.json`` and the figures into ``out``; returns the KPIs."""
+    from voltzone.orchestrator.study_figures import study_figures
+
+    out = Path(out)
+    kpis = {m: model_kpis(net, weights, cases) for m, cases in results.items()}
+    figs = study_figures(out, net, kpis)
+    win = winners(kpis, ranked, without_svc)
+    headers, rows = compare_table(kpis)
+    lines = [
+        f"# Monte Carlo study: {meta.get('case')}",
+        "",
+        f"{meta.get('cases')} cases x {meta.get('steps')} steps, seed {meta.get('seed')}, "
+        f"{meta.get('zones')} zones for the decentralized models. Scenarios: the case's Monte Carlo rules "
+        "(initial injections uniform between each bus's extremes over the profiles, steps bounded by the "
+        "largest one-step change, sum of the non-free injections <= 0); `variant` draws from bounds "
+        "lower / 2 and upper / 1.5 with the `decentralized_variant` device set. Every decision is "
+        "verified by the plant power flow; the numbers below are the plant's.",
+        "",
+        "## Comparison",
+        "",
+        _md_table(headers, rows),
+        "",
+        "## Who wins",
+        "",
+        "Among the models on the same scenarios"
+        + (f" ({', '.join(m for m in kpis if m not in ranked)} run on another family and are not ranked)"
+           if ranked is not None and set(kpis) - ranked else "") + "; lower is better on every row.",
+        "",
+        *[f"- **{label}**: {names} ({value})" for label, names, value in win],
+        "",
+    ]
+    for m, k in kpis.items():
+        lines += [f"## {m}", "", key_table(k), "", "Status of the optimizations: "
+                  + ", ".join(f"{s} {n}" for s, n in k["statuses"].items()) + ".", "",
+                  "Cost levels (study objective at the plant; no < w_switch <= low < w_svc <= medium < "
+                  "10 w_svc <= high): " + ", ".join(f"{s} {n}" for s, n in k["cost_levels"].items()) + ".", ""]
+        if k["errors"]:
+            lines += [f"Failed cases: {len(k['errors'])}; first error: `{k['errors'][0]}`", ""]
+    lines += ["## Figures", "", *[f"![{name}]({name})" for name in figs], ""]
+    with atomic_file(out / "kpis.json") as fh:
+        json.dump({"meta": meta, "models": kpis, "winners": win}, fh, indent=1)
+    with atomic_file(out / "report.md") as fh:
+        fh.write("\n".join(lines))
+    return kpis
+
+
+def terminal_table(kpis: dict[str, dict]) -> str:
+    headers, rows = compare_table(kpis)
+    return format_table(headers, rows)
+
+
+__all__ = ["model_kpis", "cost_level", "write_report", "winners", "terminal_table"]

@@ -1,0 +1,240 @@
+"""Monte Carlo study: every model on many seeded random days, each finished case kept at once.
+
+Layout of the study folder::
+
+    DIR/study.json                   the configuration (a resumed study must match it)
+    DIR/cases/<model>/case-0007.json one finished case: its step records, or its error
+    DIR/report.md, kpis.json, *.png  written by :mod:`voltzone.orchestrator.report`
+
+Cases run in worker processes (spawned, one model and case at a time).  A case file is written
+atomically by the worker that ran it, so an interrupted study resumes with the missing cases only
+and a case is never lost half-written or counted twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+from voltzone.errors import InputError, VoltzoneError
+from voltzone.grid.scenarios import MonteCarloRules, scenario
+from voltzone.orchestrator.atomic import atomic_file
+from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What a study model runs: a controller or decentralized method, a device set, a scenario family."""
+
+    method: str
+    devices: str | None = None
+    no_svc: bool = False
+    family: str = "centralized"
+    """``centralized``: the case's Monte Carlo bounds; ``variant``: lower / 2 and upper / 1.5 (section 5.5)"""
+
+
+MODELS: dict[str, ModelSpec] = {
+    "centralized": ModelSpec("centralized"),
+    "centralized-nosvc": ModelSpec("centralized", no_svc=True),
+    "variant": ModelSpec("centralized", devices="decentralized_variant", family="variant"),
+    "exchange": ModelSpec("exchange"),
+    "independent": ModelSpec("independent"),
+    "relax-round": ModelSpec("relax-round"),
+    "rule": ModelSpec("rule"),
+    "none": ModelSpec("none"),
+}
+DEFAULT_MODELS = ("centralized", "centralized-nosvc", "variant", "exchange", "independent", "rule")
+FAMILY_FACTORS = {"centralized": (1.0, 1.0), "variant": (2.0, 1.5)}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    case: str = "south_norway16"
+    cases: int = 100
+    steps: int = 12
+    seed: int = 1
+    models: tuple[str, ...] = DEFAULT_MODELS
+    zones: int = 3
+    jobs: int = 0
+    """worker processes (0: one per core)"""
+    out: str = "out/study"
+    time_limit_s: float | None = None
+    first_step_time_limit_s: float | None = None
+    progress: bool = True
+
+    def identity(self) -> dict:
+        """What must match for a study folder to be resumed."""
+        return {"case": self.case, "steps": self.steps, "seed": self.seed, "zones": self.zones,
+                "time_limit_s": self.time_limit_s, "first_step_time_limit_s": self.first_step_time_limit_s}
+
+
+def check(cfg: StudyConfig) -> None:
+    """Validate the configuration before anything runs or is written."""
+    unknown = [m for m in cfg.models if m not in MODELS]
+    if unknown or not cfg.models:
+        raise InputError("--models", "models", ",".join(unknown) or "(none)", f"known: {', '.join(MODELS)}")
+    if cfg.cases < 1:
+        raise InputError("--cases", "cases", cfg.cases, "must be at least 1")
+    if cfg.steps < 1:
+        raise InputError("--steps", "steps", cfg.steps, "must be at least 1")
+    if cfg.jobs < 0:
+        raise InputError("--jobs", "jobs", cfg.jobs, "must be 0 (all cores) or more")
+    if cfg.zones < 2:
+        raise InputError("--zones", "zones", cfg.zones, "must be at least 2")
+
+
+def prepare_model(cfg: StudyConfig, name: str) -> tuple[Prepared, MonteCarloRules]:
+    spec = MODELS[name]
+    controller = spec.method if spec.method in ("centralized", "rule", "relax-round", "none") else "centralized"
+    run = RunConfig(case=cfg.case, profile=None, controller=controller, devices=spec.devices, no_svc=spec.no_svc,
+                    time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s,
+                    progress=False)
+    prep = prepare(run)
+    if not prep.case.profiles:
+        raise InputError(cfg.case, "profiles_mw", None, "a Monte Carlo study needs the case's load profiles")
+    lo, hi = FAMILY_FACTORS[spec.family]
+    rules = MonteCarloRules.from_profiles(prep.case.profiles, lo, hi, source=cfg.case)
+    return prep, rules
+
+
+def case_path(out: Path, model: str, index: int) -> Path:
+    return out / "cases" / model / f"case-{index:04d}.json"
+
+
+def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
+    """Run one model on one scenario and write its case file; returns a short status."""
+    from voltzone.orchestrator.compare import DECENTRALIZED, run_method, zoning_of
+
+    t0 = time.perf_counter()
+    result: dict = {"model": model, "case": index, "seed": cfg.seed, "steps": cfg.steps}
+    try:
+        prep, rules = prepare_model(cfg, model)
+        mw = scenario(rules, cfg.steps, cfg.seed, index)
+        prep = replace(prep, injections=[prep.case.injections_of(row) for row in mw])
+        spec = MODELS[model]
+        run = RunConfig(case=cfg.case, profile=None, devices=spec.devices, no_svc=spec.no_svc, progress=False)
+        zoning = zoning_of(prep, cfg.zones) if spec.method in DECENTRALIZED else None
+        records = run_method(spec.method, prep, zoning, "inprocess", run, 60)
+        result["records"] = [r.to_json() for r in records]
+        result["scenario_mw"] = [[None if v != v else float(v) for v in row] for row in mw]
+    except VoltzoneError as exc:
+        result["error"] = str(exc)
+    except Exception as exc:  # a case that fails must not stop the study; keep the trace for the record
+        result["error"] = f"{type(exc).__name__}: {exc}"
+        result["trace"] = traceback.format_exc(limit=6)
+    result["seconds"] = time.perf_counter() - t0
+    with atomic_file(case_path(Path(cfg.out), model, index)) as fh:
+        json.dump(result, fh)
+    return {"model": model, "case": index, "error": result.get("error"), "seconds": result["seconds"]}
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pending(cfg: StudyConfig) -> list[tuple[str, int]]:
+    out = Path(cfg.out)
+    return [(m, i) for m in cfg.models for i in range(cfg.cases) if not case_path(out, m, i).exists()]
+
+
+def open_study(cfg: StudyConfig) -> None:
+    """Create the study folder or check that an existing one holds the same study."""
+    out = Path(cfg.out)
+    meta = out / "study.json"
+    if meta.exists():
+        try:
+            old = json.loads(meta.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(str(meta), "study.json", None, f"unreadable ({exc})") from exc
+        for k, v in cfg.identity().items():
+            if old.get(k) != v:
+                raise InputError(str(meta), k, old.get(k), f"this folder holds another study (requested {k}={v}); "
+                                 "use another --out")
+    with atomic_file(meta) as fh:
+        json.dump({**cfg.identity(), "cases": cfg.cases, "models": list(cfg.models)}, fh, indent=1)
+
+
+class StudyProgress:
+    """Cases done / total, failures, elapsed and ETA on stderr."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled, self.done, self.failed = total, enabled, 0, 0
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def update(self, last: dict) -> None:
+        self.done += 1
+        self.failed += last["error"] is not None
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done)
+        width = 24
+        bar = "#" * int(width * self.done / self.total)
+        line = (f"study [{bar:<{width}}] {self.done}/{self.total} cases  failed {self.failed}  "
+                f"last {last['model']}#{last['case']} {last['seconds']:.1f} s  elapsed {el:.0f} s  ETA {eta:.0f} s")
+        sys.stderr.write(("\r" + line.ljust(110) + ("\n" if self.done == self.total else "")) if self.tty
+                         else line + "\n")
+        sys.stderr.flush()
+
+
+def run_study(cfg: StudyConfig) -> dict:
+    """Run every missing (model, case); returns counts.  Cases already on disk are kept."""
+    check(cfg)
+    for m in dict.fromkeys(cfg.models):  # fail fast on bad input, before any worker starts
+        prepare_model(cfg, m)
+    open_study(cfg)
+    todo = pending(cfg)
+    jobs = cfg.jobs or os.cpu_count() or 1
+    bar = StudyProgress(len(todo), cfg.progress)
+    t0 = time.perf_counter()
+    failed = 0
+    if todo:
+        if jobs == 1:
+            for m, i in todo:
+                last = run_case(cfg, m, i)
+                failed += last["error"] is not None
+                bar.update(last)
+        else:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"),
+                                     initializer=_worker_init) as pool:
+                futures = {pool.submit(run_case, cfg, m, i) for m, i in todo}
+                while futures:
+                    done, futures = wait(futures, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        last = f.result()
+                        failed += last["error"] is not None
+                        bar.update(last)
+    return {"ran": len(todo), "failed": failed, "seconds": time.perf_counter() - t0, "jobs": jobs,
+            "config": asdict(cfg)}
+
+
+def load_results(out: str | Path, models: tuple[str, ...] | None = None) -> dict[str, list[dict]]:
+    """The case files of a study folder, per model, in case order."""
+    root = Path(out) / "cases"
+    found: dict[str, list[dict]] = {}
+    if not root.is_dir():
+        return found
+    names = list(models) if models is not None else sorted(p.name for p in root.iterdir() if p.is_dir())
+    for name in names:
+        d = root / name
+        if not d.is_dir():
+            continue
+        cases = []
+        for f in sorted(d.glob("case-*.json")):
+            try:
+                cases.append(json.loads(f.read_text()))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise InputError(str(f), "case file", None, f"unreadable ({exc})") from exc
+        found[d.name] = cases
+    return found
+
+
+__all__ = ["StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case", "load_results", "pending"]
