@@ -8,7 +8,7 @@ import uuid
 from voltzone.agents.process import AgentConfig, launch, terminate
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.grid.powerflow import run_pf
-from voltzone.orchestrator.decentralized import DecentralizedController
+from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
 from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.orchestrator.simulate import simulate
 from voltzone.zones.model import make_zones
@@ -27,7 +27,8 @@ def test_three_agent_processes_decide_two_heavy_steps() -> None:
     run = uuid.uuid4().hex[:8]
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     transport = ZenohTransport(ZenohSettings(listen=(endpoint,)))
-    ctrl = DecentralizedController(net, prep.devices, zoning, transport, run, "exchange", decision_timeout_s=300)
+    ctrl = DecentralizedController(net, prep.devices, zoning, transport, run, "exchange",
+                                   failsafe=FailSafe(step_deadline_s=300))
     procs = launch(AgentConfig(case="south_norway16", zones="3", zone=-1, run=run, connect=(endpoint,),
                                max_rounds=8), [z.id for z in zoning.zones])
     try:

@@ -16,11 +16,12 @@ from voltzone.bus.transport import InProcessHub, InProcessTransport, ZenohSettin
 
 EXAMPLES = {
     "step": {"p_mw": [1.0, -2.5], "q_mvar": [0.0, 0.0], "prev_steps": [1, -2], "prev_svc_mvar": [0.0],
-             "boundary_vm": {3: 1.01}, "boundary_va": {3: -0.1}, "deadline_s": 60.0},
+             "boundary_vm": {3: 1.01}, "boundary_va": {3: -0.1}, "deadline_s": 60.0,
+             "out_branches": [], "solver_time_limit_s": {}},
     "boundary": {"vm": {3: 1.0}, "va": {3: 0.0}, "steps": {3: 2}, "residual": 1e-3, "stable": 1},
     "decision": {"bank_steps": {3: 1}, "svc_mvar": {5: 10.0}, "svc_setpoint_pu": {5: 1.0}, "p_free_mw": {},
                  "vm": {3: 1.0}, "status": "optimal", "objective": 1.5, "rounds": 4, "mismatch": 1e-5,
-                 "seconds": 0.3},
+                 "seconds": 0.3, "degraded": 0, "silent": {}},
     "heartbeat": {},
     "stop": {},
 }

@@ -17,8 +17,10 @@ phase and stop at the same round.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,10 +37,11 @@ from voltzone.agents.coordination import (
     spread,
     update,
 )
-from voltzone.bus.codec import DecodeError, Message, decode, encode
+from voltzone.bus.codec import Message, encode
+from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
-from voltzone.control.backends import solve
+from voltzone.control.backends import Status, solve
 from voltzone.control.controllers import OptimalController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
@@ -65,6 +68,14 @@ class AgentSettings:
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     rho0: float = RHO0
     """initial consensus penalty (see voltzone.agents.coordination)"""
+    heartbeat_s: float = 0.5
+    """period of the application heartbeat (s)"""
+    heartbeat_timeout_s: float = 10.0
+    """a zone not heard from for this long is silent for the rest of the step (s)"""
+    decision_repeats: int = 3
+    """times the decision is repeated (one per heartbeat) until the next step"""
+    deadline_share: float = 0.8
+    """share of the step's deadline by which the agent publishes its decision, converged or not"""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -82,68 +93,118 @@ class AgentSettings:
 class ZoneAgent:
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
                  zone_id: int, transport: Transport, run: str, settings: AgentSettings | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, cut: Callable[[], bool] | None = None) -> None:
         self.settings = settings or AgentSettings()
         self.zone = zoning.zones[zone_id]
         self.zone_ids = [z.id for z in zoning.zones]
-        self.net, self.devices, self.options = net, devices, options
+        self.base_net, self.devices, self.weights, self.options = net, devices, weights, options
         self.transport, self.run, self.clock = transport, run, clock
-        scope = F.Scope(owned=self.zone.buses, boundary=self.zone.boundary_buses)
-        self.controller = OptimalController(net, devices, weights, options, scope, name=f"zone{zone_id}")
-        self.model = self.controller.model
-        ties = {t for t in self.zone.tie_lines}
-        border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
-        self.shared = sorted(border | set(self.zone.boundary_buses))
-        idx = net.bus_index
-        if self.settings.method == "exchange":
-            add_consensus_terms(self.model, [idx[b] for b in self.shared])
-            free_boundary(self.model)
-        self.seq = 0
+        self.cut = cut or (lambda: False)
+        """a network cut (fault injection): while it returns True nothing is sent and everything received is lost"""
+        self.outages: tuple[int, ...] = ()
+        self._build(net)
+        self.seq = sequence_start()
+        self.guard = MessageGuard(run, set(self.zone_ids))
         self.state = "idle"
         self.step = -1
         self.round = 0
         self.inbox: dict[tuple[int, int], dict[int, Message]] = {}
         self.decisions_sent = 0
-        self.rejected = 0
         self.stopped = False
+        self.heard: dict[int, float] = {}
+        self._lock = threading.RLock()
+        self._resend: dict | None = None
+        self._resend_left = 0
+        self._beating = threading.Event()
+
+    def _build(self, net: Network) -> None:
+        """The zone model on ``net`` (rebuilt when a line trips)."""
+        self.net = net
+        scope = F.Scope(owned=self.zone.buses, boundary=self.zone.boundary_buses)
+        self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
+                                            name=f"zone{self.zone.id}")
+        self.model = self.controller.model
+        ties = set(self.zone.tie_lines)
+        border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
+        self.shared = sorted(border | set(self.zone.boundary_buses))
+        if self.settings.method == "exchange":
+            idx = net.bus_index
+            add_consensus_terms(self.model, [idx[b] for b in self.shared])
+            free_boundary(self.model)
+
+    @property
+    def rejected(self) -> int:
+        return self.guard.total
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         self.sub_step = self.transport.subscribe(key(self.run, "step"))
         self.sub_bnd = self.transport.subscribe(key(self.run, "zone", "*", "boundary"))
+        self.sub_hb = self.transport.subscribe(key(self.run, "zone", "*", "heartbeat"))
         self.transport.declare_alive(f"zone{self.zone.id}", self.run)
+        self.alive = self.transport.watch_alive(self.run)
+        self._beater = threading.Thread(target=self._beat, name=f"zone{self.zone.id}-heartbeat", daemon=True)
+        self._beater.start()
 
     def stop(self) -> None:
+        self._beating.set()
+        self._beater.join(5.0)
         self.sub_step.close()
         self.sub_bnd.close()
+        self.sub_hb.close()
+        self.alive.close()
 
     def converged(self) -> bool:
         return self.state == "idle"
 
     # ------------------------------------------------------------------ messages
     def _send(self, kind: str, k: str, payload: dict) -> None:
-        self.seq += 1
-        msg = Message(kind, self.run, self.step, self.round, self.zone.id, self.seq, payload)
-        self.transport.publish(k, encode(msg))
+        with self._lock:  # the heartbeat thread sends too
+            self.seq += 1
+            msg = Message(kind, self.run, self.step, self.round, self.zone.id, self.seq, payload)
+            if self.cut():
+                return
+            self.transport.publish(k, encode(msg))
 
     def _drain(self, sub) -> list[Message]:
         out = []
+        cut = self.cut()
         while not sub.queue.empty():
             _, data = sub.queue.get_nowait()
-            try:
-                msg = decode(data)
-            except DecodeError:
-                self.rejected += 1
+            if cut:
                 continue
-            if msg.run != self.run:
-                self.rejected += 1
-                continue
-            out.append(msg)
+            msg = self.guard.admit(data, self.step if self.step >= 0 else None)
+            if msg is not None:
+                out.append(msg)
         return out
+
+    def _beat(self) -> None:
+        """Heartbeat thread: step and round counter in the header, every ``heartbeat_s``.
+
+        It runs beside the solver, so a long solve does not look like a dead agent; a stopped or
+        frozen process stops it (while its liveliness token can stay up until the lease ends).
+        Until the next step it also repeats the last decision a few times, so one lost decision
+        message does not cost the zone its step.
+        """
+        while not self._beating.wait(self.settings.heartbeat_s):
+            self._send("heartbeat", key(self.run, "zone", self.zone.id, "heartbeat"), {})
+            with self._lock:
+                again = self._resend if self._resend_left > 0 and self.state == "idle" else None
+                self._resend_left -= again is not None
+            if again is not None:
+                self._send("decision", key(self.run, "zone", self.zone.id, "decision"), again)
+
+    def _fresh(self) -> set[int]:
+        """Zones heard from (any message or heartbeat) within the heartbeat timeout."""
+        now = time.monotonic()
+        return {z for z, t in self.heard.items() if now - t <= self.settings.heartbeat_timeout_s}
 
     def poll(self) -> bool:
         """Take in messages and advance as far as possible; True if anything happened."""
         acted = False
+        now = time.monotonic()
+        for msg in self._drain(self.sub_hb):
+            self.heard[msg.sender] = now
         for msg in self._drain(self.sub_step):
             if msg.kind == "step" and msg.step > self.step:
                 self._begin(msg)
@@ -151,27 +212,60 @@ class ZoneAgent:
             elif msg.kind == "stop":
                 self.stopped = True
         for msg in self._drain(self.sub_bnd):
-            if msg.kind == "boundary" and msg.step == self.step and msg.round >= self.round:
-                self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
+            if msg.kind != "boundary" or msg.step != self.step:
+                continue
+            self.heard[msg.sender] = now
+            if msg.round < self.round:
+                self.guard.stale += 1
+                continue
+            self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
+        if self.state in ("solve", "wait") and self.clock() > self.deadline:
+            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch, late=True)
+            return True
         if self.state == "solve":
             self._solve_round()
             acted = True
         if self.state == "wait":
             got = self.inbox.get((self.step, self.round), {})
-            if len(got) == len(self.zone_ids) or self.clock() > self.wait_deadline:
+            expected = self._expected()
+            if expected <= set(got) or self.clock() > self.wait_deadline:
+                newly_silent = expected - set(got)
+                self.silent |= newly_silent
                 self._end_round(got)
                 acted = True
         return acted
 
+    def _expected(self) -> set[int]:
+        """The zones whose message of this round is awaited: alive, and not silent earlier in this step."""
+        alive = {int(n[4:]) for n in self.alive.names() if n.startswith("zone") and n[4:].isdigit()}
+        return ({z for z in self.zone_ids if z in alive and z in self._fresh()} | {self.zone.id}) - self.silent
+
     # ------------------------------------------------------------------ the step
     def _begin(self, msg: Message) -> None:
         p = msg.payload
+        with self._lock:
+            self._resend_left = 0
+        now = time.monotonic()
+        for z in self.zone_ids:  # every zone gets a fresh allowance at a new step
+            self.heard[z] = max(self.heard.get(z, now), now)
         self.step = msg.step
         self.round = 0
         self.t0 = self.clock()
+        self.deadline = self.t0 + self.settings.deadline_share * float(p["deadline_s"])
+        self.time_limit = float(p["solver_time_limit_s"].get(self.zone.id, self.options.time_limit_s))
+        out = tuple(sorted(int(b) for b in p["out_branches"]))
+        if out != self.outages:
+            net = self.base_net
+            for b in out:
+                net = net.without_branch(b)
+            self.outages = out
+            self._build(net)
         self.inp = StepInput(step=msg.step, p_mw=np.asarray(p["p_mw"]), q_mvar=np.asarray(p["q_mvar"]),
                              prev_steps=np.asarray(p["prev_steps"], dtype=int),
                              prev_svc_mvar=np.asarray(p["prev_svc_mvar"], dtype=float))
+        self.silent: set[int] = set()
+        self.last_values: dict[int, dict[int, tuple[float, float]]] = {}
+        self.last_mismatch = float("nan")
         vm, va = p["boundary_vm"], p["boundary_va"]
         if self.settings.method == "independent":
             F.set_boundary(self.model, {b: vm[b] for b in self.zone.boundary_buses},
@@ -196,18 +290,32 @@ class ZoneAgent:
         self.state = "solve"
         self.round = 1
 
+    def _limit(self) -> float:
+        """Solver time limit of a round: this step's limit, never past the step's deadline (s)."""
+        return max(0.01, min(self.time_limit, self.deadline - self.clock()))
+
     def _solve_round(self) -> None:
         """One round: relaxed (steps continuous), integer (the zonal MINLP) or polish (steps frozen)."""
         m = self.model
         self.phase_round += 1
         if self.settings.method == "exchange":
             load_consensus(m, self.cons)
+        limit = self._limit()
         if self.phase == "relax":
-            solve(m, self.options, self.options.time_limit_s, "ipopt")  # on failure the last point stays
+            solve(m, self.options, limit, "ipopt")  # on failure the last point stays
         elif self.phase == "integer":
-            self.decision = self.controller.decide(self.inp)
+            opts = self.options
+            if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
+                opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
+            self.controller.options = opts
+            try:
+                self.decision = self.controller.decide(self.inp)
+            finally:
+                self.controller.options = self.options
+            if self.decision.status in (Status.ERROR, Status.INFEASIBLE):
+                self.decision = None  # nothing safe: the previous steps are held
         else:
-            r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.frozen)
+            r = solve(m, self.options, limit, fixed_steps=self.frozen)
             if r.has_solution:
                 self.decision = self.controller.decision_from_model(self.inp, r)
         steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
@@ -227,20 +335,26 @@ class ZoneAgent:
             "residual": self.residual if np.isfinite(self.residual) else 1e9,
             "stable": self.stable,
         })
-        self.wait_deadline = self.clock() + self.settings.round_timeout_s
+        self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
         self.state = "wait"
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
             return {b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
 
-        others = [values(msg) for z, msg in sorted(got.items()) if z != self.zone.id]
+        for z, msg in got.items():
+            self.last_values[z] = values(msg)
+        self.last_values[self.zone.id] = self.mine
+        # a silent zone counts with its last values of this step (none before its first message)
+        states = {z: v for z, v in self.last_values.items() if z in got or z in self.silent or z == self.zone.id}
+        others = [v for z, v in sorted(states.items()) if z != self.zone.id]
         s = self.settings
         # every zone sees the same messages of a round, so every zone computes the same spread and
         # takes the same decisions (phase change, stop)
-        pv, pa = spread([values(msg) for msg in got.values()] if got else [self.mine])
+        pv, pa = spread(list(states.values()))
         self.residual, _ = update(self.cons, self.mine, others)
         mismatch = max(pv, pa)
+        self.last_mismatch = mismatch
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}", file=sys.stderr)
@@ -252,7 +366,9 @@ class ZoneAgent:
                 self.phase, self.phase_round = "polish", 0
                 self.frozen = self.last_steps
         else:
-            everyone_done = len(got) == len(self.zone_ids) and all(msg.payload["stable"] >= 2 for msg in got.values())
+            heard = [msg for z, msg in got.items() if z not in self.silent]
+            everyone_done = len(heard) == len(self.zone_ids) - len(self.silent) and all(
+                msg.payload["stable"] >= 2 for msg in heard)
             if everyone_done and pv <= s.tol_vm_pu and pa <= s.tol_va_rad:
                 self._publish_decision(rounds=self.round, mismatch=mismatch)
                 return
@@ -263,7 +379,8 @@ class ZoneAgent:
         self.round += 1
         self.state = "solve"
 
-    def _publish_decision(self, rounds: int, mismatch: float) -> None:
+    def _publish_decision(self, rounds: int, mismatch: float, late: bool = False) -> None:
+        """Publish this zone's decision: the best found so far, or (nothing safe) the previous steps held."""
         d = self.decision
         m = self.model
         banks = [b.bus for b in m._devices.banks]
@@ -281,13 +398,20 @@ class ZoneAgent:
             pfree = {b: float(v) for b, v in (d.p_free_mw or {}).items()}
             vm = {b: float(v) for b, v in (d.predicted_vm or {}).items() if b in self.zone.buses}
             status, obj = str(d.status), float(d.objective if d.objective is not None else float("nan"))
-        self._send("decision", key(self.run, "zone", self.zone.id, "decision"), {
+            if late and status == "optimal":
+                status = "interrupted"
+        payload = {
             "bank_steps": steps, "svc_mvar": svc, "svc_setpoint_pu": setp, "p_free_mw": pfree, "vm": vm,
-            "status": status, "objective": obj, "rounds": rounds, "mismatch": mismatch,
-            "seconds": self.clock() - self.t0,
-        })
+            "status": status, "objective": obj, "rounds": rounds,
+            "mismatch": mismatch if np.isfinite(mismatch) else 1e9,
+            "seconds": self.clock() - self.t0, "degraded": int(late or bool(self.silent)),
+            "silent": {z: 1 for z in sorted(self.silent)},
+        }
+        self._send("decision", key(self.run, "zone", self.zone.id, "decision"), payload)
         self.decisions_sent += 1
-        self.state = "idle"
+        with self._lock:
+            self.state = "idle"
+            self._resend, self._resend_left = payload, self.settings.decision_repeats
 
 
 def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float = 600.0) -> None:

@@ -7,13 +7,16 @@ application sequence number) and a ``payload`` map whose fields depend on the ki
 Payload fields by kind:
 
 * ``step``: ``p_mw``, ``q_mvar`` (per bus), ``prev_steps`` (per bank), ``prev_svc_mvar``,
-  ``boundary_vm``, ``boundary_va`` (measured voltages, per bus id), ``deadline_s``.
+  ``boundary_vm``, ``boundary_va`` (measured voltages, per bus id), ``deadline_s`` (the step's
+  deadline, s), ``out_branches`` (ids of tripped branches), ``solver_time_limit_s`` ({zone: s},
+  overrides of the solver time limit).
 * ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
   steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
   steps have not changed).
 * ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
-  ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``.
-* ``heartbeat``, ``stop``: empty.
+  ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``, ``degraded``
+  (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from).
+* ``heartbeat`` (the round counter is in the header), ``stop``: empty.
 
 Malformed input raises :class:`DecodeError` and is counted in :data:`REJECTED`.
 """
@@ -33,11 +36,11 @@ REJECTED: Counter[str] = Counter()
 
 _PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "step": {"p_mw": list, "q_mvar": list, "prev_steps": list, "prev_svc_mvar": list, "boundary_vm": dict,
-             "boundary_va": dict, "deadline_s": (int, float)},
+             "boundary_va": dict, "deadline_s": (int, float), "out_branches": list, "solver_time_limit_s": dict},
     "boundary": {"vm": dict, "va": dict, "steps": dict, "residual": (int, float), "stable": int},
     "decision": {"bank_steps": dict, "svc_mvar": dict, "svc_setpoint_pu": dict, "p_free_mw": dict, "vm": dict,
                  "status": str, "objective": (int, float), "rounds": int, "mismatch": (int, float),
-                 "seconds": (int, float)},
+                 "seconds": (int, float), "degraded": int, "silent": dict},
     "heartbeat": {},
     "stop": {},
 }

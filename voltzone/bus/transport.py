@@ -45,6 +45,8 @@ class Transport(Protocol):
 
     def alive(self, run: str) -> set[str]: ...
 
+    def watch_alive(self, run: str) -> AliveSet: ...
+
     def close(self) -> None: ...
 
 
@@ -62,6 +64,40 @@ class _QueueSubscription:
     def close(self) -> None:
         if self.hub is not None:
             self.hub.remove(self)
+
+
+class AliveSet:
+    """The names whose liveliness token is visible, kept current by the transport (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._names: set[str] = set()
+        self._lock = threading.Lock()
+        self.close_hook = None
+
+    def names(self) -> set[str]:
+        with self._lock:
+            return set(self._names)
+
+    def _put(self, name: str) -> None:
+        with self._lock:
+            self._names.add(name)
+
+    def _delete(self, name: str) -> None:
+        with self._lock:
+            self._names.discard(name)
+
+    def close(self) -> None:
+        if self.close_hook is not None:
+            self.close_hook()
+
+
+class _HubAliveSet(AliveSet):
+    def __init__(self, transport: InProcessTransport, run: str) -> None:
+        super().__init__()
+        self.transport, self.run = transport, run
+
+    def names(self) -> set[str]:
+        return self.transport.alive(self.run)
 
 
 class InProcessHub:
@@ -108,6 +144,9 @@ class InProcessTransport:
         prefix = key(run, "alive", "")
         with self.hub.lock:
             return {t[len(prefix):] for t in self.hub.tokens if t.startswith(prefix)}
+
+    def watch_alive(self, run: str) -> AliveSet:
+        return _HubAliveSet(self, run)
 
     def close(self) -> None:
         with self.hub.lock:
@@ -174,6 +213,22 @@ class ZenohTransport:
             if reply.ok is not None:
                 out.add(str(reply.ok.key_expr)[len(prefix):])
         return out
+
+    def watch_alive(self, run: str) -> AliveSet:
+        """Liveliness changes of ``run`` as they happen (tokens already declared included)."""
+        import zenoh
+
+        watched = AliveSet()
+        prefix = key(run, "alive", "")
+
+        def on_sample(sample) -> None:  # only bookkeeping in the callback: never block Zenoh's thread
+            name = str(sample.key_expr)[len(prefix):]
+            (watched._put if sample.kind == zenoh.SampleKind.PUT else watched._delete)(name)
+
+        sub = self.session.liveliness().declare_subscriber(key(run, "alive", "**"), on_sample, history=True)
+        self.tokens.append(sub)
+        watched.close_hook = sub.undeclare
+        return watched
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Undeclare everything, then close the session under a watchdog thread."""

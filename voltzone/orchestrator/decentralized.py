@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import time
 import uuid
+from dataclasses import dataclass
 
 import numpy as np
 
 from voltzone.agents.zone_agent import AgentSettings, ZoneAgent, drive
-from voltzone.bus.codec import DecodeError, Message, decode, encode
+from voltzone.bus.codec import Message, encode
+from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.backends import Status
-from voltzone.control.controllers import Decision, StepInput
+from voltzone.control.controllers import Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import PowerFlowError, VoltzoneError
@@ -28,77 +30,123 @@ from voltzone.zones.model import Zoning
 _STATUS_ORDER = ["error", "infeasible", "interrupted", "optimal"]
 
 
+@dataclass(frozen=True)
+class FailSafe:
+    """Deadlines and timeouts of the orchestrator's fail-safe behaviour (docs/failsafe.md)."""
+
+    step_deadline_s: float = 900.0
+    """every step ends by then: zones without a decision are taken over by the rule controller"""
+    heartbeat_timeout_s: float = 10.0
+    """a zone whose heartbeat (or any message) is older than this is hung and taken over at once"""
+
+
 class DecentralizedController:
     """``independent`` or ``exchange`` over a transport; ``agents`` given: in-process, driven here."""
 
     def __init__(self, net: Network, devices: DeviceSet, zoning: Zoning, transport: Transport, run: str,
-                 method: str, agents: list[ZoneAgent] | None = None, decision_timeout_s: float = 900.0) -> None:
+                 method: str, agents: list[ZoneAgent] | None = None, failsafe: FailSafe | None = None) -> None:
         self.name = method
-        self.net, self.devices, self.zoning = net, devices, zoning
+        self.base_net, self.net, self.devices, self.zoning = net, net, devices, zoning
         self.transport, self.run, self.agents = transport, run, agents
-        self.timeout = decision_timeout_s
+        self.failsafe = failsafe or FailSafe()
         self.sub_dec = transport.subscribe(key(run, "zone", "*", "decision"))
         self.sub_bnd = transport.subscribe(key(run, "zone", "*", "boundary"))
-        self.seq = 0
-        self.rejected = 0
+        self.sub_hb = transport.subscribe(key(run, "zone", "*", "heartbeat"))
+        self.alive = transport.watch_alive(run)
+        self.guard = MessageGuard(run, {z.id for z in zoning.zones})
+        self.seq = sequence_start()
+        self.rule = RuleController(net, devices)
+        self.outages: tuple[int, ...] = ()
+        self.time_limit_overrides: dict[int, float] = {}
+        """{zone: s} solver time limits of the next step (fault injection, operator overrides)"""
+        self.last_seen: dict[int, float] = {}
 
-    def _measure(self, inp: StepInput) -> tuple[dict[int, float], dict[int, float]]:
+    @property
+    def rejected(self) -> int:
+        return self.guard.total
+
+    def set_outages(self, branch_ids: tuple[int, ...]) -> None:
+        """Tripped branches from the next step on (the plant and every model lose them)."""
+        net = self.base_net
+        for b in sorted(branch_ids):
+            net = net.without_branch(b)
+        self.net, self.outages = net, tuple(sorted(branch_ids))
+        self.rule = RuleController(net, self.devices)
+
+    def _measure(self, inp: StepInput) -> tuple[np.ndarray, np.ndarray] | None:
         try:
             pf = plant_flow(self.net, inp.p_mw, inp.q_mvar, self.devices, inp.prev_steps, inp.prev_svc_mvar, None,
                             inp.prev_svc_setpoint_pu).pf
-            vm, va = pf.vm_pu, pf.va_rad
-        except PowerFlowError:  # no measurable state: start from the flat profile
-            vm, va = np.ones(self.net.n_bus), np.zeros(self.net.n_bus)
-        ids = self.net.bus_ids
-        return {int(b): float(v) for b, v in zip(ids, vm, strict=True)}, {
-            int(b): float(a) for b, a in zip(ids, va, strict=True)}
+            return pf.vm_pu, pf.va_rad
+        except PowerFlowError:
+            return None
+
+    def _lost(self, zone: int, now: float, alive: set[str]) -> bool:
+        """Dead (liveliness token gone) or hung (no heartbeat nor message for the heartbeat timeout)."""
+        if f"zone{zone}" not in alive:
+            return True
+        return now - self.last_seen.get(zone, now) > self.failsafe.heartbeat_timeout_s
 
     def decide(self, inp: StepInput) -> Decision:
         t0 = time.perf_counter()
-        vm, va = self._measure(inp)
+        measured = self._measure(inp)
+        vm, va = measured if measured is not None else (np.ones(self.net.n_bus), np.zeros(self.net.n_bus))
+        ids = self.net.bus_ids
         self.seq += 1
-        msg = Message("step", self.run, inp.step, 0, -1, self.seq, {
+        msg = Message("step", self.run, inp.step, 0, ORCHESTRATOR, self.seq, {
             "p_mw": [float(x) for x in inp.p_mw], "q_mvar": [float(x) for x in inp.q_mvar],
             "prev_steps": [int(x) for x in inp.prev_steps], "prev_svc_mvar": [float(x) for x in inp.prev_svc_mvar],
-            "boundary_vm": vm, "boundary_va": va, "deadline_s": self.timeout,
+            "boundary_vm": {int(b): float(v) for b, v in zip(ids, vm, strict=True)},
+            "boundary_va": {int(b): float(a) for b, a in zip(ids, va, strict=True)},
+            "deadline_s": self.failsafe.step_deadline_s, "out_branches": list(self.outages),
+            "solver_time_limit_s": dict(self.time_limit_overrides),
         })
         self.transport.publish(key(self.run, "step"), encode(msg))
         got: dict[int, Message] = {}
         boundary_msgs = 0
         zones = {z.id for z in self.zoning.zones}
-        deadline = time.monotonic() + self.timeout
+        lost: set[int] = set()
+        start = time.monotonic()
+        deadline = start + self.failsafe.step_deadline_s
+        for z in zones:  # a step starts with a fresh heartbeat allowance
+            self.last_seen[z] = max(self.last_seen.get(z, start), start)
+
+        def take(sub) -> list[Message]:
+            out = []
+            while not sub.queue.empty():
+                _, data = sub.queue.get_nowait()
+                m = self.guard.admit(data, inp.step)
+                if m is not None and m.step == inp.step:
+                    out.append(m)
+            return out
 
         def collect() -> bool:
             nonlocal boundary_msgs
-            while not self.sub_bnd.queue.empty():
-                self.sub_bnd.queue.get_nowait()
-                boundary_msgs += 1
-            while not self.sub_dec.queue.empty():
-                _, data = self.sub_dec.queue.get_nowait()
-                try:
-                    m = decode(data)
-                except DecodeError:
-                    self.rejected += 1
-                    continue
-                if m.kind == "decision" and m.run == self.run and m.step == inp.step and m.sender in zones:
-                    got[m.sender] = m
-            return set(got) == zones
+            now = time.monotonic()
+            for m in take(self.sub_hb) + take(self.sub_bnd):
+                boundary_msgs += m.kind == "boundary"
+                self.last_seen[m.sender] = now
+            for m in take(self.sub_dec):
+                got[m.sender] = m
+                self.last_seen[m.sender] = now
+            alive = self.alive.names()
+            lost.update(z for z in zones - set(got) if self._lost(z, now, alive))
+            return set(got) | lost >= zones or now > deadline
 
         if self.agents is not None:
-            drive(self.agents, collect, self.timeout)
+            drive(self.agents, collect, self.failsafe.step_deadline_s + 60.0)
         else:
             resend = time.monotonic() + 5.0
             while not collect():
                 now = time.monotonic()
-                if now > deadline:
-                    break
                 if boundary_msgs == 0 and not got and now > resend:  # the step may have been lost: send again
                     self.transport.publish(key(self.run, "step"), encode(msg))
                     resend = now + 5.0
                 time.sleep(0.005)
-        return self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0)
+        return self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0, vm if measured is not None else None)
 
-    def _assemble(self, inp: StepInput, got: dict[int, Message], boundary_msgs: int, wall: float) -> Decision:
+    def _assemble(self, inp: StepInput, got: dict[int, Message], boundary_msgs: int, wall: float,
+                  measured_vm: np.ndarray | None) -> Decision:
         steps = inp.prev_steps.copy()
         svc = inp.prev_svc_mvar.copy()
         setp = (inp.prev_svc_setpoint_pu.copy() if inp.prev_svc_setpoint_pu is not None
@@ -107,7 +155,8 @@ class DecentralizedController:
         svc_pos = {s.bus: k for k, s in enumerate(self.devices.svcs)}
         p_free: dict[int, float] = {}
         vm: dict[int, float] = {}
-        statuses, rounds, mismatch = [], 0, 0.0
+        statuses, rounds, mismatch, degraded = [], 0, 0.0, False
+        silent: set[int] = set()
         for m in got.values():
             p = m.payload
             for b, n in p["bank_steps"].items():
@@ -121,17 +170,28 @@ class DecentralizedController:
             statuses.append(p["status"])
             rounds = max(rounds, p["rounds"])
             mismatch = max(mismatch, p["mismatch"])
+            degraded |= bool(p["degraded"])
+            silent |= set(p["silent"])
         missing = sorted({z.id for z in self.zoning.zones} - set(got))
+        if missing:  # fail-safe: the local rule controller takes over the silent zones' banks
+            degraded = True
+            ruled = self.rule.react(inp.prev_steps, measured_vm)
+            for z in missing:
+                zone = self.zoning.zones[z]
+                for b in zone.buses:
+                    if b in bank_pos:
+                        steps[bank_pos[b]] = ruled[bank_pos[b]]
+                statuses.append("interrupted")
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
-        status = Status(worst) if not missing else Status.ERROR
         return Decision(
-            bank_steps=steps, svc_mvar=svc, status=status, p_free_mw=p_free or None,
+            bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None,
             predicted_vm=vm if len(vm) == self.net.n_bus else None,
             svc_setpoint_pu=setp if self.devices.svcs else None, seconds=wall,
             message=f"{len(got)} zones, {rounds} rounds, mismatch {mismatch:.2g}"
-            + (f", no decision from zones {missing}: previous settings held" if missing else ""),
+            + (f", zones {missing} taken over by the rule controller" if missing else ""),
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
-                   "missing_zones": missing},
+                   "missing_zones": missing, "fallback_zones": missing, "degraded": degraded,
+                   "silent_zones": sorted(silent), "rejected": self.rejected},
         )
 
     def wait_for_agents(self, timeout_s: float = 60.0) -> None:
@@ -143,13 +203,17 @@ class DecentralizedController:
     def close(self) -> None:
         """Tell the agents to stop, then release the subscriptions."""
         self.seq += 1
-        self.transport.publish(key(self.run, "step"), encode(Message("stop", self.run, -1, 0, -1, self.seq, {})))
+        self.transport.publish(key(self.run, "step"), encode(Message("stop", self.run, -1, 0, ORCHESTRATOR, self.seq,
+                                                                     {})))
         self.sub_dec.close()
         self.sub_bnd.close()
+        self.sub_hb.close()
+        self.alive.close()
 
 
 def in_process(net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
-               method: str, settings: AgentSettings | None = None) -> DecentralizedController:
+               method: str, settings: AgentSettings | None = None,
+               failsafe: FailSafe | None = None) -> DecentralizedController:
     """Agents and orchestrator in this process on the in-process transport (tests, quick runs)."""
     if method not in ("independent", "exchange"):
         raise VoltzoneError(f"unknown decentralized method {method!r}")
@@ -162,4 +226,4 @@ def in_process(net: Network, devices: DeviceSet, weights: Weights, options: Solv
               for z in zoning.zones]
     for a in agents:
         a.start()
-    return DecentralizedController(net, devices, zoning, InProcessTransport(hub), run, method, agents)
+    return DecentralizedController(net, devices, zoning, InProcessTransport(hub), run, method, agents, failsafe)

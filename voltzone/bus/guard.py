@@ -1,0 +1,72 @@
+"""Admission of bus messages: schema, run, sender, replay and staleness checks, each counted.
+
+Every receiver (zone agent, orchestrator) passes raw payloads through a :class:`MessageGuard`.
+A message is dropped, and its reason counted, when it
+
+* fails the codec's schema (``schema``),
+* belongs to another run (``run``),
+* comes from a sender that is not part of this run or is the wrong sender for its kind
+  (``sender``: only the orchestrator, id -1, sends ``step`` and ``stop``; only zones send the rest),
+* repeats or precedes a sequence number already seen from that sender for that kind of message
+  (``replay``; each kind travels on its own key, ordered within it but not across keys); senders
+  start their sequence at a microsecond clock, so a restarted sender is not mistaken for a replay,
+* is about an earlier step (``stale``; heartbeats excepted).  Stale messages are ordinary in an
+  asynchronous system (a repeated decision that crossed the next step), so they are counted
+  apart from the rejections.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+from voltzone.bus.codec import DecodeError, Message, decode
+
+ORCHESTRATOR = -1
+_FROM_ORCHESTRATOR = ("step", "stop")
+
+
+def sequence_start() -> int:
+    """A sender's first sequence number: microseconds since the epoch (monotonic across restarts)."""
+    return time.time_ns() // 1000
+
+
+class MessageGuard:
+    def __init__(self, run: str, zones: set[int]) -> None:
+        self.run = run
+        self.zones = set(zones)
+        self.last_seq: dict[tuple[int, str], int] = {}
+        self.rejected: Counter[str] = Counter()
+        self.stale = 0
+
+    def admit(self, data: bytes, current_step: int | None = None) -> Message | None:
+        """The decoded message, or None (counted) if it must be dropped."""
+        try:
+            msg = decode(data)
+        except DecodeError:
+            self.rejected["schema"] += 1
+            return None
+        if msg.run != self.run:
+            self.rejected["run"] += 1
+            return None
+        if (msg.kind in _FROM_ORCHESTRATOR) != (msg.sender == ORCHESTRATOR) or (
+                msg.sender != ORCHESTRATOR and msg.sender not in self.zones):
+            self.rejected["sender"] += 1
+            return None
+        stream = (msg.sender, msg.kind)  # one key per kind: ordered within it, not across keys
+        if msg.seq <= self.last_seq.get(stream, -1):
+            self.rejected["replay"] += 1
+            return None
+        self.last_seq[stream] = msg.seq
+        if current_step is not None and msg.kind not in ("stop", "heartbeat") and msg.step < current_step:
+            self.stale += 1
+            return None
+        return msg
+
+    @property
+    def total(self) -> int:
+        """Rejected messages (schema, run, sender, replay); stale ones are in :attr:`stale`."""
+        return sum(self.rejected.values())
+
+
+__all__ = ["MessageGuard", "sequence_start", "ORCHESTRATOR"]
