@@ -12,8 +12,10 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from voltzone.agents.zone_agent import AgentSettings, ZoneAgent
+from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.devices import case_device_set
 from voltzone.control.options import SolverOptions, Weights
@@ -36,6 +38,12 @@ class AgentConfig:
     max_rounds: int = 60
     devices: str | None = None
     weights: str | None = None
+    net_faults: str = ""
+    """fault injection on this agent's publications, e.g. "drop=0.2,delay=50" (see voltzone.bus.faults)"""
+    cut_dir: str | None = None
+    """fault injection: while the file ``cut-<zone>`` exists in this folder the agent is cut off the bus"""
+    heartbeat_s: float = 0.5
+    heartbeat_timeout_s: float = 10.0
 
 
 def zoning_for(case, devices, zones: str) -> Zoning:
@@ -54,8 +62,15 @@ def run_agent(cfg: AgentConfig) -> int:
     options = SolverOptions.from_case(case.data)
     zoning = zoning_for(case, devices, cfg.zones)
     transport = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
+    if cfg.net_faults:
+        transport = FaultyTransport(transport, parse_fault_spec(cfg.net_faults, seed=cfg.zone))
+    cut = None
+    if cfg.cut_dir:
+        flag = Path(cfg.cut_dir) / f"cut-{cfg.zone}"
+        cut = flag.exists
     agent = ZoneAgent(case.network, devices, weights, options, zoning, cfg.zone, transport, cfg.run,
-                      AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds))
+                      AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds, heartbeat_s=cfg.heartbeat_s,
+                                    heartbeat_timeout_s=cfg.heartbeat_timeout_s), cut=cut)
     agent.start()
     parent = os.getppid()
     try:
@@ -82,6 +97,11 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
             argv += ["--devices", cfg.devices]
         if cfg.weights:
             argv += ["--weights", cfg.weights]
+        if cfg.net_faults:
+            argv += ["--net-faults", cfg.net_faults]
+        if cfg.cut_dir:
+            argv += ["--cut-dir", cfg.cut_dir]
+        argv += ["--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s)]
         procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL))
     return procs
 

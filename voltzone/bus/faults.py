@@ -26,6 +26,26 @@ class FaultSpec:
     seed: int = 0
 
 
+_SPEC_KEYS = {"drop": "drop", "delay": "delay_ms", "duplicate": "duplicate", "reorder": "reorder",
+              "corrupt": "corrupt"}
+
+
+def parse_fault_spec(text: str, seed: int = 0) -> FaultSpec:
+    """``"drop=0.2,delay=50"`` -> FaultSpec (delay in ms, the others probabilities)."""
+    from voltzone.errors import InputError
+
+    values: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, _, val = part.partition("=")
+        if name not in _SPEC_KEYS:
+            raise InputError("--net-faults", name, val, f"known: {', '.join(_SPEC_KEYS)}")
+        try:
+            values[_SPEC_KEYS[name]] = float(val)
+        except ValueError:
+            raise InputError("--net-faults", name, val, "needs a number") from None
+    return FaultSpec(**values, seed=seed)
+
+
 class FaultyTransport:
     """Wraps any transport; subscriptions and liveliness pass through unchanged."""
 
@@ -74,6 +94,9 @@ class FaultyTransport:
 
     def alive(self, run: str) -> set[str]:
         return self.inner.alive(run)
+
+    def watch_alive(self, run: str):
+        return self.inner.watch_alive(run)
 
     def close(self) -> None:
         with self.lock:

@@ -284,7 +284,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     return run_agent(AgentConfig(case=args.case, zones=args.zones, zone=args.zone, run=args.run, method=args.method,
                                  connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                                  zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
-                                 weights=args.weights))
+                                 weights=args.weights, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
+                                 heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout))
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -314,6 +315,67 @@ def cmd_study(args: argparse.Namespace) -> int:
     print(R.terminal_table(kpis))
     print(f"written {cfg.out}/report.md, {cfg.out}/kpis.json and figures")
     return 0
+
+
+def _supervise_config(args: argparse.Namespace, log: str) -> object:
+    from voltzone.orchestrator.supervisor import SuperviseConfig
+
+    if args.deadline <= 0 or args.heartbeat <= 0 or args.heartbeat_timeout <= args.heartbeat:
+        raise InputError("--deadline/--heartbeat", "timing", f"{args.deadline}/{args.heartbeat}/"
+                         f"{args.heartbeat_timeout}", "need deadline > 0 and heartbeat timeout > heartbeat > 0")
+    return SuperviseConfig(case=args.case, profile=args.profile, zones=args.zones, steps=args.steps,
+                           method=args.method, devices=args.devices, weights=args.weights, deadline_s=args.deadline,
+                           heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout, log=log,
+                           progress=not args.quiet)
+
+
+def cmd_supervise(args: argparse.Namespace) -> int:
+    """Operate decentralized control step by step with the fail-safe; resumes from its decision log."""
+    from dataclasses import replace
+
+    from voltzone.agents.process import zoning_for
+    from voltzone.control.devices import case_device_set
+    from voltzone.orchestrator.supervisor import parse_faults, supervised_run
+
+    cfg = replace(_supervise_config(args, args.log), pids_file=args.pids_file)
+    case = load_case(cfg.case)
+    zoning = zoning_for(case, case_device_set(case, cfg.devices), cfg.zones)
+    steps = len(prepare(RunConfig(case=cfg.case, profile=cfg.profile, steps=cfg.steps, progress=False)).injections)
+    faults = parse_faults(args.inject or "", case.network, [z.id for z in zoning.zones], steps)
+    records = supervised_run(cfg, faults)
+    print(f"{len(records)} steps in {cfg.log}")
+    return 0
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from voltzone.orchestrator.fault_campaign import campaign, table_rows
+
+    cfg = _supervise_config(args, "")
+    specs = [s.strip() for s in (args.inject or "").split(",") if s.strip()]
+    result = campaign(cfg, specs, args.out, progress=not args.quiet)
+    headers, rows = table_rows(result)
+    print(f"\n{result['case']}, {result['profile']}, {result['steps']} steps, {result['zones']} zones, "
+          f"{result['method']}, deadline {result['deadline_s']:g} s:")
+    print(format_table(headers, rows, floatfmt=".2f"))
+    print(f"written {args.out}/faults.json and one decision log per run")
+    return 0
+
+
+def _add_supervise_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--case", default="south_norway16")
+    p.add_argument("--profile", default="heavy")
+    p.add_argument("--zones", default="3", help="number of zones or a zones.json")
+    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps")
+    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
+    p.add_argument("--devices")
+    p.add_argument("--weights")
+    p.add_argument("--inject", help="comma-separated fault specs: " + "kill:ZONE@STEP, hang:ZONE@STEP, drop:RATE, "
+                   "delay:MS, duplicate:RATE, reorder:RATE, corrupt:RATE, partition:ZONE@STEP-STEP, "
+                   "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based)")
+    p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then (s, default 60)")
+    p.add_argument("--heartbeat", type=float, default=0.25, help="agent heartbeat period (s)")
+    p.add_argument("--heartbeat-timeout", type=float, default=2.0, help="a zone silent this long is taken over (s)")
+    p.add_argument("--quiet", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -379,6 +441,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
     p.add_argument("--devices")
     p.add_argument("--weights")
+    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period (s)")
+    p.add_argument("--heartbeat-timeout", type=float, default=10.0, help="a zone silent this long is skipped (s)")
+    p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
+    p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("study", help="Monte Carlo study of several models (parallel, resumable) and its report")
@@ -397,6 +463,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", action="store_true", help="only (re)write the report from the cases on disk")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("supervise", help="operate decentralized control with the fail-safe (agent processes "
+                       "over Zenoh), resumable from its append-only decision log")
+    _add_supervise_options(p)
+    p.add_argument("--log", default="out/decisions.jsonl", help="decision log (JSON lines; resumed if present)")
+    p.add_argument("--pids-file", help="write the agents' process ids here")
+    p.set_defaults(func=cmd_supervise)
+
+    p = sub.add_parser("faults", help="fault-injection campaign: the supervised run without and with each fault")
+    _add_supervise_options(p)
+    p.add_argument("--out", default="out/faults", help="output folder (faults.json, decision logs)")
+    p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
     p.add_argument("--out", default="out/demo", help="output folder")

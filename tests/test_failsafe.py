@@ -1,0 +1,165 @@
+"""Fail-safe decentralized control: faults of every kind over Zenoh on loopback, the decision log,
+the message guard, TLS, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from voltzone.bus.codec import Message, encode
+from voltzone.bus.guard import MessageGuard
+from voltzone.errors import InputError
+from voltzone.grid.cases import load_case
+from voltzone.orchestrator.cli import main
+from voltzone.orchestrator.decision_log import DecisionLog
+from voltzone.orchestrator.fault_campaign import campaign
+from voltzone.orchestrator.supervisor import SuperviseConfig, parse_fault
+
+SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
+         "partition:0@2-3", "solver-timeout:1@3", "line-out:2@3", "kill-orchestrator@3"]
+DEADLINE_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def fault_table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults")
+    cfg = SuperviseConfig(profile="heavy", zones="3", steps=4, deadline_s=DEADLINE_S, heartbeat_s=0.25,
+                          heartbeat_timeout_s=2.0, progress=False)
+    return out, campaign(cfg, SPECS, out, progress=False)
+
+
+@pytest.mark.parametrize("spec", ["none", *SPECS])
+def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, spec):
+    out, result = fault_table
+    row = next(r for r in result["rows"] if r["fault"] == spec)
+    assert row["steps_completed"] == 4
+    assert row["max_step_s"] <= 1.2 * DEADLINE_S
+    assert row["every_zone_decided"]
+    assert row["new_violations_0.1kv"] == 0, row
+    # the decision log has each step exactly once, in order
+    log = next(p for p in out.glob("*/decisions.jsonl") if (p.parent.name == "none") == (spec == "none")
+               and (spec == "none" or p.parent.name.endswith(spec.replace(":", "-").replace("@", "-"))))
+    entries = DecisionLog(log).entries
+    assert [e["step"] for e in entries] == [0, 1, 2, 3]
+    case = load_case("south_norway16")
+    banks = {str(b) for b in json.loads(json.dumps(entries[0]["record"]["bank_steps"]))}
+    assert len(banks) == len(entries[0]["bank_steps"])  # a step for every bank of every zone
+    assert all(len(e["bank_steps"]) == len(entries[0]["bank_steps"]) for e in entries)
+    assert case.network.n_bus == 16
+
+
+def test_faults_are_seen_where_they_should_be(fault_table):
+    _, result = fault_table
+    rows = {r["fault"]: r for r in result["rows"]}
+    assert rows["none"]["fallbacks_used"] == 0 and rows["none"]["steps_degraded"] == 0
+    assert rows["kill:1@2"]["fallbacks_used"] >= 1  # the dead zone was taken over at step 2
+    assert rows["hang:2@2"]["fallbacks_used"] >= 1
+    assert rows["partition:0@2-3"]["steps_degraded"] >= 2
+    assert rows["corrupt:0.2"]["rejected"] > 0  # corrupted messages were rejected, not acted on
+    assert rows["line-out:2@3"]["reference"] == "centralized with the same outage"
+
+
+def test_decision_log_cuts_a_torn_line_and_refuses_gaps(tmp_path):
+    path = tmp_path / "log.jsonl"
+    log = DecisionLog(path)
+    log.append({"step": 0, "x": 1})
+    log.append({"step": 1, "x": 2})
+    with open(path, "a") as fh:
+        fh.write('{"step": 2, "x"')  # the process died while writing step 2
+    again = DecisionLog(path)
+    assert again.next_step == 2 and path.read_text().count("\n") == 2
+    again.append({"step": 2, "x": 3})
+    assert [e["step"] for e in DecisionLog(path).entries] == [0, 1, 2]
+    with pytest.raises(ValueError):
+        again.append({"step": 2, "x": 4})  # never twice
+    path.write_text('{"step": 0}\n{"step": 2}\n')
+    with pytest.raises(InputError, match="line 2"):
+        DecisionLog(path)
+
+
+def test_guard_drops_and_counts_what_it_must():
+    g = MessageGuard("run1", {0, 1, 2})
+
+    def msg(kind="boundary", run="run1", step=3, sender=1, seq=10):
+        return encode(Message(kind, run, step, 1, sender, seq, {"vm": {}, "va": {}, "steps": {}, "residual": 0.0,
+                                                                 "stable": 0} if kind == "boundary" else {}))
+
+    assert g.admit(msg(), 3) is not None
+    assert g.admit(msg(seq=10), 3) is None  # replay
+    assert g.admit(msg(seq=9), 3) is None  # older than the last one seen
+    assert g.admit(msg(run="other", seq=11), 3) is None
+    assert g.admit(msg(sender=7, seq=12), 3) is None  # not a zone of this run
+    assert g.admit(msg(kind="stop", sender=1, seq=13), 3) is None  # only the orchestrator may stop a run
+    assert g.admit(b"\x93garbage", 3) is None
+    assert g.admit(msg(step=2, seq=14), 3) is None  # stale step: counted apart
+    assert g.admit(msg(kind="heartbeat", step=2, seq=15), 3) is not None  # heartbeats are never stale
+    assert dict(g.rejected) == {"replay": 2, "run": 1, "sender": 2, "schema": 1} and g.stale == 1
+
+
+@pytest.mark.parametrize("spec, field", [("kill:9@2", "zone"), ("kill:1@0", "step"), ("drop:2", "rate"),
+                                         ("explode:1@2", "known"), ("line-out:999@2", "branch"),
+                                         ("partition:1@3-2", "ends before"), ("kill-orchestrator@1", "step 2")])
+def test_bad_fault_specs_are_named(spec, field):
+    net = load_case("south_norway16").network
+    with pytest.raises(InputError, match=field) as exc:
+        parse_fault(spec, net, [0, 1, 2], 4)
+    assert spec in str(exc.value)
+
+
+def test_faults_cli_bad_spec_one_line_nothing_written(tmp_path, capsys):
+    out = tmp_path / "f"
+    assert main(["faults", "--steps", "2", "--inject", "kill:1@2,hang:7@1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "hang:7@1" in err[0]
+    assert not out.exists()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test certificate")
+def test_zenoh_tls_loopback(tmp_path):
+    """A message over TLS on loopback, with a throw-away CA and server certificate made here.
+
+    (rustls, under Zenoh, refuses a self-signed certificate that is its own CA, so the test makes a
+    CA and signs the server's certificate with it.)"""
+    import time
+
+    from voltzone.bus.transport import ZenohSettings, ZenohTransport
+    from voltzone.orchestrator.compare import _free_port
+
+    def ssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
+        "-subj", "/CN=voltzone-test-ca", "-addext", "basicConstraints=critical,CA:TRUE",
+        "-addext", "keyUsage=critical,keyCertSign")
+    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "server.csr", "-subj", "/CN=localhost")
+    (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
+    ssl("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
+        "cert.pem", "-days", "1", "-extfile", "ext.cnf")
+    port = _free_port()
+    tls = {"root_ca_certificate": str(tmp_path / "ca.pem"), "listen_private_key": str(tmp_path / "key.pem"),
+           "listen_certificate": str(tmp_path / "cert.pem")}
+
+    def config(role: str, endpoint: str) -> Path:
+        conf = {"mode": "peer", role: {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}},
+                "transport": {"link": {"tls": tls}}}
+        path = tmp_path / f"{role}.json5"
+        path.write_text(json.dumps(conf))
+        return path
+
+    server = ZenohTransport(ZenohSettings(config_file=str(config("listen", f"tls/localhost:{port}"))))
+    client = ZenohTransport(ZenohSettings(config_file=str(config("connect", f"tls/localhost:{port}"))))
+    try:
+        sub = server.subscribe("voltzone/tls/**")
+        deadline = time.monotonic() + 20
+        while sub.queue.empty() and time.monotonic() < deadline:
+            client.publish("voltzone/tls/hello", b"over tls")
+            time.sleep(0.1)
+        assert not sub.queue.empty()
+        assert sub.queue.get_nowait()[1] == b"over tls"
+    finally:
+        client.close()
+        server.close()

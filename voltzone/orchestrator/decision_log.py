@@ -1,0 +1,59 @@
+"""Append-only decision log: one JSON line per completed step, flushed and fsynced per step.
+
+A restarted orchestrator reads it back and resumes after the last complete step.  A torn last
+line (the process died while writing it) is cut off on opening; a damaged line anywhere else,
+or steps that are not 0, 1, 2, ... exactly once, are an error, never silently repaired.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from voltzone.errors import InputError
+
+
+class DecisionLog:
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.entries: list[dict] = self._load()
+
+    def _load(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        raw = self.path.read_bytes()
+        lines = raw.split(b"\n")
+        complete, tail = lines[:-1], lines[-1]
+        entries = []
+        for k, line in enumerate(complete):
+            try:
+                entries.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise InputError(str(self.path), f"line {k + 1}", line[:40].decode(errors="replace"),
+                                 f"not JSON ({exc.msg})") from None
+        if tail:  # torn write of the last step: that step did not complete
+            with open(self.path, "r+b") as fh:
+                fh.truncate(len(raw) - len(tail))
+        for k, e in enumerate(entries):
+            if not isinstance(e, dict) or e.get("step") != k:
+                raise InputError(str(self.path), f"line {k + 1}", e.get("step") if isinstance(e, dict) else e,
+                                 f"expected step {k}: every step exactly once, in order")
+        return entries
+
+    @property
+    def next_step(self) -> int:
+        return len(self.entries)
+
+    def append(self, entry: dict) -> None:
+        if entry.get("step") != self.next_step:
+            raise ValueError(f"step {entry.get('step')} logged, expected {self.next_step}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(entry, separators=(",", ":")) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        self.entries.append(entry)
+
+
+__all__ = ["DecisionLog"]

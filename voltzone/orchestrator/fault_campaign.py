@@ -1,0 +1,198 @@
+"""``voltzone faults``: the same supervised run without and with each injected fault, side by side.
+
+Each SPEC gets its own run (fresh agents, its own decision log) and one row: steps completed,
+steps degraded, fallbacks used, plant violations above 0.1 kV against the fault-free run (for a
+line-out against the centralized controller facing the same outage), the new ones among them,
+the longest step and the rejected messages.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from voltzone.grid.network import Network
+from voltzone.orchestrator.atomic import atomic_file
+from voltzone.orchestrator.decision_log import DecisionLog
+from voltzone.orchestrator.supervisor import (
+    SuperviseConfig,
+    _prepare,
+    centralized_with_outages,
+    parse_faults,
+    supervised_run,
+)
+
+THRESHOLD_KV = 0.1
+
+
+def violating(net: Network, records: list[dict], threshold_kv: float = THRESHOLD_KV) -> set[tuple[int, int]]:
+    """(step, bus id) where the plant is outside the band by more than ``threshold_kv`` (collapse: every bus)."""
+    out = set()
+    lo, hi = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
+    for r in records:
+        if not r["plant_ok"]:
+            out |= {(r["step"], b.id) for b in net.buses}
+            continue
+        v = np.array([r["plant_v_kv"][str(b.id)] for b in net.buses])
+        bad = np.maximum(lo - v, v - hi) > threshold_kv
+        out |= {(r["step"], net.buses[i].id) for i in np.flatnonzero(bad)}
+    return out
+
+
+def _slug(spec: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-") or "none"
+
+
+def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[dict]:
+    """Run the orchestrator as a child process, SIGKILL it once ``step`` steps are logged, start it again."""
+    pids = Path(cfg.log).with_suffix(".pids")
+    argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "supervise", "--case", cfg.case, "--zones", cfg.zones,
+            "--method", cfg.method, "--log", cfg.log, "--pids-file", str(pids), "--deadline", str(cfg.deadline_s),
+            "--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s), "--quiet"]
+    if cfg.profile:
+        argv += ["--profile", cfg.profile]
+    if cfg.steps:
+        argv += ["--steps", str(cfg.steps)]
+    for opt, val in (("--devices", cfg.devices), ("--weights", cfg.weights)):
+        if val:
+            argv += [opt, val]
+    log = Path(cfg.log)
+    child = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while child.poll() is None and time.monotonic() < deadline:
+            if log.exists() and log.read_bytes().count(b"\n") >= step:
+                break
+            time.sleep(0.05)
+        if child.poll() is None:
+            os.kill(child.pid, signal.SIGKILL)
+        child.wait(30)
+        _end_orphans(pids)
+        again = subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, timeout=1800)
+        if again.returncode != 0:
+            raise RuntimeError(f"restarted orchestrator exited with {again.returncode}")
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        _end_orphans(pids)
+    return [e["record"] for e in DecisionLog(cfg.log).entries]
+
+
+def _end_orphans(pids: Path, grace_s: float = 10.0) -> None:
+    """Agents of a killed orchestrator leave on their own when their parent is gone; end stragglers by id."""
+    if not pids.exists():
+        return
+    ids = [int(x) for x in pids.read_text().split()]
+    deadline = time.monotonic() + grace_s
+    for pid in ids:
+        while time.monotonic() < deadline and _running(pid):
+            time.sleep(0.05)
+        if _running(pid):
+            os.kill(pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGKILL)
+    pids.unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie child of ours does not count; /proc tells (Linux)
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return True
+
+
+def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, int]], deadline_s: float,
+        reference_name: str) -> dict:
+    viol = violating(net, records)
+    walls = [r["extra"].get("wall_seconds", r["seconds"]) for r in records]
+    return {
+        "fault": spec,
+        "steps_completed": len(records),
+        "steps_degraded": sum(bool(r["extra"].get("degraded")) for r in records),
+        "fallbacks_used": sum(len(r["extra"].get("fallback_zones", [])) for r in records),
+        "violations_0.1kv": len(viol),
+        "reference_violations_0.1kv": len(reference),
+        "reference": reference_name,
+        "new_violations_0.1kv": len(viol - reference),
+        "max_step_s": max(walls, default=0.0),
+        "deadline_s": deadline_s,
+        "rejected": max((r["extra"].get("rejected", 0) for r in records), default=0),
+        "every_zone_decided": all(not r["extra"].get("missing_zones") or r["extra"].get("fallback_zones")
+                                  for r in records),
+    }
+
+
+def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: bool = True) -> dict:
+    """The fault-free run, then one run per SPEC; writes ``out/faults.json``; returns it."""
+    out = Path(out)
+    prep = _prepare(cfg)
+    net = prep.case.network
+    from voltzone.agents.process import zoning_for
+
+    zoning = zoning_for(prep.case, prep.devices, cfg.zones)
+    zone_ids = [z.id for z in zoning.zones]
+    n = len(prep.injections)
+    parsed = [(s, parse_faults(s, net, zone_ids, n)) for s in specs]  # all specs checked before anything runs
+    out.mkdir(parents=True, exist_ok=True)
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def fresh_log(name: str) -> str:
+        path = out / name / "decisions.jsonl"
+        path.unlink(missing_ok=True)
+        return str(path)
+
+    say("fault-free run ...")
+    base_cfg = replace(cfg, log=fresh_log("none"), progress=False)
+    baseline = supervised_run(base_cfg, [])
+    rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself")]
+    for k, (spec, faults) in enumerate(parsed, start=1):
+        say(f"[{k}/{len(parsed)}] {spec} ...")
+        run_cfg = replace(cfg, log=fresh_log(f"{k:02d}-{_slug(spec)}"), progress=False)
+        orch = [f for f in faults if f.kind == "kill-orchestrator"]
+        if orch:
+            records = _kill_orchestrator_run(run_cfg, spec, orch[0].step)
+        else:
+            records = supervised_run(run_cfg, faults)
+        outages = {f.line: f.step for f in faults if f.kind == "line-out"}
+        if outages:
+            reference = violating(net, centralized_with_outages(prep, outages))
+            name = "centralized with the same outage"
+        else:
+            reference = violating(net, baseline)
+            name = "fault-free run"
+        rows.append(row(spec, net, records, reference, cfg.deadline_s, name))
+    result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
+              "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
+    with atomic_file(out / "faults.json") as fh:
+        json.dump(result, fh, indent=1)
+    return result
+
+
+COLUMNS = (("fault", "fault"), ("steps", "steps_completed"), ("degraded", "steps_degraded"),
+           ("fallbacks", "fallbacks_used"), ("viol>0.1kV", "violations_0.1kv"),
+           ("reference", "reference_violations_0.1kv"), ("new", "new_violations_0.1kv"),
+           ("max step s", "max_step_s"), ("rejected", "rejected"))
+
+
+def table_rows(result: dict) -> tuple[list[str], list[list[object]]]:
+    return [c for c, _ in COLUMNS], [[r[k] for _, k in COLUMNS] for r in result["rows"]]
+
+
+__all__ = ["campaign", "violating", "table_rows"]

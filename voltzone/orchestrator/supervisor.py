@@ -1,0 +1,294 @@
+"""A supervised decentralized run: agent processes over Zenoh, the fail-safe orchestrator, the
+append-only decision log, and fault injection (docs/failsafe.md).
+
+Per step: apply the faults due at this step, publish the step, collect every zone's decision
+until the deadline (zones that are dead, hung or silent are taken over by the rule controller),
+verify the decision in the plant, append it to the decision log, then restart dead agents (they
+rejoin at the next step from the step message, which carries the logged state) and resume hung
+ones.  A restarted orchestrator reads the log and resumes after the last complete step.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
+from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
+from voltzone.control.controllers import Decision, OptimalController, StepInput
+from voltzone.errors import InputError
+from voltzone.grid.network import Network
+from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
+from voltzone.orchestrator.decision_log import DecisionLog
+from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
+from voltzone.orchestrator.simulate import plant_voltmeter, record_step
+
+NET_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt")
+ZONE_FAULTS = ("kill", "hang", "solver-timeout")
+FAULT_KINDS = (*ZONE_FAULTS, *NET_FAULTS, "partition", "line-out", "kill-orchestrator")
+SPEC_HELP = ("kill:ZONE@STEP, hang:ZONE@STEP, drop:RATE, delay:MS, duplicate:RATE, reorder:RATE, corrupt:RATE, "
+             "partition:ZONE@STEP-STEP, solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault; steps are 0-based here (1-based in the spec text)."""
+
+    kind: str
+    text: str
+    zone: int | None = None
+    step: int | None = None
+    until: int | None = None
+    value: float | None = None
+    line: int | None = None
+
+    def at(self, k: int) -> bool:
+        return self.step is not None and (self.step <= k <= (self.until if self.until is not None else self.step))
+
+
+def parse_fault(text: str, net: Network, zone_ids: list[int], steps: int) -> Fault:
+    """Parse one SPEC; a one-line InputError names the spec and what is wrong."""
+    t = text.strip()
+
+    def bad(reason: str) -> InputError:
+        return InputError("--inject", "SPEC", t, reason)
+
+    def step_no(s: str) -> int:
+        if not s.isdigit() or not 1 <= int(s) <= steps:
+            raise bad(f"step must be between 1 and {steps}")
+        return int(s) - 1
+
+    def zone_no(s: str) -> int:
+        if not s.lstrip("-").isdigit() or int(s) not in zone_ids:
+            raise bad(f"zone must be one of {zone_ids}")
+        return int(s)
+
+    if m := re.fullmatch(r"kill-orchestrator@(\w+)", t):
+        k = step_no(m[1])
+        if k == 0:
+            raise bad("the orchestrator can only be killed from step 2 on (step 1 has nothing to resume)")
+        return Fault("kill-orchestrator", t, step=k)
+    kind, _, arg = t.partition(":")
+    if kind not in FAULT_KINDS or not arg:
+        raise bad(f"known: {SPEC_HELP}")
+    if kind in NET_FAULTS:
+        try:
+            value = float(arg)
+        except ValueError:
+            raise bad("needs a number") from None
+        if kind == "delay" and not 0 <= value <= 60_000:
+            raise bad("delay must be between 0 and 60000 ms")
+        if kind != "delay" and not 0 <= value <= 1:
+            raise bad("rate must be between 0 and 1")
+        return Fault(kind, t, value=value)
+    target, _, when = arg.partition("@")
+    if not when:
+        raise bad("needs @STEP")
+    if kind == "partition":
+        a, _, b = when.partition("-")
+        s0, s1 = step_no(a), step_no(b or a)
+        if s1 < s0:
+            raise bad("the partition ends before it starts")
+        return Fault(kind, t, zone=zone_no(target), step=s0, until=s1)
+    if kind == "line-out":
+        ids = [br.id for br in net.branches]
+        if not target.isdigit() or int(target) not in ids:
+            raise bad(f"no branch {target} (branches {ids[0]}..{ids[-1]})")
+        return Fault(kind, t, line=int(target), step=step_no(when), until=steps - 1)
+    return Fault(kind, t, zone=zone_no(target), step=step_no(when))
+
+
+def parse_faults(spec: str, net: Network, zone_ids: list[int], steps: int) -> list[Fault]:
+    parts = [p for p in spec.split(",") if p.strip()] if spec else []
+    return [parse_fault(p, net, zone_ids, steps) for p in parts]
+
+
+@dataclass(frozen=True)
+class SuperviseConfig:
+    case: str = "south_norway16"
+    profile: str | None = "heavy"
+    zones: str = "3"
+    steps: int | None = None
+    method: str = "exchange"
+    devices: str | None = None
+    weights: str | None = None
+    deadline_s: float = 60.0
+    """every step ends by then (s)"""
+    heartbeat_s: float = 0.25
+    heartbeat_timeout_s: float = 2.0
+    log: str = "out/decisions.jsonl"
+    pids_file: str | None = None
+    """where the agents' process ids are written (for whoever must clean up after a killed orchestrator)"""
+    progress: bool = True
+
+
+@dataclass
+class _Agents:
+    cfg: AgentConfig
+    procs: dict[int, subprocess.Popen] = field(default_factory=dict)
+    stopped: set[int] = field(default_factory=set)
+
+    def start(self, zone: int) -> None:
+        self.procs[zone] = launch(self.cfg, [zone])[0]
+
+    def write_pids(self, path: str | None) -> None:
+        if path:
+            Path(path).write_text(" ".join(str(p.pid) for p in self.procs.values()))
+
+
+def _prepare(cfg: SuperviseConfig) -> Prepared:
+    return prepare(RunConfig(case=cfg.case, profile=cfg.profile, steps=cfg.steps, devices=cfg.devices,
+                             weights=cfg.weights, progress=False))
+
+
+def _state(log: DecisionLog, prep: Prepared) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[int, ...]]:
+    """Previous steps, SVC outputs, set points and outages after the log's last complete step."""
+    if not log.entries:
+        return prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs)), None, ()
+    e = log.entries[-1]
+    setp = None if e["svc_setpoint_pu"] is None else np.asarray(e["svc_setpoint_pu"], dtype=float)
+    return (np.asarray(e["bank_steps"], dtype=int), np.asarray(e["svc_mvar"], dtype=float), setp,
+            tuple(e["outages"]))
+
+
+def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
+    """Run (or resume) the supervised run; returns every logged step (JSON records)."""
+    prep = _prepare(cfg)
+    case, devices, weights = prep.case, prep.devices, prep.weights
+    zoning = zoning_for(case, devices, cfg.zones)
+    zone_ids = [z.id for z in zoning.zones]
+    n = len(prep.injections)
+    log = DecisionLog(cfg.log)
+    if log.next_step >= n:
+        return [e["record"] for e in log.entries]
+    net_spec = {f.kind: f.value for f in faults if f.kind in NET_FAULTS}
+    run = uuid.uuid4().hex[:8]
+    with tempfile.TemporaryDirectory(prefix="voltzone-cuts-") as cuts:
+        from voltzone.orchestrator.compare import _free_port
+
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        transport = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+        agents = _Agents(AgentConfig(
+            case=cfg.case, zones=cfg.zones, zone=-1, run=run, method=cfg.method, connect=(endpoint,),
+            devices=cfg.devices, weights=cfg.weights, net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()),
+            cut_dir=cuts, heartbeat_s=cfg.heartbeat_s, heartbeat_timeout_s=cfg.heartbeat_timeout_s))
+        ctrl = None
+        try:
+            for z in zone_ids:
+                agents.start(z)
+            agents.write_pids(cfg.pids_file)
+            ctrl = DecentralizedController(case.network, devices, zoning, transport, run, cfg.method,
+                                           failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
+            ctrl.wait_for_agents(120.0)
+            prev, prev_svc, prev_set, outages = _state(log, prep)
+            ctrl.set_outages(outages)
+            for k in range(log.next_step, n):
+                _step_faults(k, faults, ctrl, agents, cuts)
+                p, q = prep.injections[k]
+                net = ctrl.net
+                inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
+                                prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+                t = time.monotonic()
+                decision = ctrl.decide(inp)
+                wall = time.monotonic() - t
+                rec = record_step(net, devices, weights, inp, decision)
+                rec.extra.update(wall_seconds=wall, faults=[f.text for f in faults if f.at(k)],
+                                 rejected=ctrl.rejected)
+                svc_now = (np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok
+                           else decision.svc_mvar)
+                log.append({"step": k, "bank_steps": [int(x) for x in decision.bank_steps],
+                            "svc_mvar": [float(x) for x in svc_now],
+                            "svc_setpoint_pu": None if decision.svc_setpoint_pu is None
+                            else [float(x) for x in decision.svc_setpoint_pu],
+                            "outages": list(ctrl.outages), "record": rec.to_json()})
+                if cfg.progress:
+                    print(f"step {k + 1}/{n}: {rec.status}, {wall:.1f} s, fallback zones "
+                          f"{decision.extra['fallback_zones']}, max violation {rec.max_violation_kv:.3f} kV",
+                          flush=True)
+                prev, prev_svc, prev_set = decision.bank_steps.copy(), svc_now, decision.svc_setpoint_pu
+                _after_step(k, faults, ctrl, agents, cuts, cfg)
+        finally:
+            if ctrl is not None:
+                ctrl.close()
+            for pr in agents.procs.values():  # a stopped process cannot handle SIGTERM
+                if pr.poll() is None:
+                    os.kill(pr.pid, signal.SIGCONT)
+            terminate(list(agents.procs.values()))
+            transport.close()
+    return [e["record"] for e in log.entries]
+
+
+def _cut_file(cuts: str, zone: int) -> Path:
+    return Path(cuts) / f"cut-{zone}"
+
+
+def _step_faults(k: int, faults: list[Fault], ctrl: DecentralizedController, agents: _Agents, cuts: str) -> None:
+    ctrl.time_limit_overrides = {}
+    for f in faults:
+        if not f.at(k):
+            continue
+        if f.kind == "kill":
+            agents.procs[f.zone].send_signal(signal.SIGKILL)
+            agents.procs[f.zone].wait(10)
+        elif f.kind == "hang":
+            os.kill(agents.procs[f.zone].pid, signal.SIGSTOP)
+            agents.stopped.add(f.zone)
+        elif f.kind == "partition":
+            _cut_file(cuts, f.zone).touch()
+        elif f.kind == "solver-timeout":
+            ctrl.time_limit_overrides[f.zone] = 1e-3
+        elif f.kind == "line-out" and f.line not in ctrl.outages:
+            ctrl.set_outages((*ctrl.outages, f.line))
+
+
+def _after_step(k: int, faults: list[Fault], ctrl: DecentralizedController, agents: _Agents, cuts: str,
+                cfg: SuperviseConfig) -> None:
+    for z in list(agents.stopped):
+        os.kill(agents.procs[z].pid, signal.SIGCONT)
+        agents.stopped.discard(z)
+    for f in faults:
+        if f.kind == "partition" and f.until == k:
+            _cut_file(cuts, f.zone).unlink(missing_ok=True)
+    restarted = [z for z, p in agents.procs.items() if p.poll() is not None]
+    for z in restarted:  # a dead agent is restarted and rejoins at the next step
+        agents.start(z)
+    if restarted:
+        agents.write_pids(cfg.pids_file)
+        wait_alive(ctrl.transport, ctrl.run, {f"zone{z}" for z in restarted}, cfg.deadline_s)
+
+
+def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[dict]:
+    """The centralized yardstick of a line-out: branch ``id`` trips at step ``outages[id]`` (0-based)."""
+    net0 = prep.case.network
+    devices, weights = prep.devices, prep.weights
+    prev, prev_svc, prev_set = devices.initial_steps(), np.zeros(len(devices.svcs)), None
+    records, key, ctrl = [], None, None
+    for k, (p, q) in enumerate(prep.injections):
+        out = tuple(sorted(b for b, s in outages.items() if s <= k))
+        if out != key:
+            net = net0
+            for b in out:
+                net = net.without_branch(b)
+            ctrl = OptimalController(net, devices, weights, prep.options, stability_limit=prep.stability_limit)
+            key = out
+        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
+                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(ctrl.net, devices, p, q))
+        d: Decision = ctrl.decide(inp)
+        rec = record_step(ctrl.net, devices, weights, inp, d)
+        records.append(rec.to_json())
+        prev, prev_set = d.bank_steps.copy(), d.svc_setpoint_pu
+        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else d.svc_mvar
+    return records
+
+
+__all__ = ["Fault", "parse_fault", "parse_faults", "SuperviseConfig", "supervised_run", "centralized_with_outages",
+           "FAULT_KINDS", "SPEC_HELP"]
