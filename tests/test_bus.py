@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from voltzone.bus.codec import REJECTED, DecodeError, Message, decode, encode
+from voltzone.bus.codec import REJECTED, DecodeError, Message, decode, encode, seal
 from voltzone.bus.faults import FaultSpec, FaultyTransport
 from voltzone.bus.transport import InProcessHub, InProcessTransport, ZenohSettings, ZenohTransport, key, wait_alive
 
@@ -39,7 +39,7 @@ def _raw(**changes) -> bytes:
     base.update(changes)
     for k in [k for k, v in changes.items() if v is None]:
         del base[k]
-    return msgpack.packb(base)
+    return seal(msgpack.packb(base))
 
 
 @pytest.mark.parametrize(("data", "reason"), [
@@ -49,8 +49,10 @@ def _raw(**changes) -> bytes:
     (_raw(step="3"), "type of step"),
     (_raw(payload={"vm": {3: 1.0}}), "boundary: missing va"),
     (_raw(payload={**EXAMPLES["boundary"], "vm": {3: "high"}}), "boundary: vm must map bus ids to numbers"),
-    (encode(Message("step", "r", 0, 0, -1, 1, EXAMPLES["step"]))[:-7], "unpack"),
-    (b"\x92\x01\x02", "not a map"),
+    (seal(encode(Message("step", "r", 0, 0, -1, 1, EXAMPLES["step"]))[:-11]), "unpack"),
+    (encode(Message("step", "r", 0, 0, -1, 1, EXAMPLES["step"]))[:-7], "checksum"),
+    (seal(b"\x92\x01\x02"), "not a map"),
+    (_raw(payload={**EXAMPLES["boundary"], "va": {3: float("inf")}}), "boundary: va must map bus ids to numbers"),
 ])
 def test_malformed_messages_are_rejected_and_counted(data: bytes, reason: str) -> None:
     before = sum(REJECTED.values())

@@ -90,11 +90,19 @@ class AgentSettings:
         return max(1, min(self.relax_rounds, self.max_rounds // 2))
 
 
+def shared_buses(zone, net: Network) -> list[int]:
+    """The buses zone ``zone`` shares with its neighbours: its boundary buses and its ends of tie lines."""
+    ties = set(zone.tie_lines)
+    border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
+    return sorted(border | set(zone.boundary_buses))
+
+
 class ZoneAgent:
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
                  zone_id: int, transport: Transport, run: str, settings: AgentSettings | None = None,
                  clock: Callable[[], float] = time.monotonic, cut: Callable[[], bool] | None = None) -> None:
         self.settings = settings or AgentSettings()
+        self.zoning = zoning
         self.zone = zoning.zones[zone_id]
         self.zone_ids = [z.id for z in zoning.zones]
         self.base_net, self.devices, self.weights, self.options = net, devices, weights, options
@@ -114,6 +122,7 @@ class ZoneAgent:
         self.heard: dict[int, float] = {}
         self._lock = threading.RLock()
         self._resend: dict | None = None
+        self._boundary: tuple[tuple[int, int], dict] | None = None
         self._resend_left = 0
         self._beating = threading.Event()
 
@@ -124,9 +133,9 @@ class ZoneAgent:
         self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
                                             name=f"zone{self.zone.id}")
         self.model = self.controller.model
-        ties = set(self.zone.tie_lines)
-        border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
-        self.shared = sorted(border | set(self.zone.boundary_buses))
+        self.warm = False
+        self.shared_of = {z.id: shared_buses(z, net) for z in self.zoning.zones}
+        self.shared = self.shared_of[self.zone.id]
         if self.settings.method == "exchange":
             idx = net.bus_index
             add_consensus_terms(self.model, [idx[b] for b in self.shared])
@@ -158,10 +167,11 @@ class ZoneAgent:
         return self.state == "idle"
 
     # ------------------------------------------------------------------ messages
-    def _send(self, kind: str, k: str, payload: dict) -> None:
+    def _send(self, kind: str, k: str, payload: dict, step_round: tuple[int, int] | None = None) -> None:
         with self._lock:  # the heartbeat thread sends too
             self.seq += 1
-            msg = Message(kind, self.run, self.step, self.round, self.zone.id, self.seq, payload)
+            step, rnd = step_round or (self.step, self.round)
+            msg = Message(kind, self.run, step, rnd, self.zone.id, self.seq, payload)
             if self.cut():
                 return
             self.transport.publish(k, encode(msg))
@@ -191,8 +201,19 @@ class ZoneAgent:
             with self._lock:
                 again = self._resend if self._resend_left > 0 and self.state == "idle" else None
                 self._resend_left -= again is not None
+                boundary = self._boundary if self.state == "wait" else None
             if again is not None:
                 self._send("decision", key(self.run, "zone", self.zone.id, "decision"), again)
+            if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
+                self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), boundary[1], boundary[0])
+
+    def _valid_boundary(self, msg: Message) -> bool:
+        """The sender's shared buses exactly, in V and theta, with values a voltage can have."""
+        p = msg.payload
+        want = set(self.shared_of.get(msg.sender, ()))
+        if set(p["vm"]) != want or set(p["va"]) != want:
+            return False
+        return all(0.3 <= v <= 2.0 for v in p["vm"].values()) and all(abs(a) <= 4.0 for a in p["va"].values())
 
     def _fresh(self) -> set[int]:
         """Zones heard from (any message or heartbeat) within the heartbeat timeout."""
@@ -213,6 +234,9 @@ class ZoneAgent:
                 self.stopped = True
         for msg in self._drain(self.sub_bnd):
             if msg.kind != "boundary" or msg.step != self.step:
+                continue
+            if not self._valid_boundary(msg):
+                self.guard.rejected["content"] += 1
                 continue
             self.heard[msg.sender] = now
             if msg.round < self.round:
@@ -264,9 +288,12 @@ class ZoneAgent:
                              prev_steps=np.asarray(p["prev_steps"], dtype=int),
                              prev_svc_mvar=np.asarray(p["prev_svc_mvar"], dtype=float))
         self.silent: set[int] = set()
-        self.last_values: dict[int, dict[int, tuple[float, float]]] = {}
-        self.last_mismatch = float("nan")
         vm, va = p["boundary_vm"], p["boundary_va"]
+        # until a zone is heard from, its values are the measured state: a zone silent from the start
+        # of the step holds its side at the measured voltages (as in ``independent``)
+        self.last_values: dict[int, dict[int, tuple[float, float]]] = {
+            z: {b: (vm[b], va[b]) for b in buses} for z, buses in self.shared_of.items()}
+        self.last_mismatch = float("nan")
         if self.settings.method == "independent":
             F.set_boundary(self.model, {b: vm[b] for b in self.zone.boundary_buses},
                            {b: va[b] for b in self.zone.boundary_buses})
@@ -275,9 +302,12 @@ class ZoneAgent:
                                        dict.fromkeys(self.shared, 0.0), dict.fromkeys(self.shared, 0.0),
                                        rho=self.settings.rho0)
             idx = self.net.bus_index
-            for b in self.shared:  # start from the measured state
+            # start from the measured state: the shared buses always, every bus of the zone when this
+            # model has not solved a step yet (a restarted agent, a rebuilt model)
+            for b in self.shared if self.warm else (*self.zone.buses, *self.zone.boundary_buses):
                 self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
                 self.model.va[idx[b]].set_value(va[b], skip_validation=True)
+            self.warm = True
         F.set_step_data(self.model, self.inp.p_mw, self.inp.q_mvar, self.controller._local(self.inp.prev_steps),
                         self.controller.weights, first_step=self.inp.step == 0)
         self.phase = "relax" if self.settings.method == "exchange" else "integer"
@@ -327,16 +357,19 @@ class ZoneAgent:
             return
         idx = self.net.bus_index
         self.mine = {b: (float(m.vm[idx[b]].value), float(m.va[idx[b]].value)) for b in self.shared}
-        self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), {
+        payload = {
             "vm": {b: v for b, (v, _) in self.mine.items()},
             "va": {b: a for b, (_, a) in self.mine.items()},
             "steps": {b.bus: int(n) for b, n in zip(m._devices.banks, steps, strict=True)},
             "phase": self.phase,
             "residual": self.residual if np.isfinite(self.residual) else 1e9,
             "stable": self.stable,
-        })
+        }
+        self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), payload)
         self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
-        self.state = "wait"
+        with self._lock:
+            self._boundary = ((self.step, self.round), payload)
+            self.state = "wait"
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
@@ -345,7 +378,7 @@ class ZoneAgent:
         for z, msg in got.items():
             self.last_values[z] = values(msg)
         self.last_values[self.zone.id] = self.mine
-        # a silent zone counts with its last values of this step (none before its first message)
+        # a silent zone counts with its last values of this step (the measured ones before its first message)
         states = {z: v for z, v in self.last_values.items() if z in got or z in self.silent or z == self.zone.id}
         others = [v for z, v in sorted(states.items()) if z != self.zone.id]
         s = self.settings

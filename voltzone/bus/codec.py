@@ -18,11 +18,15 @@ Payload fields by kind:
   (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from).
 * ``heartbeat`` (the round counter is in the header), ``stop``: empty.
 
-Malformed input raises :class:`DecodeError` and is counted in :data:`REJECTED`.
+On the wire a record is its msgpack bytes followed by their CRC-32, so a corrupted message is
+rejected before it is unpacked.  Numbers inside lists and maps must be finite.  Malformed input
+raises :class:`DecodeError` and is counted in :data:`REJECTED`.
 """
 
 from __future__ import annotations
 
+import math
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,12 +66,17 @@ class Message:
     v: int = VERSION
 
 
+def seal(body: bytes) -> bytes:
+    """``body`` followed by its CRC-32 (4 bytes, big-endian): corruption anywhere is detected."""
+    return body + zlib.crc32(body).to_bytes(4, "big")
+
+
 def encode(msg: Message) -> bytes:
-    return msgpack.packb(
+    return seal(msgpack.packb(
         {"v": msg.v, "kind": msg.kind, "run": msg.run, "step": msg.step, "round": msg.round, "sender": msg.sender,
          "seq": msg.seq, "payload": msg.payload},
         use_bin_type=True,
-    )
+    ))
 
 
 def _reject(reason: str) -> DecodeError:
@@ -76,13 +85,16 @@ def _reject(reason: str) -> DecodeError:
 
 
 def _number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
+    """A finite number (inside lists and maps; a scalar field such as ``objective`` may be NaN)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def decode(data: bytes) -> Message:
-    """Decode and validate; raise :class:`DecodeError` (counted) on anything malformed."""
+    """Check the seal, decode and validate; raise :class:`DecodeError` (counted) on anything malformed."""
+    if len(data) < 5 or zlib.crc32(data[:-4]).to_bytes(4, "big") != data[-4:]:
+        raise _reject("checksum")
     try:
-        raw = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        raw = msgpack.unpackb(data[:-4], raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types for truncated or garbage input
         raise _reject(f"unpack: {type(exc).__name__}") from None
     if not isinstance(raw, dict):

@@ -193,6 +193,17 @@ def device_set_from_dict(raw: Any, net: Network, name: str, source: str) -> Devi
     return validate_devices(devs, net, source)
 
 
+def device_file_dict(devs: DeviceSet) -> dict:
+    """The device-file form of ``devs`` (what :func:`device_set_from_dict` reads back)."""
+    return {
+        "name": devs.name,
+        "s_base_mva": devs.s_base_mva,
+        "banks": [{"bus": b.bus, "step_mvar": b.step_mvar, "min_steps": b.min_steps, "max_steps": b.max_steps,
+                   "initial_steps": b.initial_steps} for b in devs.banks],
+        "svcs": [{"bus": s.bus, "min_mvar": s.min_mvar, "max_mvar": s.max_mvar} for s in devs.svcs],
+    }
+
+
 def load_device_file(path: str | Path, net: Network) -> DeviceSet:
     """Read a ``.json`` or ``.toml`` device file."""
     p = Path(path)

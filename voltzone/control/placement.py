@@ -9,17 +9,24 @@ Rule:
    weakest buses; one for every ten buses, at least one): step sized for about
    1 % voltage change (0.01 / S_ii pu, rounded to 5 MVAr, 5 to 100 MVAr),
    -3..+3 steps.
-3. No SVCs (they are added by hand where a study wants them).
+3. SVCs at the best-coupled generator-less PQ buses without a bank (one for
+   every twenty-five buses, at least one): ranked by the column sum of dV/dQ
+   (how much the bus's reactive power moves every voltage), sized for about
+   2 % voltage change at their own bus (0.02 / S_ii pu, rounded to 10 MVAr,
+   20 to 300 MVAr), symmetric.
 
-The result can be written as a device file (``voltzone devices``, issue 8) and
-edited.
+The sensitivity is the fast-decoupled B'' approximation of dV/dQ at the flat
+start (no power flow needed, so the placement does not depend on a load level).
+Ties break by bus id, so the rule is deterministic.  ``voltzone devices --case
+NAME --out FILE`` writes the result as a device file to edit and load back with
+``--devices FILE``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from voltzone.control.devices import Bank, DeviceSet
+from voltzone.control.devices import Bank, DeviceSet, Svc
 from voltzone.grid.network import BusType, Network
 from voltzone.zones.coupling import sensitivity
 
@@ -48,4 +55,14 @@ def default_devices(net: Network) -> DeviceSet:
         banks[bus] = Bank(bus=bus, step_mvar=step, min_steps=-3, max_steps=3)
         added += 1
     ordered = tuple(banks[b] for b in sorted(banks))
-    return DeviceSet(name="default", s_base_mva=net.base_mva, banks=ordered, svcs=())
+    has_gen = {g.bus for g in net.generators}
+    influence = cp.s.sum(axis=0)
+    svc_order = sorted((k for k in pq if int(net.bus_ids[cp.index[k]]) not in banks
+                        and int(net.bus_ids[cp.index[k]]) not in has_gen),
+                       key=lambda k: (-influence[k], int(cp.index[k])))
+    svcs = []
+    for k in svc_order[:max(1, net.n_bus // 25)]:
+        size = float(np.clip(10.0 * round(0.02 / diag[k] * net.base_mva / 10.0), 20.0, 300.0))
+        svcs.append(Svc(bus=int(net.bus_ids[cp.index[k]]), min_mvar=-size, max_mvar=size))
+    svcs.sort(key=lambda sv: sv.bus)
+    return DeviceSet(name="default", s_base_mva=net.base_mva, banks=ordered, svcs=tuple(svcs))

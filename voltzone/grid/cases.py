@@ -39,6 +39,15 @@ class Case:
     """profile name -> array (steps x buses) of net real injection, MW; NaN on free-P buses."""
     data: Mapping[str, Any] = field(default_factory=dict)
     """Raw study sections read by the control layer: devices, objective_weights, termination, monte_carlo."""
+    q_profiles: Mapping[str, np.ndarray] = field(default_factory=dict)
+    """profile name -> reactive net injection (steps x buses, MVAr); without one, the network's own"""
+
+    @property
+    def default_profile(self) -> str | None:
+        """``heavy`` where the case has it (the study's stress day), else its first profile."""
+        if "heavy" in self.profiles:
+            return "heavy"
+        return next(iter(self.profiles), None)
 
     def n_steps(self, profile: str | None) -> int:
         return 1 if profile is None else int(self.profiles[profile].shape[0])
@@ -59,7 +68,10 @@ class Case:
         if profile is None:
             return self.network.scheduled_mw_mvar()
         self.check_profile(profile, step)
-        return self.injections_of(self.profiles[profile][step])
+        p, q = self.injections_of(self.profiles[profile][step])
+        if profile in self.q_profiles:
+            q = np.asarray(self.q_profiles[profile][step], dtype=float).copy()
+        return p, q
 
     def injections_of(self, p_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Injections (MW, MVAr) for a profile-like row of real power (NaN at free-P buses: 0 MW
@@ -218,19 +230,29 @@ def load_case(name: str) -> Case:
         return load_study_json(builtin_path(name))
     if name in BUNDLED_PYPOWER:
         net = network_from_ppc(pypower_case(name), name=name, source=f"pypower:{name}")
-        return Case(name=name, network=net, description=f"IEEE {name} from the PYPOWER package")
+        return with_day(Case(name=name, network=net, description=f"IEEE {name} from the PYPOWER package"))
     from voltzone.grid.pegase import PANDAPOWER_CASES, load_pandapower_case
 
     if name in PANDAPOWER_CASES:
-        return load_pandapower_case(name)
+        return with_day(load_pandapower_case(name))
     path = Path(name)
     if path.suffix == ".m":
         net = load_matpower(path)
-        return Case(name=net.name, network=net, description=f"MATPOWER case file {path}")
+        return with_day(Case(name=net.name, network=net, description=f"MATPOWER case file {path}"))
     if path.suffix == ".json":
         return load_study_json(path)
     known = ", ".join(BUILTIN + BUNDLED_PYPOWER + PANDAPOWER_CASES)
     raise InputError("--case", "case", name, f"unknown case (known: {known}; or a path to a .m or .json file)")
+
+
+def with_day(case: Case, seed: int = 0) -> Case:
+    """``case`` with a generated 24-hour profile ``day`` (see :mod:`voltzone.grid.profiles`)."""
+    from dataclasses import replace
+
+    from voltzone.grid.profiles import daily_profile
+
+    p, q = daily_profile(case.network, seed=seed)
+    return replace(case, profiles={**case.profiles, "day": p}, q_profiles={**case.q_profiles, "day": q})
 
 
 def case_listing() -> list[tuple[str, str, int, int, str]]:

@@ -251,7 +251,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     prep = prepare(cfg)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds)
-    print(f"\n{prep.case.name}, {cfg.profile}, {len(prep.injections)} steps, {args.zones} zones:")
+    print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {args.zones} zones:")
     print(format_table(["KPI", *out["results"]], C.table(out)))
     if cfg.out:
         C.write(cfg.out, cfg, prep, out)
@@ -286,6 +286,27 @@ def cmd_agent(args: argparse.Namespace) -> int:
                                  zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
                                  weights=args.weights, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
                                  heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout))
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    """Show a case's device set (its own, or the default placement) and write it as a device file."""
+    import json
+
+    from voltzone.control.devices import case_device_set, device_file_dict
+
+    case = load_case(args.case)
+    devs = case_device_set(case, args.devices)
+    rows = [("bank", b.bus, f"{b.min_steps}..{b.max_steps} x {b.step_mvar:g} MVAr") for b in devs.banks]
+    rows += [("SVC", s.bus, f"{s.min_mvar:g}..{s.max_mvar:g} MVAr") for s in devs.svcs]
+    print(f"{case.name}: device set {devs.name}, {len(devs.banks)} banks, {len(devs.svcs)} SVCs")
+    print(format_table(["device", "bus", "range"], rows))
+    if args.out:
+        if Path(args.out).suffix != ".json":
+            raise InputError("--out", "out", args.out, "device files are written as .json")
+        with atomic_file(args.out) as fh:
+            json.dump(device_file_dict(devs), fh, indent=1)
+        print(f"written {args.out} (edit it and load it back with --devices {args.out})")
+    return 0
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -446,6 +467,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
     p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("devices", help="a case's switchable banks and SVCs (default placement where it has none)")
+    p.add_argument("--case", required=True)
+    p.add_argument("--devices", help="a device set of the case or a device file (default: the case's first set, or "
+                   "the default placement)")
+    p.add_argument("--out", help="write the device set as a .json device file")
+    p.set_defaults(func=cmd_devices)
 
     p = sub.add_parser("study", help="Monte Carlo study of several models (parallel, resumable) and its report")
     p.add_argument("--case", default="south_norway16")

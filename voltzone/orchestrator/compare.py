@@ -9,18 +9,17 @@ import time
 import uuid
 from pathlib import Path
 
-from voltzone.agents.process import AgentConfig, launch, terminate
+from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
 from voltzone.agents.zone_agent import AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.errors import InputError
-from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.atomic import atomic_dir
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
 from voltzone.orchestrator.figures import run_figures
 from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.orchestrator.tables import kpi_rows
-from voltzone.zones.model import Zoning, make_zones
+from voltzone.zones.model import Zoning
 
 DECENTRALIZED = ("independent", "exchange")
 METHODS = CONTROLLERS + DECENTRALIZED
@@ -33,10 +32,8 @@ def _free_port() -> int:
 
 
 def zoning_of(prep: Prepared, k: int) -> Zoning:
-    case = prep.case
-    profile = "light" if "light" in case.profiles else None
-    pf = run_pf(case.network, *case.injections(profile, 0)) if (profile or not case.profiles) else None
-    return make_zones(case.network, prep.devices, k, pf=pf)
+    """The zoning every process computes the same way (see :func:`voltzone.agents.process.zoning_for`)."""
+    return zoning_for(prep.case, prep.devices, str(k))
 
 
 def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
@@ -119,5 +116,5 @@ def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> Non
             summary = {k: v for k, v in res["summary"].items()}
             doc["methods"][m] = {"steps": steps, "totals": summary}
             (tmp / m).mkdir()
-            run_figures(tmp / m, prep, res["records"], title=f"{prep.case.name} {cfg.profile or ''} {m}")
+            run_figures(tmp / m, prep, res["records"], title=f"{prep.case.name} {prep.profile or ''} {m}")
         (tmp / "compare.json").write_text(json.dumps(doc, indent=1, default=float))

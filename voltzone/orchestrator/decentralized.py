@@ -38,6 +38,8 @@ class FailSafe:
     """every step ends by then: zones without a decision are taken over by the rule controller"""
     heartbeat_timeout_s: float = 10.0
     """a zone whose heartbeat (or any message) is older than this is hung and taken over at once"""
+    converged_mismatch: float = 1e-3
+    """an ``exchange`` step whose boundary spread stays above this (pu / rad) did not converge: degraded"""
 
 
 class DecentralizedController:
@@ -80,6 +82,21 @@ class DecentralizedController:
             return pf.vm_pu, pf.va_rad
         except PowerFlowError:
             return None
+
+    def _valid_decision(self, m: Message) -> bool:
+        """Only the sender zone's own devices, bank steps within their limits, SVC outputs within theirs."""
+        zone = set(self.zoning.zones[m.sender].buses)
+        banks = {b.bus: b for b in self.devices.banks if b.bus in zone}
+        svcs = {s.bus: s for s in self.devices.svcs if s.bus in zone}
+        p = m.payload
+        if set(p["bank_steps"]) != set(banks) or not set(p["svc_mvar"]) <= set(svcs):
+            return False
+        if not all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
+                   for b, n in p["bank_steps"].items()):
+            return False
+        if not all(svcs[b].min_mvar - 1e-6 <= q <= svcs[b].max_mvar + 1e-6 for b, q in p["svc_mvar"].items()):
+            return False
+        return set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
 
     def _lost(self, zone: int, now: float, alive: set[str]) -> bool:
         """Dead (liveliness token gone) or hung (no heartbeat nor message for the heartbeat timeout)."""
@@ -127,8 +144,11 @@ class DecentralizedController:
                 boundary_msgs += m.kind == "boundary"
                 self.last_seen[m.sender] = now
             for m in take(self.sub_dec):
-                got[m.sender] = m
                 self.last_seen[m.sender] = now
+                if self._valid_decision(m):
+                    got[m.sender] = m
+                else:
+                    self.guard.rejected["content"] += 1
             alive = self.alive.names()
             lost.update(z for z in zones - set(got) if self._lost(z, now, alive))
             return set(got) | lost >= zones or now > deadline
@@ -175,13 +195,13 @@ class DecentralizedController:
         missing = sorted({z.id for z in self.zoning.zones} - set(got))
         if missing:  # fail-safe: the local rule controller takes over the silent zones' banks
             degraded = True
-            ruled = self.rule.react(inp.prev_steps, measured_vm)
-            for z in missing:
-                zone = self.zoning.zones[z]
-                for b in zone.buses:
-                    if b in bank_pos:
-                        steps[bank_pos[b]] = ruled[bank_pos[b]]
-                statuses.append("interrupted")
+            steps = self._rule_takeover(inp, steps, setp, missing, bank_pos, measured_vm)
+            statuses += ["interrupted"] * len(missing)
+        unconverged = self.name == "exchange" and mismatch > self.failsafe.converged_mismatch
+        free = {b.id for b, f in zip(self.net.buses, self.net.free_p_mask, strict=True) if f}
+        free.discard(self.net.buses[self.net.ref_index].id)
+        if not free <= set(p_free):
+            p_free = {}  # a silent zone's free-P bus: the plant shares the balance (as its frequency control would)
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
         return Decision(
             bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None,
@@ -190,9 +210,36 @@ class DecentralizedController:
             message=f"{len(got)} zones, {rounds} rounds, mismatch {mismatch:.2g}"
             + (f", zones {missing} taken over by the rule controller" if missing else ""),
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
-                   "missing_zones": missing, "fallback_zones": missing, "degraded": degraded,
+                   "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
+                   "unconverged": unconverged,
                    "silent_zones": sorted(silent), "rejected": self.rejected},
         )
+
+    def _rule_takeover(self, inp: StepInput, steps: np.ndarray, setp: np.ndarray, missing: list[int],
+                       bank_pos: dict[int, int], measured_vm: np.ndarray | None) -> np.ndarray:
+        """Switching rounds of the rule controller on the silent zones' banks only, each on the plant's
+        voltages with every other zone's decision applied (as local automatics would act)."""
+        mine = np.zeros(len(steps), dtype=bool)
+        for z in missing:
+            for b in self.zoning.zones[z].buses:
+                if b in bank_pos:
+                    mine[bank_pos[b]] = True
+        return self._rule_rounds(inp, steps, setp, mine, measured_vm)
+
+    def _rule_rounds(self, inp: StepInput, steps: np.ndarray, setp: np.ndarray, mine: np.ndarray,
+                     measured_vm: np.ndarray | None) -> np.ndarray:
+        vm = measured_vm
+        for _ in range(self.rule.settings.max_rounds):
+            if inp.measure is not None:
+                try:
+                    vm = inp.measure(steps, setp if self.devices.svcs else None)
+                except PowerFlowError:
+                    vm = None
+            new = np.where(mine, self.rule.react(steps, vm), steps)
+            if np.array_equal(new, steps) or inp.measure is None:
+                return new
+            steps = new
+        return steps
 
     def wait_for_agents(self, timeout_s: float = 60.0) -> None:
         """Block until every zone agent's liveliness token is visible (publications before are lost)."""

@@ -36,6 +36,7 @@ CONTROLLERS = ("centralized", "rule", "relax-round", "none")
 class RunConfig:
     case: str = "south_norway16"
     profile: str | None = "heavy"
+    """a profile of the case; "heavy" on a case without one means its default profile"""
     controller: str = "centralized"
     solver: str = "bonmin"
     devices: str | None = None
@@ -61,6 +62,8 @@ class Prepared:
     options: SolverOptions
     injections: list[tuple[np.ndarray, np.ndarray]]
     stability_limit: float | None = DEFAULT_STABILITY_LIMIT
+    profile: str | None = None
+    """the profile the injections come from (resolved: a case's default where "heavy" is absent)"""
 
 
 def prepare(cfg: RunConfig) -> Prepared:
@@ -69,6 +72,8 @@ def prepare(cfg: RunConfig) -> Prepared:
         raise InputError("--controller", "controller", cfg.controller, f"known: {', '.join(CONTROLLERS)}")
     case = load_case(cfg.case)
     profile = cfg.profile if case.profiles else None
+    if profile is not None and profile not in case.profiles and profile == "heavy":
+        profile = case.default_profile
     case.check_profile(profile)
     devices = case_device_set(case, cfg.devices)
     if cfg.no_svc:
@@ -84,7 +89,7 @@ def prepare(cfg: RunConfig) -> Prepared:
     injections = [case.injections(profile, k) for k in range(steps)]
     if cfg.stability_limit is not None and not cfg.stability_limit > 0:
         raise InputError("--stability-limit", "stability_limit", cfg.stability_limit, "must be positive (or 'off')")
-    return Prepared(case, devices, weights, options, injections, cfg.stability_limit)
+    return Prepared(case, devices, weights, options, injections, cfg.stability_limit, profile)
 
 
 def make_controller(kind: str, prep: Prepared) -> Controller:
@@ -114,7 +119,7 @@ def execute(cfg: RunConfig, prep: Prepared | None = None) -> tuple[list[StepReco
 def meta(cfg: RunConfig, prep: Prepared) -> dict:
     return {
         "case": prep.case.name,
-        "profile": cfg.profile if prep.case.profiles else None,
+        "profile": prep.profile,
         "controller": cfg.controller,
         "solver": prep.options.solver,
         "devices": prep.devices.name,
@@ -159,7 +164,7 @@ def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[Ste
         write_steps_csv(tmp / "steps.csv", prep, records)
         doc = {**meta(cfg, prep), "steps": [r.to_json() for r in records], "totals": _jsonable(summary)}
         (tmp / "summary.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
-        run_figures(tmp, prep, records, title=f"{prep.case.name} {cfg.profile or ''} {cfg.controller}")
+        run_figures(tmp, prep, records, title=f"{prep.case.name} {prep.profile or ''} {cfg.controller}")
     return Path(out)
 
 

@@ -27,6 +27,7 @@ from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
 from voltzone.control.controllers import Decision, OptimalController, StepInput
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
+from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
 from voltzone.orchestrator.decision_log import DecisionLog
 from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
@@ -142,7 +143,9 @@ class _Agents:
 
     def write_pids(self, path: str | None) -> None:
         if path:
-            Path(path).write_text(" ".join(str(p.pid) for p in self.procs.values()))
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            with atomic_file(path) as fh:
+                fh.write(" ".join(str(p.pid) for p in self.procs.values()))
 
 
 def _prepare(cfg: SuperviseConfig) -> Prepared:

@@ -1,0 +1,75 @@
+"""Beyond 16 buses: default device placement, generated daily profiles, and runs on IEEE cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voltzone.control.devices import case_device_set, device_file_dict, device_set_from_dict
+from voltzone.grid.cases import load_case
+from voltzone.grid.network import BusType
+from voltzone.grid.profiles import RTS_WINTER_WEEKDAY_PCT, daily_profile
+from voltzone.grid.scenarios import MonteCarloRules, scenario
+from voltzone.orchestrator.compare import run_method, zoning_of
+from voltzone.orchestrator.runs import RunConfig, prepare
+from voltzone.orchestrator.simulate import summarize
+
+
+@pytest.mark.parametrize("name", ["case14", "case118"])
+def test_placement_is_deterministic_and_within_limits(name):
+    case = load_case(name)
+    net = case.network
+    a, b = case_device_set(case), case_device_set(load_case(name))
+    assert a == b and a.banks and a.svcs
+    pq = {bus.id for bus in net.buses if bus.type == BusType.PQ}
+    shunts = {sh.bus for sh in net.shunts if sh.b_mvar}
+    gens = {g.bus for g in net.generators}
+    for bank in a.banks:
+        assert bank.bus in pq | shunts
+        assert bank.min_steps <= 0 <= bank.max_steps and bank.min_steps < bank.max_steps
+        assert 5.0 <= bank.step_mvar <= max(100.0, max((abs(sh.b_mvar) / 2 for sh in net.shunts), default=0))
+    for svc in a.svcs:
+        assert svc.bus in pq and svc.bus not in gens and svc.bus not in {bk.bus for bk in a.banks}
+        assert -300.0 <= svc.min_mvar < 0 < svc.max_mvar <= 300.0
+    assert len(a.banks) >= net.n_bus // 10 and len(a.svcs) == max(1, net.n_bus // 25)
+    # the file form reads back to the same set
+    assert device_set_from_dict(device_file_dict(a), net, a.name, "test") == a
+
+
+def test_daily_profile_follows_the_shape_and_is_reproducible():
+    net = load_case("case30").network
+    p1, q1 = daily_profile(net, seed=4)
+    p2, q2 = daily_profile(net, seed=4)
+    assert p1.tobytes() == p2.tobytes() and q1.tobytes() == q2.tobytes()
+    assert daily_profile(net, seed=5)[0].tobytes() != p1.tobytes()
+    assert p1.shape == (24, net.n_bus)
+    free = np.isnan(p1[0])
+    ref = [i for i, b in enumerate(net.buses) if b.type == BusType.REF]
+    assert all(free[ref])
+    load = -np.nansum(np.where(p1 < 0, p1, 0.0), axis=1)  # consumption per hour
+    shape = np.asarray(RTS_WINTER_WEEKDAY_PCT) / 100.0
+    assert np.corrcoef(load, shape)[0, 1] > 0.95  # the day has the RTS shape (noise is per bus)
+    assert np.argmax(load) in (16, 17, 18)
+
+
+def test_monte_carlo_family_generalises_to_ieee_cases():
+    case = load_case("case57")
+    rules = MonteCarloRules.from_profiles(case.profiles)
+    fixed = ~rules.free
+    s = scenario(rules, 6, seed=2, index=0)
+    assert np.all(np.abs(np.diff(s[:, fixed], axis=0)) <= rules.max_step_mw[fixed] + 1e-9)
+    assert np.all(s[:, fixed].sum(axis=1) <= 0)
+
+
+@pytest.mark.parametrize("method", ["centralized", "exchange"])
+def test_case30_three_steps_verified_by_the_plant(method):
+    cfg = RunConfig(case="case30", profile="day", steps=3, progress=False)
+    prep = prepare(cfg)
+    zoning = zoning_of(prep, 2) if method == "exchange" else None
+    records = run_method(method, prep, zoning, "inprocess", cfg, 60)
+    s = summarize(prep.case.network, records)
+    assert len(records) == 3 and s["plant_failures"] == 0
+    for r in records:
+        assert r.plant_ok and r.status in ("optimal", "interrupted")
+        assert r.max_opt_plant_dv_pu is None or r.max_opt_plant_dv_pu < 1e-3
+    assert s["violations_above_0.1_kv"] == 0
