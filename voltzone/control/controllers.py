@@ -306,8 +306,11 @@ class RuleController:
         self.lo = np.array([b.min_steps for b in devices.banks], dtype=int)
         self.hi = np.array([b.max_steps for b in devices.banks], dtype=int)
 
-    def react(self, steps: np.ndarray, vm: np.ndarray | None) -> np.ndarray:
-        """One round of switching on measured voltages ``vm`` (pu, per bus); None = collapsed."""
+    def react(self, steps: np.ndarray, vm: np.ndarray | None, release: bool = True) -> np.ndarray:
+        """One round of switching on measured voltages ``vm`` (pu, per bus); None = collapsed.
+
+        ``release=False``: act only on voltages outside the band (no releases inside the dead band).
+        """
         net = self.net
         vmin, vmax = net.vmin_pu[self.pos], net.vmax_pu[self.pos]
         v = vmin - 1.0 if vm is None else vm[self.pos]
@@ -315,9 +318,10 @@ class RuleController:
         new = steps.copy()
         new[v < vmin] += 1
         new[v > vmax] -= 1
-        inside = (v >= vmin) & (v <= vmax)
-        new[inside & (steps > 0) & (v > vmax - db)] -= 1
-        new[inside & (steps < 0) & (v < vmin + db)] += 1
+        if release:
+            inside = (v >= vmin) & (v <= vmax)
+            new[inside & (steps > 0) & (v > vmax - db)] -= 1
+            new[inside & (steps < 0) & (v < vmin + db)] += 1
         return np.clip(new, self.lo, self.hi)
 
     def decide(self, inp: StepInput) -> Decision:

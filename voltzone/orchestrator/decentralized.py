@@ -202,6 +202,9 @@ class DecentralizedController:
         free.discard(self.net.buses[self.net.ref_index].id)
         if not free <= set(p_free):
             p_free = {}  # a silent zone's free-P bus: the plant shares the balance (as its frequency control would)
+        safety = None
+        if degraded or unconverged:
+            steps, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free)
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
         return Decision(
             bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None,
@@ -211,7 +214,7 @@ class DecentralizedController:
             + (f", zones {missing} taken over by the rule controller" if missing else ""),
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
-                   "unconverged": unconverged,
+                   "unconverged": unconverged, "safety": safety,
                    "silent_zones": sorted(silent), "rejected": self.rejected},
         )
 
@@ -240,6 +243,51 @@ class DecentralizedController:
                 return new
             steps = new
         return steps
+
+    def _violation(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
+                   p_free: dict[int, float] | None) -> tuple[float, np.ndarray | None]:
+        """Squared kV outside the band summed over the buses, in the orchestrator's model of the grid
+        (inf where the flow has no solution), and the voltages (pu)."""
+        try:
+            pf = plant_flow(self.net, inp.p_mw, inp.q_mvar, self.devices, steps, svc, p_free or None,
+                            setp if self.devices.svcs else None).pf
+        except PowerFlowError:
+            return float("inf"), None
+        out = np.maximum(0.0, np.maximum(self.net.vmin_pu - pf.vm_pu, pf.vm_pu - self.net.vmax_pu)) * self.net.base_kv
+        return float(np.sum(out**2)), pf.vm_pu
+
+    def _safety_check(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
+                      p_free: dict[int, float]) -> tuple[np.ndarray, dict[int, float], str | None]:
+        """A degraded or unconverged step is checked in the grid model before it is applied.
+
+        Candidates: the assembled decision; the local automatics' out-of-band corrections on top of
+        it; the previous steps with the automatics' corrections (the plant sharing the balance).
+        The one with the least violation wins (the assembled decision on ties).  Returns the steps,
+        the free-P dispatch and which candidate was taken (None: the assembled decision)."""
+        def corrected(start: np.ndarray, pf_: dict[int, float]) -> tuple[float, np.ndarray]:
+            cur = start
+            score, vm = self._violation(inp, cur, svc, setp, pf_)
+            for _ in range(self.rule.settings.max_rounds):
+                if vm is None or score == 0.0:  # no flow solution: nothing to measure, nothing to correct
+                    break
+                new = self.rule.react(cur, vm, release=False)
+                new_score, new_vm = self._violation(inp, new, svc, setp, pf_)
+                if np.array_equal(new, cur) or new_score >= score:
+                    break
+                cur, score, vm = new, new_score, new_vm
+            return score, cur
+
+        base, _ = self._violation(inp, steps, svc, setp, p_free)
+        if base == 0.0:
+            return steps, p_free, None
+        best = (base, steps, p_free, None)
+        s1, c1 = corrected(steps, p_free)
+        if s1 < best[0]:
+            best = (s1, c1, p_free, "automatics on the decision")
+        s2, c2 = corrected(inp.prev_steps.copy(), {})
+        if s2 < best[0]:
+            best = (s2, c2, {}, "automatics on the previous steps")
+        return best[1], best[2], best[3]
 
     def wait_for_agents(self, timeout_s: float = 60.0) -> None:
         """Block until every zone agent's liveliness token is visible (publications before are lost)."""
