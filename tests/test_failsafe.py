@@ -12,6 +12,7 @@ import pytest
 
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard
+from voltzone.control.devices import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
 from voltzone.orchestrator.cli import main
@@ -47,19 +48,14 @@ def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, s
     assert row["steps_completed"] == 4
     assert row["max_step_s"] <= 1.2 * DEADLINE_S
     assert row["every_zone_decided"]
+    # the decision log has each step exactly once, in order, with a step for every bank of every zone
+    entries = DecisionLog(row["log"]).entries
+    assert [e["step"] for e in entries] == [0, 1, 2, 3]
+    n_banks = len(case_device_set(load_case("south_norway16")).banks)
+    assert all(len(e["bank_steps"]) == n_banks and len(e["record"]["bank_steps"]) == n_banks for e in entries)
     if spec in KNOWN_SHORT:  # measured shortfalls of the exchange method, reported rather than hidden
         request.applymarker(pytest.mark.xfail(reason=KNOWN_SHORT[spec], strict=False))
     assert row["new_violations_0.1kv"] == 0, row
-    # the decision log has each step exactly once, in order
-    log = next(p for p in out.glob("*/decisions.jsonl") if (p.parent.name == "none") == (spec == "none")
-               and (spec == "none" or p.parent.name.endswith(spec.replace(":", "-").replace("@", "-"))))
-    entries = DecisionLog(log).entries
-    assert [e["step"] for e in entries] == [0, 1, 2, 3]
-    case = load_case("south_norway16")
-    banks = {str(b) for b in json.loads(json.dumps(entries[0]["record"]["bank_steps"]))}
-    assert len(banks) == len(entries[0]["bank_steps"])  # a step for every bank of every zone
-    assert all(len(e["bank_steps"]) == len(entries[0]["bank_steps"]) for e in entries)
-    assert case.network.n_bus == 16
 
 
 def test_faults_are_seen_where_they_should_be(fault_table):

@@ -14,6 +14,7 @@ from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.errors import VoltzoneError
 from voltzone.grid.cases import load_case
+from voltzone.orchestrator.runs import RunConfig, prepare
 
 VALID = json.loads(files("voltzone").joinpath("data/cases/south_norway16.json").read_text())
 MATPOWER = """function mpc = t3
@@ -42,7 +43,11 @@ def _load(tmp_path, name: str, data: bytes) -> None:
     except VoltzoneError as exc:
         assert "\n" not in str(exc)
         return
-    assert case.network.n_bus >= 1  # it loaded: then it is a usable case
+    assert case.network.n_bus >= 1  # it loaded: then everything a run reads from it is checked too
+    try:
+        prepare(RunConfig(case=str(path), profile="heavy", steps=1, progress=False))
+    except VoltzoneError as exc:
+        assert "\n" not in str(exc)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

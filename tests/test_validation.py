@@ -67,7 +67,8 @@ def _study_json(tmp_path: Path, mutate) -> Path:
 
 
 JSON_CASES = [
-    (lambda r: r["lines"][3].update(length_km=-5), "lines[3].length_km=-5.0: must be positive"),
+    (lambda r: r["lines"][3].update(length_km=-5), "lines[3].length_km=-5.0: must be between 0 and 5000 km"),
+    (lambda r: r["base"].update(v_kv=410000), "base.v_kv=410000.0: must be between 0.1 and 2000 kV"),
     (lambda r: r["lines"][0].update(to=99), "branch[1].to_bus=99: unknown bus"),
     (lambda r: r["buses"][1].update(id=1), "bus[1].id=1: duplicate bus id"),
     (lambda r: r["profiles_mw"]["light"][2].pop(), "profiles_mw.light[2]=15: expected 16 values"),

@@ -79,7 +79,7 @@ def test_zones_respect_constraints_and_beat_random(name: str, k: int) -> None:
     case = load_case(name)
     net = case.network
     devs = case_device_set(case)
-    pf = run_pf(net, *case.injections("light" if case.profiles else None, 0))
+    pf = run_pf(net, *case.injections("light" if "light" in case.profiles else None, 0))
     zoning = make_zones(net, devs, k, pf=pf)
     _check(net, devs, zoning, k)
     assert 0.0 <= zoning.coupling_index <= 1.0

@@ -135,6 +135,9 @@ def device_set_from_case_spec(spec: Mapping[str, Any], net: Network, name: str, 
     step = float(_num(spec, "bank_step_mvar", source, where))
     banks_spec = spec.get("banks", {})
     svc_spec = spec.get("svc", {})
+    for part, value in (("banks", banks_spec), ("svc", svc_spec)):
+        if not isinstance(value, Mapping):
+            raise InputError(source, f"{where}{part}", type(value).__name__, "expected an object")
     banks = tuple(
         Bank(
             bus=b,

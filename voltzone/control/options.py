@@ -52,8 +52,14 @@ class Weights:
     def from_case(cls, data: Mapping[str, Any], source: str = "case") -> Weights:
         """The case file's ``objective_weights`` (the study's), plus the default loss weight."""
         raw = data.get("objective_weights", {})
+        where = f"{source}:objective_weights"
+        if not isinstance(raw, Mapping):
+            raise InputError(where, "objective_weights", type(raw).__name__, "expected an object")
         names = {f.name for f in fields(cls)}
-        kwargs = {k: float(v) for k, v in raw.items() if k in names and isinstance(v, int | float)}
+        for k, v in raw.items():
+            if k in names and (isinstance(v, bool) or not isinstance(v, int | float)):
+                raise InputError(where, k, v, "must be a number")
+        kwargs = {k: float(v) for k, v in raw.items() if k in names}
         return cls(**kwargs).validate(f"{source}:objective_weights")
 
     def with_overrides(self, spec: str | Mapping[str, float] | None, source: str = "--weights") -> Weights:
@@ -113,6 +119,8 @@ class SolverOptions:
     @classmethod
     def from_case(cls, data: Mapping[str, Any], **overrides: Any) -> SolverOptions:
         raw = data.get("termination", {})
+        if not isinstance(raw, Mapping):
+            raise InputError("case:termination", "termination", type(raw).__name__, "expected an object")
         kwargs: dict[str, Any] = {}
         for src, dst in (
             ("absolute_gap", "absolute_gap"),
@@ -121,6 +129,11 @@ class SolverOptions:
             ("num_resolve_at_root", "num_resolve_at_root"),
         ):
             if src in raw:
-                kwargs[dst] = raw[src]
+                v = raw[src]
+                integer = dst == "num_resolve_at_root"
+                if isinstance(v, bool) or not isinstance(v, int if integer else int | float):
+                    kind = "must be an integer" if integer else "must be a number"
+                    raise InputError("case:termination", src, v, kind)
+                kwargs[dst] = v
         kwargs.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**kwargs).validate()

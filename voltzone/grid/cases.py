@@ -103,8 +103,10 @@ def case_from_study_json(raw: Any, source: str) -> Case:
     base = _get(raw, "base", source, "", Mapping)
     base_kv = float(_get(base, "v_kv", source, "base.", num))
     base_mva = float(_get(base, "s_mva", source, "base.", num))
-    if base_kv <= 0 or base_mva <= 0:
-        raise InputError(source, "base", dict(base), "base values must be positive")
+    if not 0.1 <= base_kv <= 2000:
+        raise InputError(source, "base.v_kv", base_kv, "must be between 0.1 and 2000 kV (is it in V?)")
+    if not 0.1 <= base_mva <= 1e6:
+        raise InputError(source, "base.s_mva", base_mva, "must be between 0.1 and 1e6 MVA")
     freq = float(_get(raw, "frequency_hz", source, "", num))
     limits = _get(raw, "voltage_limits_kv", source, "", Mapping)
     vmin_kv = float(_get(limits, "min", source, "voltage_limits_kv.", num))
@@ -115,15 +117,29 @@ def case_from_study_json(raw: Any, source: str) -> Case:
     r_km = float(_get(lt, "r_ohm_per_km", source, "line_type.", num))
     x_km = float(_get(lt, "x_ohm_per_km", source, "line_type.", num))
     c_km = float(_get(lt, "c_nf_per_km", source, "line_type.", num))
+    for fld, v, hi in (("r_ohm_per_km", r_km, 10.0), ("x_ohm_per_km", x_km, 10.0), ("c_nf_per_km", c_km, 1000.0)):
+        if not 0 <= v <= hi:
+            raise InputError(source, f"line_type.{fld}", v, f"must be between 0 and {hi:g} (check the units)")
     slack = _get(raw, "slack", source, "", Mapping)
     ref_id = _get(slack, "reference_bus", source, "slack.", int)
     ref_v = float(_get(slack, "reference_v_pu", source, "slack.", num))
     ref_a = float(_get(slack, "reference_angle_rad", source, "slack.", num))
-    free = set(_get(slack, "free_p_buses", source, "slack.", list))
-    free_min = float(slack.get("free_p_min_mw", 0.0))
+    free_list = _get(slack, "free_p_buses", source, "slack.", list)
+    for k, f in enumerate(free_list):
+        if isinstance(f, bool) or not isinstance(f, int):
+            raise InputError(source, f"slack.free_p_buses[{k}]", f, "must be a bus id (integer)")
+    free = set(free_list)
+    free_min = float(_get(slack, "free_p_min_mw", source, "slack.", num)) if "free_p_min_mw" in slack else 0.0
+    if freq <= 0:
+        raise InputError(source, "frequency_hz", freq, "must be positive")
+    provenance = raw.get("provenance", {})
+    if not isinstance(provenance, Mapping):
+        raise InputError(source, "provenance", type(provenance).__name__, "expected an object")
 
     buses = []
     for i, b in enumerate(_get(raw, "buses", source, "", list)):
+        if not isinstance(b, Mapping):
+            raise InputError(source, f"buses[{i}]", type(b).__name__, "expected an object")
         bid = _get(b, "id", source, f"buses[{i}].", int)
         is_ref = bid == ref_id
         buses.append(
@@ -151,8 +167,8 @@ def case_from_study_json(raw: Any, source: str) -> Case:
     for i, ln in enumerate(_get(raw, "lines", source, "", list)):
         where = f"lines[{i}]."
         length = float(_get(ln, "length_km", source, where, num))
-        if length <= 0:
-            raise InputError(source, f"{where}length_km", length, "must be positive")
+        if not 0 < length <= 5000:
+            raise InputError(source, f"{where}length_km", length, "must be between 0 and 5000 km (is it in m?)")
         r, x, bc = line_pu_from_km(length, r_km, x_km, c_km, base_kv=base_kv, base_mva=base_mva, frequency_hz=freq)
         branches.append(
             Branch(
@@ -177,7 +193,10 @@ def case_from_study_json(raw: Any, source: str) -> Case:
     validate_network(net, source)
 
     profiles: dict[str, np.ndarray] = {}
-    for pname, table in raw.get("profiles_mw", {}).items():
+    tables = raw.get("profiles_mw", {})
+    if not isinstance(tables, Mapping):
+        raise InputError(source, "profiles_mw", type(tables).__name__, "expected an object of profiles")
+    for pname, table in tables.items():
         if pname == "note":
             continue
         if not isinstance(table, list) or not table:
@@ -198,11 +217,17 @@ def case_from_study_json(raw: Any, source: str) -> Case:
                 arr[k, j] = float(val)
         profiles[pname] = arr
     data = {k: raw[k] for k in ("devices", "objective_weights", "termination", "monte_carlo") if k in raw}
+    for k, v in data.items():
+        if not isinstance(v, Mapping):
+            raise InputError(source, k, type(v).__name__, "expected an object")
+    for k, v in data.get("devices", {}).items():
+        if not isinstance(v, Mapping):
+            raise InputError(source, f"devices.{k}", type(v).__name__, "expected an object (a device set)")
     return Case(
         name=name,
         network=net,
         description=str(raw.get("description", "")),
-        provenance=dict(raw.get("provenance", {})),
+        provenance=dict(provenance),
         profiles=profiles,
         data=data,
     )

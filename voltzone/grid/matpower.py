@@ -37,7 +37,11 @@ def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
         arr = np.atleast_2d(np.asarray(ppc[key], dtype=float))
     except (TypeError, ValueError):
         raise InputError(source, key, str(ppc[key])[:40], "not a numeric matrix") from None
-    if arr.size and arr.shape[1] < _MIN_COLS[key]:
+    if arr.size == 0:
+        if key == "gen":
+            return np.zeros((0, _MIN_COLS[key]))
+        raise InputError(source, key, "[]", "empty matrix")
+    if arr.shape[1] < _MIN_COLS[key]:
         raise InputError(source, f"{key}.columns", arr.shape[1], f"need at least {_MIN_COLS[key]} columns")
     used = arr[:, _USED[key]]
     limits = [k for k, col in enumerate(_USED[key]) if key == "gen" and col in (QMAX, QMIN)]

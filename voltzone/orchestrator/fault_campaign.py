@@ -162,6 +162,7 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
     base_cfg = replace(cfg, log=fresh_log("none"), progress=False)
     baseline = supervised_run(base_cfg, [])
     rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself")]
+    rows[0]["log"] = base_cfg.log
     for k, (spec, faults) in enumerate(parsed, start=1):
         say(f"[{k}/{len(parsed)}] {spec} ...")
         run_cfg = replace(cfg, log=fresh_log(f"{k:02d}-{_slug(spec)}"), progress=False)
@@ -178,6 +179,7 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
             reference = violating(net, baseline)
             name = "fault-free run"
         rows.append(row(spec, net, records, reference, cfg.deadline_s, name))
+        rows[-1]["log"] = run_cfg.log
     result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
               "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
     with atomic_file(out / "faults.json") as fh:
