@@ -73,3 +73,18 @@ def test_case30_three_steps_verified_by_the_plant(method):
         assert r.plant_ok and r.status in ("optimal", "interrupted")
         assert r.max_opt_plant_dv_pu is None or r.max_opt_plant_dv_pu < 1e-3
     assert s["violations_above_0.1_kv"] == 0
+
+
+def test_free_q_generators_bring_their_buses_into_the_band():
+    """case14's generators hold 1.045-1.09 pu against a 1.06 pu limit; free-Q within their limits they may
+    move their set points, and the optimiser brings every bus into the band."""
+    from voltzone.orchestrator.runs import execute
+
+    held, s_held = execute(RunConfig(case="case14", profile="day", steps=2, progress=False))
+    free, s_free = execute(RunConfig(case="case14", profile="day", steps=2, progress=False, free_q=True))
+    assert s_held["violations_above_0.1_kv"] > 0 and s_free["violations_above_0.1_kv"] == 0
+    assert s_free["plant_failures"] == 0 and s_free["grid_objective"] < s_held["grid_objective"]
+    prep = prepare(RunConfig(case="case14", profile="day", free_q=True, progress=False))
+    gens = [s for s in prep.devices.svcs if s.cost == 0.0]
+    assert {s.bus for s in gens} == {2, 3, 6, 8}  # the PV buses; the reference bus 1 keeps its set point
+    assert all(s.initial_setpoint_pu is not None and s.min_mvar <= 0 <= s.max_mvar for s in gens)

@@ -7,6 +7,7 @@ orchestrator publishes ``stop`` or its parent process is gone.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from pathlib import Path
 from voltzone.agents.zone_agent import AgentSettings, ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
-from voltzone.control.devices import case_device_set
+from voltzone.control.devices import case_device_set, with_free_q
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.grid.cases import load_case
 from voltzone.grid.powerflow import run_pf
@@ -44,6 +45,7 @@ class AgentConfig:
     """fault injection: while the file ``cut-<zone>`` exists in this folder the agent is cut off the bus"""
     heartbeat_s: float = 0.5
     heartbeat_timeout_s: float = 10.0
+    free_q: bool = False
 
 
 def zoning_for(case, devices, zones: str) -> Zoning:
@@ -58,6 +60,10 @@ def zoning_for(case, devices, zones: str) -> Zoning:
 def run_agent(cfg: AgentConfig) -> int:
     case = load_case(cfg.case)
     devices = case_device_set(case, cfg.devices)
+    net = case.network
+    if cfg.free_q:  # the same transformation as the orchestrator's, before the zoning
+        net, devices = with_free_q(net, devices)
+        case = dataclasses.replace(case, network=net)
     weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
     options = SolverOptions.from_case(case.data)
     zoning = zoning_for(case, devices, cfg.zones)
@@ -68,7 +74,7 @@ def run_agent(cfg: AgentConfig) -> int:
     if cfg.cut_dir:
         flag = Path(cfg.cut_dir) / f"cut-{cfg.zone}"
         cut = flag.exists
-    agent = ZoneAgent(case.network, devices, weights, options, zoning, cfg.zone, transport, cfg.run,
+    agent = ZoneAgent(net, devices, weights, options, zoning, cfg.zone, transport, cfg.run,
                       AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds, heartbeat_s=cfg.heartbeat_s,
                                     heartbeat_timeout_s=cfg.heartbeat_timeout_s), cut=cut)
     agent.start()
@@ -102,6 +108,8 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
         if cfg.cut_dir:
             argv += ["--cut-dir", cfg.cut_dir]
         argv += ["--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s)]
+        if cfg.free_q:
+            argv.append("--free-q")
         procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL))
     return procs
 

@@ -330,7 +330,8 @@ class RuleController:
         t0 = time.perf_counter()
         steps = inp.prev_steps.copy()
         svc = np.zeros(len(self.devices.svcs))
-        setpoints = np.full(len(self.devices.svcs), self.settings.svc_setpoint_pu) if self.devices.svcs else None
+        setpoints = np.array([self.settings.svc_setpoint_pu if s.initial_setpoint_pu is None else s.initial_setpoint_pu
+                              for s in self.devices.svcs]) if self.devices.svcs else None
         rounds = 0
         while rounds < self.settings.max_rounds:
             rounds += 1

@@ -41,6 +41,10 @@ class Svc:
     bus: int
     min_mvar: float
     max_mvar: float
+    cost: float = 1.0
+    """factor on ``w_svc`` for this device's use; 0 for a generator's reactive power (``--free-q``)"""
+    initial_setpoint_pu: float | None = None
+    """voltage it regulates to before the first decision (a generator's set point); None: idle"""
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,12 @@ class DeviceSet:
     def initial_steps(self) -> np.ndarray:
         return np.array([b.initial_steps for b in self.banks], dtype=int)
 
+    def initial_setpoints(self) -> np.ndarray | None:
+        """Set points (pu) before the first decision, or None if every SVC starts idle."""
+        if all(s.initial_setpoint_pu is None for s in self.svcs):
+            return None
+        return np.array([1.0 if s.initial_setpoint_pu is None else s.initial_setpoint_pu for s in self.svcs])
+
     def bank_mvar(self, steps: np.ndarray, n_bus: int, index: Mapping[int, int]) -> np.ndarray:
         """Reactive injection (MVAr) of the banks at ``steps``, per bus position."""
         q = np.zeros(n_bus)
@@ -76,6 +86,41 @@ class DeviceSet:
         for s, v in zip(self.svcs, svc_mvar, strict=True):
             q[index[s.bus]] += v
         return q
+
+
+Q_LIMIT_CAP_MVAR = 9999.0
+"""generator reactive limits beyond this (or infinite) are taken as this (MVAr)"""
+
+
+def with_free_q(net: Network, devs: DeviceSet) -> tuple[Network, DeviceSet]:
+    """Generators become free-Q within their limits (issue 8's option).
+
+    Every PV bus (not the reference) without an SVC of its own becomes a PQ bus whose generators'
+    reactive output is a continuous control: a device with the generators' summed Q limits, no
+    use cost, regulating to the generators' voltage set point until the optimiser moves it.  In
+    the plant it acts like an SVC (PV at its set point inside the limits, PQ at a limit).
+    """
+    from dataclasses import replace as _replace
+
+    from voltzone.grid.network import BusType
+
+    has_svc = {s.bus for s in devs.svcs}
+    gens_at: dict[int, list] = {}
+    for g in net.generators:
+        if g.in_service:
+            gens_at.setdefault(g.bus, []).append(g)
+    convert = {b.id for b in net.buses if b.type == BusType.PV and b.id not in has_svc and b.id in gens_at}
+    buses = tuple(_replace(b, type=BusType.PQ) if b.id in convert else b for b in net.buses)
+    generators = tuple(_replace(g, q_mvar=0.0) if g.bus in convert else g for g in net.generators)
+    extra = []
+    for bus in sorted(convert):
+        gs = gens_at[bus]
+        lo = max(-Q_LIMIT_CAP_MVAR, float(sum(g.qmin_mvar for g in gs)))
+        hi = min(Q_LIMIT_CAP_MVAR, float(sum(g.qmax_mvar for g in gs)))
+        vset = next(b.vm_pu for b in net.buses if b.id == bus)
+        extra.append(Svc(bus=bus, min_mvar=min(lo, 0.0), max_mvar=max(hi, 0.0), cost=0.0, initial_setpoint_pu=vset))
+    svcs = tuple(sorted((*devs.svcs, *extra), key=lambda s: s.bus))
+    return _replace(net, buses=buses, generators=generators), _replace(devs, name=f"{devs.name}+free-q", svcs=svcs)
 
 
 def validate_devices(devs: DeviceSet, net: Network, source: str) -> DeviceSet:
@@ -103,6 +148,8 @@ def validate_devices(devs: DeviceSet, net: Network, source: str) -> DeviceSet:
         if not b.min_steps <= b.initial_steps <= b.max_steps:
             raise InputError(source, f"banks[{k}].initial_steps", b.initial_steps, "outside [min_steps, max_steps]")
     for k, s in enumerate(devs.svcs):
+        if s.cost < 0:
+            raise InputError(source, f"svcs[{k}].cost", s.cost, "must be >= 0")
         if s.min_mvar > s.max_mvar:
             raise InputError(source, f"svcs[{k}].min_mvar", s.min_mvar, f"larger than max_mvar={s.max_mvar}")
     return devs
@@ -186,6 +233,7 @@ def device_set_from_dict(raw: Any, net: Network, name: str, source: str) -> Devi
                 bus=_num(s, "bus", source, w, integer=True),
                 min_mvar=float(_num(s, "min_mvar", source, w)),
                 max_mvar=float(_num(s, "max_mvar", source, w)),
+                cost=float(_num(s, "cost", source, w, default=1.0)),
             )
         )
     unknown = set(raw) - {"name", "s_base_mva", "banks", "svcs"}
@@ -203,7 +251,8 @@ def device_file_dict(devs: DeviceSet) -> dict:
         "s_base_mva": devs.s_base_mva,
         "banks": [{"bus": b.bus, "step_mvar": b.step_mvar, "min_steps": b.min_steps, "max_steps": b.max_steps,
                    "initial_steps": b.initial_steps} for b in devs.banks],
-        "svcs": [{"bus": s.bus, "min_mvar": s.min_mvar, "max_mvar": s.max_mvar} for s in devs.svcs],
+        "svcs": [{"bus": s.bus, "min_mvar": s.min_mvar, "max_mvar": s.max_mvar}
+                 | ({"cost": s.cost} if s.cost != 1.0 else {}) for s in devs.svcs],
     }
 
 

@@ -220,7 +220,7 @@ def build_model(
     m.cost_voltage = pyo.Expression(expr=sum(m.eps[i] ** 2 for i in owned))
     m.cost_switch = pyo.Expression(expr=sum((q_bank_dev(m, k) - m.q_prev[k]) ** 2 for k in m.K))
     m.cost_comp = pyo.Expression(expr=sum(q_bank_dev(m, k) ** 2 for k in m.K))
-    m.cost_svc = pyo.Expression(expr=sum((m.qsvc[s] * dscale) ** 2 for s in m.S))
+    m.cost_svc = pyo.Expression(expr=sum(devs.svcs[s].cost * (m.qsvc[s] * dscale) ** 2 for s in m.S))
     m.cost_flat = pyo.Expression(expr=sum((m.vm[i] - 1.0) ** 2 for i in owned))
     m.loss_pu = pyo.Expression(expr=_loss_expression(m, net, owned, boundary))
     m.coordination = pyo.Expression(expr=0.0)  # zone agents set their consensus term here
@@ -430,7 +430,7 @@ def study_objective(
         weights.w_v * np.sum(eps**2)
         + w_sw * np.sum((q - qp) ** 2)
         + weights.w_comp * np.sum(q**2)
-        + weights.w_svc * np.sum(qs**2)
+        + weights.w_svc * np.sum(np.array([s.cost for s in devices.svcs]) * qs**2 if len(qs) else 0.0)
     )
     if injection_sum_pu is not None:
         value += weights.w_loss * injection_sum_pu + weights.w_flat * np.sum((vm_pu - 1.0) ** 2)

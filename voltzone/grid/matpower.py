@@ -22,6 +22,11 @@ BUS_I, BUS_TYPE, PD, QD, GS, BS, VM, VA, BASE_KV, VMAX, VMIN = 0, 1, 2, 3, 4, 5,
 GEN_BUS, PG, QG, QMAX, QMIN, VG, GEN_STATUS = 0, 1, 2, 3, 4, 5, 7
 F_BUS, T_BUS, BR_R, BR_X, BR_B, TAP, SHIFT, BR_STATUS = 0, 1, 2, 3, 4, 8, 9, 10
 
+UNKNOWN_BASE_KV = 400.0
+"""base voltage taken for buses with baseKV = 0 (unknown; case14, case57): the transmission level voltzone's
+kV thresholds (0.1/0.05/0.01 kV) and the rule controller's 5 kV dead band are made for.  kV figures of such
+buses are pu x 400; the physics (all in pu) does not depend on it."""
+
 _MIN_COLS = {"bus": 13, "gen": 8, "branch": 11}
 _USED = {  # columns voltzone reads; the others (ratings, costs, areas) may hold anything
     "bus": [BUS_I, BUS_TYPE, PD, QD, GS, BS, VM, VA, BASE_KV, VMAX, VMIN],
@@ -95,7 +100,7 @@ def network_from_ppc(ppc: dict[str, Any], name: str, source: str) -> Network:
             Bus(
                 id=bid,
                 name=str(bid),
-                base_kv=float(row[BASE_KV]) if row[BASE_KV] > 0 else 1.0,
+                base_kv=float(row[BASE_KV]) if row[BASE_KV] > 0 else UNKNOWN_BASE_KV,
                 type=btype,
                 vm_pu=vm if vm > 0 else 1.0,
                 va_deg=float(row[VA]),

@@ -131,6 +131,7 @@ def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
         out=args.out,
         progress=not args.quiet,
         stability_limit=args.stability_limit,
+        free_q=args.free_q,
     )
 
 
@@ -192,6 +193,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", default="bonmin", choices=SolverOptions.SOLVERS, help="MINLP backend (default bonmin)")
     p.add_argument("--devices", help="device set of the case or a .json/.toml device file")
     p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
+    p.add_argument("--free-q", action="store_true",
+                   help="generators become free-Q within their limits (their voltage set points are decided)")
     p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps")
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0,w_flat=0 (the study's objective)")
     p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step (s)")
@@ -285,7 +288,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
                                  connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                                  zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
                                  weights=args.weights, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
-                                 heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout))
+                                 heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout,
+                                 free_q=args.free_q))
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
@@ -466,6 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-timeout", type=float, default=10.0, help="a zone silent this long is skipped (s)")
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
     p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
+    p.add_argument("--free-q", action="store_true", help="generators free-Q within their limits")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("devices", help="a case's switchable banks and SVCs (default placement where it has none)")

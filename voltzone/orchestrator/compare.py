@@ -54,7 +54,7 @@ def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg:
     ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
     procs = launch(AgentConfig(case=cfg.case, zones=str(len(zoning.zones)), zone=-1, run=run, method=method,
                                connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
-                               weights=cfg.weights), [z.id for z in zoning.zones])
+                               weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
     try:
         ctrl.wait_for_agents(120)
         return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)

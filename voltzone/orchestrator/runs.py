@@ -21,7 +21,7 @@ from voltzone.control.controllers import (
     RelaxRoundController,
     RuleController,
 )
-from voltzone.control.devices import DeviceSet, case_device_set
+from voltzone.control.devices import DeviceSet, case_device_set, with_free_q
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import InputError
@@ -51,6 +51,8 @@ class RunConfig:
     progress: bool = True
     stability_limit: float | None = DEFAULT_STABILITY_LIMIT
     """voltage-stability constraint of the formulation (pu/pu); None switches it off"""
+    free_q: bool = False
+    """generators become free-Q within their limits (voltzone.control.devices.with_free_q)"""
     extra: dict = field(default_factory=dict)
 
 
@@ -78,6 +80,11 @@ def prepare(cfg: RunConfig) -> Prepared:
     devices = case_device_set(case, cfg.devices)
     if cfg.no_svc:
         devices = devices.without_svcs()
+    if cfg.free_q:
+        from dataclasses import replace
+
+        net, devices = with_free_q(case.network, devices)
+        case = replace(case, network=net)
     weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
     options = SolverOptions.from_case(
         case.data, solver=cfg.solver, time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s

@@ -165,7 +165,7 @@ def simulate(
     """Run ``controller`` over the steps; every decision is verified by the plant flow."""
     prev = devices.initial_steps()
     prev_svc = np.zeros(len(devices.svcs))
-    prev_set: np.ndarray | None = None
+    prev_set: np.ndarray | None = devices.initial_setpoints()
     bar = Progress(len(injections), controller.name, progress)
     records = []
     for k, (p, q) in enumerate(injections):

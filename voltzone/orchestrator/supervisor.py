@@ -156,7 +156,7 @@ def _prepare(cfg: SuperviseConfig) -> Prepared:
 def _state(log: DecisionLog, prep: Prepared) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[int, ...]]:
     """Previous steps, SVC outputs, set points and outages after the log's last complete step."""
     if not log.entries:
-        return prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs)), None, ()
+        return prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs)), prep.devices.initial_setpoints(), ()
     e = log.entries[-1]
     setp = None if e["svc_setpoint_pu"] is None else np.asarray(e["svc_setpoint_pu"], dtype=float)
     return (np.asarray(e["bank_steps"], dtype=int), np.asarray(e["svc_mvar"], dtype=float), setp,
@@ -273,7 +273,7 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
     """The centralized yardstick of a line-out: branch ``id`` trips at step ``outages[id]`` (0-based)."""
     net0 = prep.case.network
     devices, weights = prep.devices, prep.weights
-    prev, prev_svc, prev_set = devices.initial_steps(), np.zeros(len(devices.svcs)), None
+    prev, prev_svc, prev_set = devices.initial_steps(), np.zeros(len(devices.svcs)), devices.initial_setpoints()
     records, key, ctrl = [], None, None
     for k, (p, q) in enumerate(prep.injections):
         out = tuple(sorted(b for b, s in outages.items() if s <= k))
