@@ -32,6 +32,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/centralized.py
 	$(BIN)/python bench/zones.py
 	$(BIN)/python bench/decentralized.py
+	$(BIN)/python -m pip install --quiet -e '.[test,pegase]'  # case1354pegase comes from pandapower
+	$(BIN)/python bench/scale.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
