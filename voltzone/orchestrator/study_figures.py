@@ -41,6 +41,22 @@ def _per_sim(out: Path, kpis: dict[str, dict], key: str, ylabel: str, title: str
     return _save(fig, out / name)
 
 
+def _up_down(out: Path, kpis: dict[str, dict], up: tuple[str, str, str], down: tuple[str, str, str], ylabel: str,
+             title: str, name: str) -> str:
+    """Two per-simulation series as bars above and below zero: (key, label, colour) each."""
+    fig, axes = _panels(len(kpis), title)
+    for ax, (m, k) in zip(axes, kpis.items(), strict=True):
+        a, b = k["per_simulation"][up[0]], k["per_simulation"][down[0]]
+        x = np.arange(1, len(a) + 1)
+        ax.bar(x, a, color=up[2], label=up[1])
+        ax.bar(x, [-v for v in b], color=down[2], label=down[1])
+        ax.set_title(m)
+        ax.set_xlabel("simulation")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=7)
+    return _save(fig, out / name)
+
+
 def study_figures(out: Path, net: Network, kpis: dict[str, dict]) -> list[str]:
     """Write the study's figures into ``out``; returns their file names."""
     out.mkdir(parents=True, exist_ok=True)
@@ -71,17 +87,9 @@ def study_figures(out: Path, net: Network, kpis: dict[str, dict]) -> list[str]:
         ax.set_ylabel("kV")
     names.append(_save(fig, out / "average_voltage.png"))
 
-    fig, axes = _panels(len(kpis), "Capacitor and reactor steps coupled per simulation (sum over steps)")
-    for ax, (m, k) in zip(axes, kpis.items(), strict=True):
-        c, r = k["per_simulation"]["capacitors"], k["per_simulation"]["reactors"]
-        x = np.arange(1, len(c) + 1)
-        ax.bar(x, c, color="tab:orange", label="capacitors")
-        ax.bar(x, [-v for v in r], color="tab:green", label="reactors")
-        ax.set_title(m)
-        ax.set_xlabel("simulation")
-        ax.set_ylabel("steps")
-        ax.legend(fontsize=7)
-    names.append(_save(fig, out / "banks_coupled.png"))
+    names.append(_up_down(out, kpis, ("capacitors", "capacitors", "tab:orange"), ("reactors", "reactors", "tab:green"),
+                          "steps", "Capacitor and reactor steps coupled per simulation (sum over steps)",
+                          "banks_coupled.png"))
 
     fig, axes = _panels(len(kpis), "Largest number coupled per bus")
     for ax, (m, k) in zip(axes, kpis.items(), strict=True):
@@ -97,17 +105,9 @@ def study_figures(out: Path, net: Network, kpis: dict[str, dict]) -> list[str]:
 
     names.append(_per_sim(out, kpis, "switchings", "switchings", "Switchings per simulation", "switchings.png"))
 
-    fig, axes = _panels(len(kpis), "SVC generation and consumption per simulation (sum over steps)")
-    for ax, (m, k) in zip(axes, kpis.items(), strict=True):
-        g, c = k["per_simulation"]["svc_generation_mvar"], k["per_simulation"]["svc_consumption_mvar"]
-        x = np.arange(1, len(g) + 1)
-        ax.bar(x, g, color="tab:purple", label="generation")
-        ax.bar(x, [-v for v in c], color="tab:gray", label="consumption")
-        ax.set_title(m)
-        ax.set_xlabel("simulation")
-        ax.set_ylabel("MVAr")
-        ax.legend(fontsize=7)
-    names.append(_save(fig, out / "svc_use.png"))
+    names.append(_up_down(out, kpis, ("svc_generation_mvar", "generation", "tab:purple"),
+                          ("svc_consumption_mvar", "consumption", "tab:gray"), "MVAr",
+                          "SVC generation and consumption per simulation (sum over steps)", "svc_use.png"))
 
     names.append(_per_sim(out, kpis, "losses_mwh", "MWh", "Real-power loss per simulation", "losses.png"))
     names.append(_per_sim(out, kpis, "seconds", "s", "Time per simulation", "time.png"))
