@@ -26,8 +26,8 @@ from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.orchestrator.simulate import summarize
 
 
-def measure(case: str, ks: list[int], steps: int, start: int) -> list[dict]:
-    cfg = RunConfig(case=case, profile="heavy", progress=False)
+def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None) -> list[dict]:
+    cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
     net = prep.case.network
@@ -57,6 +57,7 @@ def measure(case: str, ks: list[int], steps: int, start: int) -> list[dict]:
             "violations_0.1kv": s["violations_above_0.1_kv"], "plant_failures": s["plant_failures"],
             "switches": s["switches"], "median_rounds": statistics.median(rounds) if k else None,
             "wall_s": time.perf_counter() - t0, "banks": len(prep.devices.banks), "svcs": len(prep.devices.svcs),
+            "first_s": secs[0], "warm_median_s": statistics.median(secs[1:]) if len(secs) > 1 else None,
         })
         r = rows[-1]
         print(f"{case:>15} {net.n_bus:5d} {method:>11} {('k=' + str(k)) if k else '':>5} "
@@ -94,6 +95,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--start", type=int, default=17, help="first hour of the generated day (0-23)")
     ap.add_argument("--out", default="out/bench-scale")
+    ap.add_argument("--first-time-limit", type=float, help="solver time limit of the cold first step (s)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
     out = Path(args.out)
@@ -103,7 +105,7 @@ def main() -> None:
     rows: list[dict] = []
     for case in args.cases.split(","):
         try:
-            rows += measure(case, ks, args.steps, args.start)
+            rows += measure(case, ks, args.steps, args.start, args.first_time_limit)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))
