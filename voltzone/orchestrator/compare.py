@@ -52,6 +52,7 @@ def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
     ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
+    ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
     procs = launch(AgentConfig(case=cfg.case, zones=str(len(zoning.zones)), zone=-1, run=run, method=method,
                                connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
                                weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])

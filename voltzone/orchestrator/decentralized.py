@@ -61,6 +61,8 @@ class DecentralizedController:
         self.outages: tuple[int, ...] = ()
         self.time_limit_overrides: dict[int, float] = {}
         """{zone: s} solver time limits of the next step (fault injection, operator overrides)"""
+        self.time_limits: tuple[float, float] | None = None
+        """(first step, other steps) solver time limits for every zone (s); None: each agent's own"""
         self.last_seen: dict[int, float] = {}
 
     @property
@@ -98,6 +100,13 @@ class DecentralizedController:
             return False
         return set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
 
+    def _limits(self, step: int) -> dict[int, float]:
+        limits: dict[int, float] = {}
+        if self.time_limits is not None:
+            limits = dict.fromkeys((z.id for z in self.zoning.zones), self.time_limits[0 if step == 0 else 1])
+        limits.update(self.time_limit_overrides)
+        return limits
+
     def _lost(self, zone: int, now: float, alive: set[str]) -> bool:
         """Dead (liveliness token gone) or hung (no heartbeat nor message for the heartbeat timeout)."""
         if f"zone{zone}" not in alive:
@@ -116,7 +125,7 @@ class DecentralizedController:
             "boundary_vm": {int(b): float(v) for b, v in zip(ids, vm, strict=True)},
             "boundary_va": {int(b): float(a) for b, a in zip(ids, va, strict=True)},
             "deadline_s": self.failsafe.step_deadline_s, "out_branches": list(self.outages),
-            "solver_time_limit_s": dict(self.time_limit_overrides),
+            "solver_time_limit_s": self._limits(inp.step),
         })
         self.transport.publish(key(self.run, "step"), encode(msg))
         got: dict[int, Message] = {}
