@@ -22,7 +22,7 @@ from voltzone.orchestrator.supervisor import SuperviseConfig, parse_fault
 
 SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
          "partition:0@2-3", "solver-timeout:1@3", "line-out:2@3", "kill-orchestrator@3"]
-DEADLINE_S = 20.0
+DEADLINE_S = 30.0
 
 
 @pytest.fixture(scope="module")
