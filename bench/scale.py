@@ -26,13 +26,14 @@ from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.orchestrator.simulate import summarize
 
 
-def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None) -> list[dict]:
+def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
+            centralized: bool = True) -> list[dict]:
     cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
     net = prep.case.network
     rows = []
-    methods = [("centralized", None)] + [("exchange", k) for k in ks]
+    methods = ([("centralized", None)] if centralized else []) + [("exchange", k) for k in ks]
     cen_obj = None
     for method, k in methods:
         t0 = time.perf_counter()
@@ -96,6 +97,7 @@ def main() -> None:
     ap.add_argument("--start", type=int, default=17, help="first hour of the generated day (0-23)")
     ap.add_argument("--out", default="out/bench-scale")
     ap.add_argument("--first-time-limit", type=float, help="solver time limit of the cold first step (s)")
+    ap.add_argument("--no-centralized", action="store_true", help="only the decentralized runs (no gap then)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
     out = Path(args.out)
@@ -105,7 +107,7 @@ def main() -> None:
     rows: list[dict] = []
     for case in args.cases.split(","):
         try:
-            rows += measure(case, ks, args.steps, args.start, args.first_time_limit)
+            rows += measure(case, ks, args.steps, args.start, args.first_time_limit, not args.no_centralized)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))
