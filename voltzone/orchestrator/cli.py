@@ -329,7 +329,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     else:
         S.check(cfg)
     prep, _ = S.prepare_model(cfg, models[0])
-    results = S.load_results(cfg.out, models)
+    results = S.load_results(cfg.out, models, cfg.cases)
     if not results:
         raise InputError(cfg.out, "cases", None, "no finished cases to report on")
     meta = {"case": prep.case.name, "cases": cfg.cases, "steps": cfg.steps, "seed": cfg.seed, "zones": cfg.zones}

@@ -216,8 +216,9 @@ def run_study(cfg: StudyConfig) -> dict:
             "config": asdict(cfg)}
 
 
-def load_results(out: str | Path, models: tuple[str, ...] | None = None) -> dict[str, list[dict]]:
-    """The case files of a study folder, per model, in case order."""
+def load_results(out: str | Path, models: tuple[str, ...] | None = None,
+                 cases: int | None = None) -> dict[str, list[dict]]:
+    """The case files of a study folder, per model, in case order (the first ``cases`` of each)."""
     root = Path(out) / "cases"
     found: dict[str, list[dict]] = {}
     if not root.is_dir():
@@ -229,6 +230,8 @@ def load_results(out: str | Path, models: tuple[str, ...] | None = None) -> dict
             continue
         cases = []
         for f in sorted(d.glob("case-*.json")):
+            if cases is not None and int(f.stem.split("-")[1]) >= cases:
+                continue
             try:
                 cases.append(json.loads(f.read_text()))
             except (OSError, json.JSONDecodeError) as exc:
