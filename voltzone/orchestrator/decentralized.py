@@ -224,6 +224,7 @@ class DecentralizedController:
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
                    "unconverged": unconverged, "safety": safety,
+                   "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
                    "silent_zones": sorted(silent), "rejected": self.rejected},
         )
 

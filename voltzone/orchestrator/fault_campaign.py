@@ -116,7 +116,9 @@ def _running(pid: int) -> bool:
 
 
 def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, int]], deadline_s: float,
-        reference_name: str) -> dict:
+        reference_name: str, n_zones: int) -> dict:
+    """One line of the fault table; ``every_zone_decided``: each step has each zone's decision, from its
+    agent or from the rule controller's takeover."""
     viol = violating(net, records)
     walls = [r["extra"].get("wall_seconds", r["seconds"]) for r in records]
     return {
@@ -131,8 +133,7 @@ def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, 
         "max_step_s": max(walls, default=0.0),
         "deadline_s": deadline_s,
         "rejected": max((r["extra"].get("rejected", 0) for r in records), default=0),
-        "every_zone_decided": all(not r["extra"].get("missing_zones") or r["extra"].get("fallback_zones")
-                                  for r in records),
+        "every_zone_decided": all(len(r["extra"].get("decided_by", {})) == n_zones for r in records),
     }
 
 
@@ -161,7 +162,7 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
     say("fault-free run ...")
     base_cfg = replace(cfg, log=fresh_log("none"), progress=False)
     baseline = supervised_run(base_cfg, [])
-    rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself")]
+    rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself", len(zone_ids))]
     rows[0]["log"] = base_cfg.log
     for k, (spec, faults) in enumerate(parsed, start=1):
         say(f"[{k}/{len(parsed)}] {spec} ...")
@@ -178,7 +179,7 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
         else:
             reference = violating(net, baseline)
             name = "fault-free run"
-        rows.append(row(spec, net, records, reference, cfg.deadline_s, name))
+        rows.append(row(spec, net, records, reference, cfg.deadline_s, name, len(zone_ids)))
         rows[-1]["log"] = run_cfg.log
     result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
               "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
