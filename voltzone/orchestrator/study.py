@@ -217,8 +217,8 @@ def run_study(cfg: StudyConfig) -> dict:
 
 
 def load_results(out: str | Path, models: tuple[str, ...] | None = None,
-                 cases: int | None = None) -> dict[str, list[dict]]:
-    """The case files of a study folder, per model, in case order (the first ``cases`` of each)."""
+                 limit: int | None = None) -> dict[str, list[dict]]:
+    """The case files of a study folder, per model, in case order (the first ``limit`` of each)."""
     root = Path(out) / "cases"
     found: dict[str, list[dict]] = {}
     if not root.is_dir():
@@ -230,7 +230,7 @@ def load_results(out: str | Path, models: tuple[str, ...] | None = None,
             continue
         cases = []
         for f in sorted(d.glob("case-*.json")):
-            if cases is not None and int(f.stem.split("-")[1]) >= cases:
+            if limit is not None and int(f.stem.split("-")[1]) >= limit:
                 continue
             try:
                 cases.append(json.loads(f.read_text()))
