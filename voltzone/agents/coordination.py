@@ -7,27 +7,31 @@ zones it borders.  Each zone adds to its objective, for x in {V_b, theta_b},
     lambda_x (x - z_x) + rho / 2 (x - z_x)^2
 
 where z_x is the mean of the holders' values from the last round and lambda_x the zone's
-multiplier; after each round lambda_x += rho (x - z_x) (ADMM).  rho adapts by an increasing
-rule suited to non-convex problems: doubled (up to 1e6) whenever the primal residual
-max|x - z| fails to shrink by 10 % in a round.  Residual balancing (Boyd et al., 2011, 3.4.1)
-was tried first: with angles and voltages in pu its dual residual rho max|z - z_prev| dominates
-early and drives rho down until the primal residual stalls near 4e-3.
+multiplier; after each round lambda_x += rho (x^ - z_x) (ADMM), with the over-relaxed value
+x^ = alpha x + (1 - alpha) z_prev.  rho adapts by an increasing rule suited to non-convex
+problems: doubled (up to RHO_MAX) whenever the primal residual max|x - z| has not shrunk by 10 %
+over the last STALL_ROUNDS rounds.  Residual balancing (Boyd et al., 2011, 3.4.1) was tried
+first: with angles and voltages in pu its dual residual rho max|z - z_prev| dominates early and
+drives rho down until the primal residual stalls near 4e-3.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.control.formulation import V_BOUNDS_PU, hold
 
-RHO0 = 1e5
-"""initial penalty (objective units per pu^2 or rad^2).  Large: a zone's copies of its neighbours'
-voltages must stay near the measured state while its integer steps are decided in the first rounds
-(with 1e3 the zones bent the copies and coupled far more banks than the centralized optimum)."""
-RHO_MAX = 1e6
+RHO0 = 1e3
+"""initial penalty (objective units per pu^2 or rad^2).  Measured on south_norway16 heavy, 3 zones:
+with 1e5-1e6 the copies agree within a few rounds, but at a point far from the optimum (the
+multipliers have not converged: with central's bank steps given, the SVCs ended 150 % dearer);
+1e3 converges to within 1 % of the centralized continuous optimum in about 200 rounds."""
+RHO_MAX = 1e4
+STALL_ROUNDS = 30
+"""rounds over which the primal residual must shrink by 10 %, or rho doubles"""
 
 
 @dataclass
@@ -38,7 +42,8 @@ class ConsensusState:
     lam_vm: dict[int, float]
     lam_va: dict[int, float]
     rho: float = RHO0
-    last_primal: float = float("inf")
+    history: list[float] = field(default_factory=list)
+    """primal residuals since rho last changed"""
 
 
 def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int]) -> None:
@@ -94,7 +99,8 @@ def spread(states: list[dict[int, tuple[float, float]]]) -> tuple[float, float]:
 
 
 def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
-           others: list[dict[int, tuple[float, float]]], global_spread: float | None = None) -> tuple[float, float]:
+           others: list[dict[int, tuple[float, float]]], global_spread: float | None = None,
+           alpha: float = 1.0) -> tuple[float, float]:
     """One ADMM update from this zone's values and the holders' values; returns (primal, dual) residuals.
 
     The penalty rule is driven by the zone's own residual, or by ``global_spread`` (the same number
@@ -106,15 +112,19 @@ def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
     primal = dual = 0.0
     for b in state.shared:
         vals = [mine[b]] + [o[b] for o in others if b in o]
-        zv = float(np.mean([v for v, _ in vals]))
-        za = float(np.mean([a for _, a in vals]))
+        # over-relaxation (Boyd et al., 2011, 3.4.3): x^ = alpha x + (1 - alpha) z_prev
+        zp = (z_prev_vm[b], z_prev_va[b])
+        rel = [(alpha * v + (1 - alpha) * zp[0], alpha * a + (1 - alpha) * zp[1]) for v, a in vals]
+        zv = float(np.mean([v for v, _ in rel]))
+        za = float(np.mean([a for _, a in rel]))
         state.z_vm[b], state.z_va[b] = zv, za
-        state.lam_vm[b] += state.rho * (mine[b][0] - zv)
-        state.lam_va[b] += state.rho * (mine[b][1] - za)
+        state.lam_vm[b] += state.rho * (rel[0][0] - zv)
+        state.lam_va[b] += state.rho * (rel[0][1] - za)
         primal = max(primal, max(abs(v - zv) for v, _ in vals), max(abs(a - za) for _, a in vals))
         dual = max(dual, state.rho * abs(zv - z_prev_vm[b]), state.rho * abs(za - z_prev_va[b]))
     driver = primal if global_spread is None else global_spread
-    if driver > 0.9 * state.last_primal:
+    state.history.append(driver)
+    if len(state.history) > STALL_ROUNDS and driver > 0.9 * state.history[-STALL_ROUNDS - 1]:
         state.rho = min(2.0 * state.rho, RHO_MAX)
-    state.last_primal = driver
+        state.history.clear()
     return primal, dual

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from voltzone.agents.zone_agent import AgentSettings, ZoneAgent
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings, ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.devices import case_device_set, with_free_q
@@ -36,7 +36,7 @@ class AgentConfig:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
-    max_rounds: int = 60
+    max_rounds: int = DEFAULT_MAX_ROUNDS
     devices: str | None = None
     weights: str | None = None
     net_faults: str = ""

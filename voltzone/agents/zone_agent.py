@@ -49,6 +49,7 @@ from voltzone.grid.network import Network
 from voltzone.zones.model import Zoning
 
 METHODS = ("independent", "exchange")
+DEFAULT_MAX_ROUNDS = 600
 _DEBUG = bool(os.environ.get("VOLTZONE_DEBUG"))
 
 
@@ -57,10 +58,10 @@ class AgentSettings:
     method: str = "exchange"
     tol_vm_pu: float = 1e-4
     tol_va_rad: float = 1e-4
-    max_rounds: int = 60
-    relax_rounds: int = 30
+    max_rounds: int = DEFAULT_MAX_ROUNDS
+    relax_rounds: int = 300
     """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
-    relax_tol: float = 1e-3
+    relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
     """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
@@ -68,6 +69,12 @@ class AgentSettings:
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     rho0: float = RHO0
     """initial consensus penalty (see voltzone.agents.coordination)"""
+    alpha: float = 1.6
+    """over-relaxation of the consensus update (1: plain ADMM); 1.6 took 30-45 % fewer rounds"""
+    overlap: int = 0
+    """rings of neighbouring buses a zone models with their power balance and devices (0: none)"""
+    integer_rho: float | None = None
+    """consensus penalty during the integer rounds (None: the current one)"""
     heartbeat_s: float = 0.5
     """period of the application heartbeat (s)"""
     heartbeat_timeout_s: float = 10.0
@@ -90,11 +97,27 @@ class AgentSettings:
         return max(1, min(self.relax_rounds, self.max_rounds // 2))
 
 
-def shared_buses(zone, net: Network) -> list[int]:
-    """The buses zone ``zone`` shares with its neighbours: its boundary buses and its ends of tie lines."""
-    ties = set(zone.tie_lines)
-    border = {b for br in net.in_service_branches if br.id in ties for b in (br.from_bus, br.to_bus)}
-    return sorted(border | set(zone.boundary_buses))
+def region(zone, net: Network, overlap: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The buses a zone models with their power balance (its own plus ``overlap`` rings of neighbours)
+    and the ring beyond them, whose voltages it models without their balance (bus ids)."""
+    adj: dict[int, set[int]] = {}
+    for br in net.in_service_branches:
+        adj.setdefault(br.from_bus, set()).add(br.to_bus)
+        adj.setdefault(br.to_bus, set()).add(br.from_bus)
+    inside = set(zone.buses)
+    for _ in range(overlap):
+        inside |= {n for b in inside for n in adj.get(b, ())}
+    ring = {n for b in inside for n in adj.get(b, ())} - inside
+    return tuple(sorted(inside)), tuple(sorted(ring))
+
+
+def shared_buses(zoning: Zoning, net: Network, overlap: int = 0) -> dict[int, list[int]]:
+    """Per zone, the buses it models that another zone models too (its copies to agree on).
+
+    Without overlap: its boundary buses and its ends of tie lines.
+    """
+    scopes = {z.id: set().union(*region(z, net, overlap)) for z in zoning.zones}
+    return {z: sorted(sc & set().union(*(o for w, o in scopes.items() if w != z))) for z, sc in scopes.items()}
 
 
 class ZoneAgent:
@@ -129,12 +152,13 @@ class ZoneAgent:
     def _build(self, net: Network) -> None:
         """The zone model on ``net`` (rebuilt when a line trips)."""
         self.net = net
-        scope = F.Scope(owned=self.zone.buses, boundary=self.zone.boundary_buses)
+        self.inside, self.ring = region(self.zone, net, self.settings.overlap)
+        scope = F.Scope(owned=self.inside, boundary=self.ring)
         self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
                                             name=f"zone{self.zone.id}")
         self.model = self.controller.model
         self.warm = False
-        self.shared_of = {z.id: shared_buses(z, net) for z in self.zoning.zones}
+        self.shared_of = shared_buses(self.zoning, net, self.settings.overlap)
         self.shared = self.shared_of[self.zone.id]
         if self.settings.method == "exchange":
             idx = net.bus_index
@@ -295,8 +319,7 @@ class ZoneAgent:
             z: {b: (vm[b], va[b]) for b in buses} for z, buses in self.shared_of.items()}
         self.last_mismatch = float("nan")
         if self.settings.method == "independent":
-            F.set_boundary(self.model, {b: vm[b] for b in self.zone.boundary_buses},
-                           {b: va[b] for b in self.zone.boundary_buses})
+            F.set_boundary(self.model, {b: vm[b] for b in self.ring}, {b: va[b] for b in self.ring})
         else:
             self.cons = ConsensusState(self.shared, {b: vm[b] for b in self.shared}, {b: va[b] for b in self.shared},
                                        dict.fromkeys(self.shared, 0.0), dict.fromkeys(self.shared, 0.0),
@@ -304,7 +327,7 @@ class ZoneAgent:
             idx = self.net.bus_index
             # start from the measured state: the shared buses always, every bus of the zone when this
             # model has not solved a step yet (a restarted agent, a rebuilt model)
-            for b in self.shared if self.warm else (*self.zone.buses, *self.zone.boundary_buses):
+            for b in self.shared if self.warm else (*self.inside, *self.ring):
                 self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
                 self.model.va[idx[b]].set_value(va[b], skip_validation=True)
             self.warm = True
@@ -330,6 +353,8 @@ class ZoneAgent:
         self.phase_round += 1
         if self.settings.method == "exchange":
             load_consensus(m, self.cons)
+            if self.phase == "integer" and self.settings.integer_rho is not None:
+                F.hold(m.rho, self.settings.integer_rho)
         limit = self._limit()
         if self.phase == "relax":
             solve(m, self.options, limit, "ipopt")  # on failure the last point stays
@@ -385,12 +410,12 @@ class ZoneAgent:
         # every zone sees the same messages of a round, so every zone computes the same spread and
         # takes the same decisions (phase change, stop)
         pv, pa = spread(list(states.values()))
-        self.residual, _ = update(self.cons, self.mine, others)
+        self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
         mismatch = max(pv, pa)
         self.last_mismatch = mismatch
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
-                  f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}", file=sys.stderr)
+                  f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
         if self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
                 self.phase, self.phase_round = "integer", 0
@@ -416,8 +441,9 @@ class ZoneAgent:
         """Publish this zone's decision: the best found so far, or (nothing safe) the previous steps held."""
         d = self.decision
         m = self.model
-        banks = [b.bus for b in m._devices.banks]
-        svcs = [sv.bus for sv in m._devices.svcs]
+        own = set(self.zone.buses)  # with overlap the model also holds the neighbours' devices
+        banks = [b.bus for b in m._devices.banks if b.bus in own]
+        svcs = [sv.bus for sv in m._devices.svcs if sv.bus in own]
         full_pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
         svc_pos = {sv.bus: k for k, sv in enumerate(self.devices.svcs)}
         if d is None:
@@ -428,7 +454,7 @@ class ZoneAgent:
             steps = {b: int(d.bank_steps[full_pos[b]]) for b in banks}
             svc = {b: float(d.svc_mvar[svc_pos[b]]) for b in svcs}
             setp = {b: float(d.svc_setpoint_pu[svc_pos[b]]) for b in svcs} if d.svc_setpoint_pu is not None else {}
-            pfree = {b: float(v) for b, v in (d.p_free_mw or {}).items()}
+            pfree = {b: float(v) for b, v in (d.p_free_mw or {}).items() if b in own}
             vm = {b: float(v) for b, v in (d.predicted_vm or {}).items() if b in self.zone.buses}
             status, obj = str(d.status), float(d.objective if d.objective is not None else float("nan"))
             if late and status == "optimal":

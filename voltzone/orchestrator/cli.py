@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
@@ -441,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated: centralized, independent, exchange, rule, relax-round, none")
     p.add_argument("--transport", default="inprocess", choices=["inprocess", "zenoh"],
                    help="zone agents in this process, or one process each over Zenoh on 127.0.0.1")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("agents", help="launch one zone agent process per zone (each its own Zenoh peer)")
@@ -450,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, help="run id shared with the orchestrator")
     p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
     p.add_argument("--endpoint", action="append", help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
     p.add_argument("--devices")
     p.set_defaults(func=cmd_agents)
 
@@ -463,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--zenoh-config", help="a full Zenoh JSON5 config (routers, TLS, authentication)")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=60)
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
     p.add_argument("--devices")
     p.add_argument("--weights")
     p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period (s)")

@@ -10,7 +10,7 @@ import uuid
 from pathlib import Path
 
 from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
-from voltzone.agents.zone_agent import AgentSettings
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.errors import InputError
 from voltzone.orchestrator.atomic import atomic_dir
@@ -66,7 +66,7 @@ def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg:
 
 
 def compare(cfg: RunConfig, prep: Prepared, methods: list[str], k: int, transport: str = "inprocess",
-            max_rounds: int = 60) -> dict:
+            max_rounds: int = DEFAULT_MAX_ROUNDS) -> dict:
     for m in methods:
         if m not in METHODS:
             raise InputError("--methods", "methods", m, f"known: {', '.join(METHODS)}")
