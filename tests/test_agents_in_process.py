@@ -59,3 +59,53 @@ def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
     full = {b.bus: int(n) for b, n in zip(prep.devices.banks, prev, strict=True)}
     for k, bank in enumerate(c.model._devices.banks):
         assert c.model.q_prev[k].value == full[bank.bus] * bank.step_mvar / prep.devices.s_base_mva
+
+
+def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
+    """With one ring of overlap a zone models its neighbours' devices, but decides only its own."""
+    from voltzone.agents.zone_agent import AgentSettings, region, shared_buses
+
+    prep, zoning = setup
+    net = prep.case.network
+    for z in zoning.zones:
+        inside, ring = region(z, net, 1)
+        assert set(z.buses) | set(z.boundary_buses) <= set(inside) and not set(inside) & set(ring)
+    assert shared_buses(zoning, net, 0) == {z.id: sorted({b for br in net.in_service_branches if br.id in z.tie_lines
+                                                          for b in (br.from_bus, br.to_bus)} | set(z.boundary_buses))
+                                            for z in zoning.zones}
+    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
+                      AgentSettings(overlap=1))
+    try:
+        records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections[:1], progress=False)
+    finally:
+        ctrl.close()
+    assert records[0].plant_ok and records[0].extra["missing_zones"] == []
+    assert records[0].extra["mismatch"] <= 1e-4
+
+
+def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> None:
+    """south_norway16 heavy, 3 zones, 12 steps: the issue's acceptance, measured against centralized.
+
+    Every step ends with the boundary copies within 1e-4 and no plant violation above 0.1 kV.
+    The objective gap is a regression guard (measured median 5.7 %, 3 of 12 steps within 1 %),
+    not the 1 % the design aims at; see docs/decentralized.md.
+    """
+    import statistics
+
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+
+    prep = prepare(RunConfig(profile="heavy", steps=12, progress=False))
+    net = prep.case.network
+    cen = simulate(net, prep.devices, prep.weights, make_controller("centralized", prep), prep.injections, False)
+    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning_of(prep, 3), "exchange")
+    try:
+        exc = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    finally:
+        ctrl.close()
+    gaps = []
+    for rc, re in zip(cen, exc, strict=True):
+        assert re.plant_ok and re.extra["mismatch"] <= 1e-4 + 1e-9, (re.step, re.extra["mismatch"])
+        assert re.max_violation_kv <= 0.1, (re.step, re.max_violation_kv)
+        gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
+    print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
+    assert statistics.median(gaps) <= 10.0

@@ -77,6 +77,8 @@ class AgentSettings:
     """consensus penalty during the integer rounds (None: the current one)"""
     heartbeat_s: float = 0.5
     """period of the application heartbeat (s)"""
+    resend_s: float = 0.05
+    """while waiting for the other zones' messages of a round, the zone's own is repeated this often (s)"""
     heartbeat_timeout_s: float = 10.0
     """a zone not heard from for this long is silent for the rest of the step (s)"""
     decision_repeats: int = 3
@@ -147,6 +149,7 @@ class ZoneAgent:
         self._resend: dict | None = None
         self._boundary: tuple[tuple[int, int], dict] | None = None
         self._resend_left = 0
+        self._sent_at = 0.0
         self._beating = threading.Event()
 
     def _build(self, net: Network) -> None:
@@ -218,16 +221,23 @@ class ZoneAgent:
         It runs beside the solver, so a long solve does not look like a dead agent; a stopped or
         frozen process stops it (while its liveliness token can stay up until the lease ends).
         Until the next step it also repeats the last decision a few times, so one lost decision
-        message does not cost the zone its step.
+        message does not cost the zone its step, and while the zone waits for a round it repeats
+        its boundary message every ``resend_s``, so a lost one costs a round 50 ms, not a heartbeat.
         """
-        while not self._beating.wait(self.settings.heartbeat_s):
-            self._send("heartbeat", key(self.run, "zone", self.zone.id, "heartbeat"), {})
+        tick = min(self.settings.heartbeat_s, self.settings.resend_s)
+        next_beat = 0.0
+        while not self._beating.wait(tick):
+            now = time.monotonic()
+            if now >= next_beat:
+                self._send("heartbeat", key(self.run, "zone", self.zone.id, "heartbeat"), {})
+                next_beat = now + self.settings.heartbeat_s
+                with self._lock:
+                    again = self._resend if self._resend_left > 0 and self.state == "idle" else None
+                    self._resend_left -= again is not None
+                if again is not None:
+                    self._send("decision", key(self.run, "zone", self.zone.id, "decision"), again)
             with self._lock:
-                again = self._resend if self._resend_left > 0 and self.state == "idle" else None
-                self._resend_left -= again is not None
-                boundary = self._boundary if self.state == "wait" else None
-            if again is not None:
-                self._send("decision", key(self.run, "zone", self.zone.id, "decision"), again)
+                boundary = self._boundary if self.state == "wait" and now - self._sent_at >= tick else None
             if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
                 self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), boundary[1], boundary[0])
 
@@ -394,6 +404,7 @@ class ZoneAgent:
         self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
         with self._lock:
             self._boundary = ((self.step, self.round), payload)
+            self._sent_at = time.monotonic()
             self.state = "wait"
 
     def _end_round(self, got: dict[int, Message]) -> None:

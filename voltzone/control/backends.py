@@ -280,7 +280,11 @@ def _casadi_solve(
     if status in (Status.OPTIMAL, Status.INTERRUPTED):
         for var, val, disc in zip(sess.variables, xs, sess.discrete, strict=True):
             var.set_value(float(round(val)) if disc and not relaxed else float(val), skip_validation=True)
-        objective = float(pyo.value(model.objective))
+        # casadi's f is the NL objective at xs; with integers rounded, evaluate it at the rounded point
+        exact = relaxed or sum(sess.discrete) == len(fixed or ())  # nothing was rounded
+        objective = float(out["f"]) if exact else float(pyo.value(model.objective))
+        if os.environ.get("VOLTZONE_CHECK_F"):
+            assert abs(objective - float(pyo.value(model.objective))) <= 1e-7 * max(1.0, abs(objective)), objective
     nodes = bound = None
     text = log[0] if log else ""
     if plugin == "bonmin":

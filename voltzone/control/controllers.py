@@ -187,7 +187,7 @@ class OptimalController:
                             message: str | None = None, extra_seconds: float = 0.0) -> Decision:
         """The decision held in the model's variables after a successful solve."""
         m = self.model
-        sol = F.extract(m)
+        sol = F.extract(m, res.objective)
         return Decision(
             bank_steps=self._full_steps(sol.bank_steps, inp.prev_steps),
             svc_mvar=self._full_svc(sol.svc_mvar, inp.prev_svc_mvar),
@@ -195,7 +195,7 @@ class OptimalController:
             p_free_mw=sol.p_free_mw,
             predicted_vm=sol.vm_pu,
             svc_setpoint_pu=self._setpoints(sol.vm_pu, inp),
-            objective=float(pyo.value(m.objective)),
+            objective=sol.objective,
             bound=res.bound,
             seconds=res.seconds + extra_seconds,
             overhead_seconds=res.overhead_seconds,
@@ -258,7 +258,7 @@ class RelaxRoundController(OptimalController):
         res = solve(m, opts, limit, "ipopt", fixed_steps=self._rounded())
         if not res.has_solution:
             return _hold(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
-        sol = F.extract(m)
+        sol = F.extract(m, res.objective)
         return Decision(
             bank_steps=sol.bank_steps,
             svc_mvar=sol.svc_mvar,
@@ -266,7 +266,7 @@ class RelaxRoundController(OptimalController):
             p_free_mw=sol.p_free_mw,
             predicted_vm=sol.vm_pu,
             svc_setpoint_pu=self._setpoints(sol.vm_pu, inp),
-            objective=float(pyo.value(m.objective)),
+            objective=sol.objective,
             seconds=relaxed.seconds + res.seconds,
             overhead_seconds=relaxed.overhead_seconds + res.overhead_seconds,
             message=f"relaxed objective {relaxed.objective:.6g}",

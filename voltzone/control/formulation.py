@@ -354,7 +354,8 @@ def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float
         hold(m.va[idx[bus]], a)
 
 
-def extract(m: pyo.ConcreteModel) -> ModelSolution:
+def extract(m: pyo.ConcreteModel, objective: float | None = None) -> ModelSolution:
+    """The solution held in the model's variables; ``objective`` if the solver reported it."""
     net: Network = m._net
     base = net.base_mva
     steps = np.array([int(round(pyo.value(m.n[k]))) for k in m.K], dtype=int)
@@ -367,7 +368,7 @@ def extract(m: pyo.ConcreteModel) -> ModelSolution:
         p_free_mw=p_free,
         vm_pu={int(ids[i]): float(pyo.value(m.vm[i])) for i in m.BUS},
         va_rad={int(ids[i]): float(pyo.value(m.va[i])) for i in m.BUS},
-        objective=float(pyo.value(m.objective)),
+        objective=float(pyo.value(m.objective)) if objective is None else objective,
     )
 
 
