@@ -29,8 +29,8 @@ RHO0 = 1e3
 with 1e5-1e6 the copies agree within a few rounds, but at a point far from the optimum (the
 multipliers have not converged: with central's bank steps given, the SVCs ended 150 % dearer);
 1e3 converges to within 1 % of the centralized continuous optimum in about 200 rounds."""
-RHO_MAX = 1e4
-STALL_ROUNDS = 30
+RHO_MAX = 1e6
+STALL_ROUNDS = 20
 """rounds over which the primal residual must shrink by 10 %, or rho doubles"""
 
 

@@ -278,6 +278,7 @@ class ZoneAgent:
                 continue
             self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
         if self.state in ("solve", "wait") and self.clock() > self.deadline:
+            self._settle()
             self._publish_decision(rounds=self.round, mismatch=self.last_mismatch, late=True)
             return True
         if self.state == "solve":
@@ -350,6 +351,7 @@ class ZoneAgent:
         self.last_steps: np.ndarray | None = None
         self.frozen: np.ndarray | None = None
         self.decision = None
+        self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
         self.state = "solve"
         self.round = 1
 
@@ -424,6 +426,8 @@ class ZoneAgent:
         self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
         mismatch = max(pv, pa)
         self.last_mismatch = mismatch
+        if self.phase != "relax" and self.decision is not None and mismatch < self.most_agreed[0]:
+            self.most_agreed = (mismatch, self.decision)
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
@@ -442,11 +446,18 @@ class ZoneAgent:
                 self._publish_decision(rounds=self.round, mismatch=mismatch)
                 return
         if self.round >= s.max_rounds:
+            self._settle()
             self._publish_decision(rounds=self.round, mismatch=mismatch)
             return
         self.inbox.pop((self.step, self.round), None)
         self.round += 1
         self.state = "solve"
+
+    def _settle(self) -> None:
+        """Out of rounds or time without agreement: the decision of the round with the smallest spread
+        (every zone saw the same spreads, so the zones' decisions come from the same round)."""
+        if self.most_agreed[1] is not None:
+            self.decision = self.most_agreed[1]
 
     def _publish_decision(self, rounds: int, mismatch: float, late: bool = False) -> None:
         """Publish this zone's decision: the best found so far, or (nothing safe) the previous steps held."""
@@ -463,7 +474,9 @@ class ZoneAgent:
             setp, pfree, vm, status, obj = {}, {}, {}, "error", float("nan")
         else:
             steps = {b: int(d.bank_steps[full_pos[b]]) for b in banks}
-            svc = {b: float(d.svc_mvar[svc_pos[b]]) for b in svcs}
+            lim = {sv.bus: (sv.min_mvar, sv.max_mvar) for sv in self.devices.svcs}
+            # the solver may end a hair outside a bound (Ipopt relaxes them by 1e-8): publish within them
+            svc = {b: float(np.clip(d.svc_mvar[svc_pos[b]], *lim[b])) for b in svcs}
             setp = {b: float(d.svc_setpoint_pu[svc_pos[b]]) for b in svcs} if d.svc_setpoint_pu is not None else {}
             pfree = {b: float(v) for b, v in (d.p_free_mw or {}).items() if b in own}
             vm = {b: float(v) for b, v in (d.predicted_vm or {}).items() if b in self.zone.buses}

@@ -96,7 +96,7 @@ class DecentralizedController:
         if not all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
                    for b, n in p["bank_steps"].items()):
             return False
-        if not all(svcs[b].min_mvar - 1e-6 <= q <= svcs[b].max_mvar + 1e-6 for b, q in p["svc_mvar"].items()):
+        if not all(svcs[b].min_mvar - 1e-3 <= q <= svcs[b].max_mvar + 1e-3 for b, q in p["svc_mvar"].items()):
             return False
         return set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
 
@@ -156,8 +156,9 @@ class DecentralizedController:
                 self.last_seen[m.sender] = now
                 if self._valid_decision(m):
                     got[m.sender] = m
-                else:
+                else:  # a zone that answers out of range is taken over for this step, not waited for
                     self.guard.rejected["content"] += 1
+                    lost.add(m.sender)
             alive = self.alive.names()
             lost.update(z for z in zones - set(got) if self._lost(z, now, alive))
             return set(got) | lost >= zones or now > deadline
@@ -213,7 +214,7 @@ class DecentralizedController:
             p_free = {}  # a silent zone's free-P bus: the plant shares the balance (as its frequency control would)
         safety = None
         if degraded or unconverged:
-            steps, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free)
+            steps, setp, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free)
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
         return Decision(
             bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None,
@@ -267,21 +268,22 @@ class DecentralizedController:
         return float(np.sum(out**2)), pf.vm_pu
 
     def _safety_check(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
-                      p_free: dict[int, float]) -> tuple[np.ndarray, dict[int, float], str | None]:
+                      p_free: dict[int, float]) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None]:
         """A degraded or unconverged step is checked in the grid model before it is applied.
 
         Candidates: the assembled decision; the local automatics' out-of-band corrections on top of
-        it; the previous steps with the automatics' corrections (the plant sharing the balance).
-        The one with the least violation wins (the assembled decision on ties).  Returns the steps,
-        the free-P dispatch and which candidate was taken (None: the assembled decision)."""
-        def corrected(start: np.ndarray, pf_: dict[int, float]) -> tuple[float, np.ndarray]:
+        it; the previous steps with the automatics' corrections (the plant sharing the balance), with
+        the decided and with the previous SVC set points.  The one with the least violation wins (the
+        assembled decision on ties).  Returns the steps, the SVC set points, the free-P dispatch and
+        which candidate was taken (None: the assembled decision)."""
+        def corrected(start: np.ndarray, pf_: dict[int, float], sp: np.ndarray) -> tuple[float, np.ndarray]:
             cur = start
-            score, vm = self._violation(inp, cur, svc, setp, pf_)
+            score, vm = self._violation(inp, cur, svc, sp, pf_)
             for _ in range(self.rule.settings.max_rounds):
                 if vm is None or score == 0.0:  # no flow solution: nothing to measure, nothing to correct
                     break
                 new = self.rule.react(cur, vm, release=False)
-                new_score, new_vm = self._violation(inp, new, svc, setp, pf_)
+                new_score, new_vm = self._violation(inp, new, svc, sp, pf_)
                 if np.array_equal(new, cur) or new_score >= score:
                     break
                 cur, score, vm = new, new_score, new_vm
@@ -289,15 +291,17 @@ class DecentralizedController:
 
         base, _ = self._violation(inp, steps, svc, setp, p_free)
         if base == 0.0:
-            return steps, p_free, None
-        best = (base, steps, p_free, None)
-        s1, c1 = corrected(steps, p_free)
-        if s1 < best[0]:
-            best = (s1, c1, p_free, "automatics on the decision")
-        s2, c2 = corrected(inp.prev_steps.copy(), {})
-        if s2 < best[0]:
-            best = (s2, c2, {}, "automatics on the previous steps")
-        return best[1], best[2], best[3]
+            return steps, setp, p_free, None
+        best = (base, steps, setp, p_free, None)
+        held = inp.prev_svc_setpoint_pu if inp.prev_svc_setpoint_pu is not None else setp
+        prev = inp.prev_steps.copy()
+        for start, sp, pf_, name in ((steps, setp, p_free, "automatics on the decision"),
+                                     (prev, setp, {}, "automatics on the previous steps"),
+                                     (prev, held, {}, "automatics on the previous steps and set points")):
+            score, cur = corrected(start, pf_, sp)
+            if score < best[0]:
+                best = (score, cur, sp, pf_, name)
+        return best[1], best[2], best[3], best[4]
 
     def wait_for_agents(self, timeout_s: float = 60.0) -> None:
         """Block until every zone agent's liveliness token is visible (publications before are lost)."""

@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.scenarios import MonteCarloRules, scenario
 from voltzone.orchestrator.atomic import atomic_file
@@ -121,7 +122,7 @@ def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
         spec = MODELS[model]
         run = RunConfig(case=cfg.case, profile=None, devices=spec.devices, no_svc=spec.no_svc, progress=False)
         zoning = zoning_of(prep, cfg.zones) if spec.method in DECENTRALIZED else None
-        records = run_method(spec.method, prep, zoning, "inprocess", run, 60)
+        records = run_method(spec.method, prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS)
         result["records"] = [r.to_json() for r in records]
         result["scenario_mw"] = [[None if v != v else float(v) for v in row] for row in mw]
     except VoltzoneError as exc:
