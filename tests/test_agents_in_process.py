@@ -87,8 +87,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     """south_norway16 heavy, 3 zones, 12 steps: the issue's acceptance, measured against centralized.
 
     Every step ends with the boundary copies within 1e-4 and no plant violation above 0.1 kV.
-    The objective gap is a regression guard (measured: the day 4.4 % above centralized, median step 4.4 %, 2 of 12 steps within 1 %),
-    not the 1 % the design aims at; see docs/decentralized.md.
+    The objective gap is a regression guard (measured: the day 4.4 % above centralized, median
+    step 4.4 %, 2 of 12 steps within 1 %), not the 1 % the design aims at; see docs/decentralized.md.
     """
     import statistics
 

@@ -21,7 +21,7 @@ from voltzone.orchestrator.fault_campaign import campaign
 from voltzone.orchestrator.supervisor import SuperviseConfig, parse_fault
 
 SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
-         "partition:0@2-3", "solver-timeout:1@3", "line-out:2@3", "kill-orchestrator@3"]
+         "partition:0@2-3", "solver-timeout:1@3", "line-out:5@3", "line-out:2@3", "kill-orchestrator@3"]
 DEADLINE_S = 30.0
 
 
@@ -34,13 +34,15 @@ def fault_table(tmp_path_factory):
 
 
 KNOWN_SHORT = {
-    "kill:1@2": "the restarted agent's first step does not converge (spread 7.5e-3 after 60 rounds) and leaves "
-                "bus 9 about 5 kV low",
-    "line-out:2@3": "exchange does not converge on the tripped grid (spread 1.4e-2) and the plant collapses "
-                    "where centralized holds",
+    # line 1-16 carries bus 1's 1460 MW load: without it the heavy day is near voltage collapse for
+    # every model (centralized: 28 bus-steps above 0.1 kV); a meshed line (5: 4-5) is survived cleanly
+    "line-out:2@3": "exchange does not agree on the tripped grid (spread 4e-3 and 0.25 after 600 rounds); "
+                    "the safety check's automatics keep step 3 standing (65 kV), step 4 collapses: 31 "
+                    "bus-steps above 0.1 kV where centralized has 28",
 }
 
 
+@pytest.mark.timeout(1800)  # the first one runs the whole campaign (about 9 min on 2 cores)
 @pytest.mark.parametrize("spec", ["none", *SPECS])
 def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, spec, request):
     out, result = fault_table

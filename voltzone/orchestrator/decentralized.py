@@ -280,11 +280,13 @@ class DecentralizedController:
             cur = start
             score, vm = self._violation(inp, cur, svc, sp, pf_)
             for _ in range(self.rule.settings.max_rounds):
-                if vm is None or score == 0.0:  # no flow solution: nothing to measure, nothing to correct
+                if score == 0.0:
                     break
+                # no flow solution: the voltages have collapsed, and undervoltage automatics step
+                # every bank towards capacitive until the grid holds again
                 new = self.rule.react(cur, vm, release=False)
                 new_score, new_vm = self._violation(inp, new, svc, sp, pf_)
-                if np.array_equal(new, cur) or new_score >= score:
+                if np.array_equal(new, cur) or (vm is not None and new_score >= score):
                     break
                 cur, score, vm = new, new_score, new_vm
             return score, cur
