@@ -33,6 +33,11 @@ def test_round_trip(kind: str) -> None:
     assert decode(encode(msg)) == msg
 
 
+def test_round_trip_with_the_optional_curvature() -> None:
+    msg = Message("boundary", "run1", 3, 2, 1, 17, {**EXAMPLES["boundary"], "curvature": [4.0, 1.0, 1.0, 3.0]})
+    assert decode(encode(msg)) == msg
+
+
 def _raw(**changes) -> bytes:
     base = {"v": 1, "kind": "boundary", "run": "r", "step": 0, "round": 1, "sender": 0, "seq": 1,
             "payload": EXAMPLES["boundary"]}
@@ -53,6 +58,9 @@ def _raw(**changes) -> bytes:
     (encode(Message("step", "r", 0, 0, -1, 1, EXAMPLES["step"]))[:-7], "checksum"),
     (seal(b"\x92\x01\x02"), "not a map"),
     (_raw(payload={**EXAMPLES["boundary"], "va": {3: float("inf")}}), "boundary: va must map bus ids to numbers"),
+    (_raw(payload={**EXAMPLES["boundary"], "curvature": [1.0, float("nan")]}),
+     "boundary: curvature holds a non-number"),
+    (_raw(payload={**EXAMPLES["boundary"], "curvature": {3: 1.0}}), "boundary: type of curvature"),
 ])
 def test_malformed_messages_are_rejected_and_counted(data: bytes, reason: str) -> None:
     before = sum(REJECTED.values())

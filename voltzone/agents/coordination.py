@@ -46,16 +46,30 @@ class ConsensusState:
     """primal residuals since rho last changed"""
 
 
-def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int]) -> None:
-    """Declare the consensus targets, multipliers and penalty (held variables) and the objective term."""
+def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curvature: bool = False) -> None:
+    """Declare the consensus targets, multipliers and penalty (held variables) and the objective term.
+
+    The penalty is 1/2 d' Q d over the deviations d = x - z of the shared copies, ordered
+    [V of the shared buses, theta of the shared buses].  In the ADMM rounds Q = rho I; with
+    ``curvature`` Q is a full matrix (held variables), so the integer round can put the
+    neighbours' curvature there (:func:`load_curvature`).
+    """
     m.SH = pyo.Set(initialize=shared_positions, ordered=True)
     for name in ("z_vm", "z_va", "l_vm", "l_va"):
         setattr(m, name, pyo.Var(m.SH, initialize=0.0, bounds=(0.0, 0.0)))
     m.rho = pyo.Var(initialize=RHO0, bounds=(RHO0, RHO0))
-    m.coordination.set_value(
-        sum(m.l_vm[i] * (m.vm[i] - m.z_vm[i]) + 0.5 * m.rho * (m.vm[i] - m.z_vm[i]) ** 2
-            + m.l_va[i] * (m.va[i] - m.z_va[i]) + 0.5 * m.rho * (m.va[i] - m.z_va[i]) ** 2 for i in m.SH)
-    )
+    dev = [m.vm[i] - m.z_vm[i] for i in m.SH] + [m.va[i] - m.z_va[i] for i in m.SH]
+    linear = sum(m.l_vm[i] * (m.vm[i] - m.z_vm[i]) + m.l_va[i] * (m.va[i] - m.z_va[i]) for i in m.SH)
+    if curvature:
+        n = len(dev)
+        m.QP = pyo.Set(initialize=[(a, b) for a in range(n) for b in range(a + 1, n)], dimen=2, ordered=True)
+        m.q_diag = pyo.Var(range(n), initialize=RHO0, bounds=(RHO0, RHO0))
+        m.q_off = pyo.Var(m.QP, initialize=0.0, bounds=(0.0, 0.0))
+        quad = sum(0.5 * m.q_diag[a] * dev[a] ** 2 for a in range(n)) + sum(
+            m.q_off[a, b] * dev[a] * dev[b] for a, b in m.QP)
+    else:
+        quad = sum(0.5 * m.rho * d**2 for d in dev)
+    m.coordination.set_value(linear + quad)
     m._structure_version += 1
 
 
@@ -69,6 +83,7 @@ def free_boundary(m: pyo.ConcreteModel) -> None:
 
 
 def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
+    """Targets, multipliers and the penalty rho I of the ADMM rounds."""
     idx = m._net.bus_index
     for b in state.shared:
         i = idx[b]
@@ -77,6 +92,37 @@ def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
         hold(m.l_vm[i], state.lam_vm[b])
         hold(m.l_va[i], state.lam_va[b])
     hold(m.rho, state.rho)
+    if hasattr(m, "q_diag"):
+        for a in m.q_diag:
+            hold(m.q_diag[a], state.rho)
+        for ab in m.QP:
+            hold(m.q_off[ab], 0.0)
+
+
+def load_curvature(m: pyo.ConcreteModel, q: np.ndarray) -> None:
+    """Put the matrix ``q`` (symmetric, in the order of :func:`add_consensus_terms`) in the penalty."""
+    for a in m.q_diag:
+        hold(m.q_diag[a], float(q[a, a]))
+    for a, b in m.QP:
+        hold(m.q_off[a, b], float(q[a, b]))
+
+
+def shared_variables(m: pyo.ConcreteModel) -> list:
+    """The model's shared copies in the order of the penalty: V of the shared buses, then theta."""
+    return [m.vm[i] for i in m.SH] + [m.va[i] for i in m.SH]
+
+
+def target_variables(m: pyo.ConcreteModel) -> list:
+    """The targets z of the shared copies, in the order of :func:`shared_variables`."""
+    return [m.z_vm[i] for i in m.SH] + [m.z_va[i] for i in m.SH]
+
+
+def coordination_variables(m: pyo.ConcreteModel) -> list:
+    """The held variables of the consensus term (targets, multipliers, penalty)."""
+    out = [m.rho] + [v[i] for v in (m.z_vm, m.z_va, m.l_vm, m.l_va) for i in m.SH]
+    if hasattr(m, "q_diag"):
+        out += [m.q_diag[a] for a in m.q_diag] + [m.q_off[ab] for ab in m.QP]
+    return out
 
 
 def spread(states: list[dict[int, tuple[float, float]]]) -> tuple[float, float]:
@@ -128,3 +174,35 @@ def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
         state.rho = min(2.0 * state.rho, RHO_MAX)
         state.history.clear()
     return primal, dual
+
+
+CURVATURE_RHO = 1e6
+"""penalty of the solves that measure a zone's curvature (see voltzone.control.backends.value_curvature)"""
+CURVATURE_FLOOR = 1.0
+"""smallest eigenvalue kept in the integer round's penalty (objective units per pu^2 or rad^2)"""
+
+
+def combined_curvature(shared: list[int], shared_of: dict[int, list[int]], theirs: dict[int, np.ndarray | None],
+                       rho: float) -> np.ndarray:
+    """The integer round's penalty matrix of a zone: the sum of its neighbours' value-function
+    Hessians, each restricted to the shared buses the zone models too.
+
+    ``theirs``: zone -> its Hessian over its own shared copies (order of :func:`add_consensus_terms`
+    with ``shared_of[zone]``), or None (not received: rho on those copies).  Made positive definite
+    by clipping its eigenvalues to [CURVATURE_FLOOR, RHO_MAX], so the zonal MINLP stays bounded.
+    """
+    n = len(shared)
+    pos = {b: a for a, b in enumerate(shared)}
+    q = np.zeros((2 * n, 2 * n))
+    for z, h in theirs.items():
+        their = shared_of.get(z, [])
+        common = [b for b in their if b in pos]
+        mine = [pos[b] for b in common] + [n + pos[b] for b in common]
+        if h is None:
+            q[mine, mine] += rho
+            continue
+        tpos = {b: a for a, b in enumerate(their)}
+        idx = [tpos[b] for b in common] + [len(their) + tpos[b] for b in common]
+        q[np.ix_(mine, mine)] += h[np.ix_(idx, idx)]
+    w, v = np.linalg.eigh(0.5 * (q + q.T))
+    return (v * np.clip(w, CURVATURE_FLOOR, RHO_MAX)) @ v.T

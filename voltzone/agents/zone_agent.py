@@ -29,19 +29,25 @@ import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.agents.coordination import (
+    CURVATURE_RHO,
     RHO0,
     ConsensusState,
     add_consensus_terms,
+    combined_curvature,
+    coordination_variables,
     free_boundary,
     load_consensus,
+    load_curvature,
+    shared_variables,
     spread,
+    target_variables,
     update,
 )
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
-from voltzone.control.backends import Status, solve
+from voltzone.control.backends import Status, solve, value_curvature
 from voltzone.control.controllers import OptimalController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
@@ -49,6 +55,7 @@ from voltzone.grid.network import Network
 from voltzone.zones.model import Zoning
 
 METHODS = ("independent", "exchange")
+COUPLINGS = ("curvature", "penalty")
 DEFAULT_MAX_ROUNDS = 600
 _DEBUG = bool(os.environ.get("VOLTZONE_DEBUG"))
 
@@ -74,7 +81,13 @@ class AgentSettings:
     overlap: int = 0
     """rings of neighbouring buses a zone models with their power balance and devices (0: none)"""
     integer_rho: float | None = None
-    """consensus penalty during the integer rounds (None: the current one)"""
+    """consensus penalty during the integer rounds (None: the current one; ``penalty`` coupling only)"""
+    switch_envelope: bool = False
+    """zone models write the switching cost as its convex envelope over the integers (the same cost
+    at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
+    integer_coupling: str = "curvature"
+    """what a zone's integer round sees of its neighbours: ``curvature`` (their value functions' Hessians
+    in the shared voltages, exchanged in one extra round) or ``penalty`` (the ADMM penalty rho)"""
     heartbeat_s: float = 0.5
     """period of the application heartbeat (s)"""
     resend_s: float = 0.05
@@ -89,9 +102,11 @@ class AgentSettings:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
-        if self.max_rounds < self.integer_rounds + 3:
-            raise ValueError(f"max_rounds={self.max_rounds}: needs at least {self.integer_rounds + 3} "
-                             "(a relaxed, the integer and two polishing rounds)")
+        if self.integer_coupling not in COUPLINGS:
+            raise ValueError(f"unknown integer_coupling {self.integer_coupling!r}; known: {', '.join(COUPLINGS)}")
+        if self.max_rounds < self.integer_rounds + 4:
+            raise ValueError(f"max_rounds={self.max_rounds}: needs at least {self.integer_rounds + 4} "
+                             "(a relaxed, the curvature, the integer and two polishing rounds)")
 
     @property
     def relax_limit(self) -> int:
@@ -158,14 +173,16 @@ class ZoneAgent:
         self.inside, self.ring = region(self.zone, net, self.settings.overlap)
         scope = F.Scope(owned=self.inside, boundary=self.ring)
         self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
-                                            name=f"zone{self.zone.id}")
+                                            name=f"zone{self.zone.id}",
+                                            switch_envelope=self.settings.switch_envelope)
         self.model = self.controller.model
         self.warm = False
         self.shared_of = shared_buses(self.zoning, net, self.settings.overlap)
         self.shared = self.shared_of[self.zone.id]
         if self.settings.method == "exchange":
             idx = net.bus_index
-            add_consensus_terms(self.model, [idx[b] for b in self.shared])
+            add_consensus_terms(self.model, [idx[b] for b in self.shared],
+                                curvature=self.settings.integer_coupling == "curvature")
             free_boundary(self.model)
 
     @property
@@ -347,10 +364,13 @@ class ZoneAgent:
         self.phase = "relax" if self.settings.method == "exchange" else "integer"
         self.phase_round = 0
         self.residual = float("inf")
+        self.dual_residual = float("inf")
         self.stable = 0
         self.last_steps: np.ndarray | None = None
         self.frozen: np.ndarray | None = None
         self.decision = None
+        self.my_curvature: np.ndarray | None = None
+        self.q_integer: np.ndarray | None = None
         self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
         self.state = "solve"
         self.round = 1
@@ -365,10 +385,14 @@ class ZoneAgent:
         self.phase_round += 1
         if self.settings.method == "exchange":
             load_consensus(m, self.cons)
-            if self.phase == "integer" and self.settings.integer_rho is not None:
+            if self.phase == "integer" and self.settings.integer_coupling == "curvature":
+                load_curvature(m, self.q_integer)
+            elif self.phase == "integer" and self.settings.integer_rho is not None:
                 F.hold(m.rho, self.settings.integer_rho)
         limit = self._limit()
-        if self.phase == "relax":
+        if self.phase == "curvature":
+            self._curvature(limit)
+        elif self.phase == "relax":
             solve(m, self.options, limit, "ipopt")  # on failure the last point stays
         elif self.phase == "integer":
             opts = self.options
@@ -386,9 +410,10 @@ class ZoneAgent:
             if r.has_solution:
                 self.decision = self.controller.decision_from_model(self.inp, r)
         steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
-        same = self.phase != "relax" and self.last_steps is not None and np.array_equal(steps, self.last_steps)
+        frozen_phase = self.phase in ("relax", "curvature")
+        same = not frozen_phase and self.last_steps is not None and np.array_equal(steps, self.last_steps)
         self.stable = self.stable + 1 if same else 0
-        self.last_steps = steps if self.phase != "relax" else None
+        self.last_steps = None if frozen_phase else steps
         if self.settings.method == "independent":
             self._publish_decision(rounds=1, mismatch=0.0)
             return
@@ -402,12 +427,35 @@ class ZoneAgent:
             "residual": self.residual if np.isfinite(self.residual) else 1e9,
             "stable": self.stable,
         }
+        if self.phase == "curvature" and self.my_curvature is not None:
+            payload["curvature"] = [float(x) for x in self.my_curvature.ravel()]
         self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), payload)
         self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
         with self._lock:
             self._boundary = ((self.step, self.round), payload)
             self._sent_at = time.monotonic()
             self.state = "wait"
+
+    def _curvature(self, limit: float) -> None:
+        """This zone's value function in its shared V and theta near the agreed point (its own
+        objective, bank steps held at the relaxed values): its Hessian, for the neighbours' integer round."""
+        m = self.model
+        load_consensus(m, dataclasses.replace(self.cons, rho=CURVATURE_RHO))
+        held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
+        self.my_curvature = value_curvature(m, self.options, limit, held, target_variables(m), shared_variables(m),
+                                            CURVATURE_RHO)
+        if _DEBUG:
+            diag = np.diag(self.my_curvature) if self.my_curvature is not None else np.zeros(0)
+            print(f"[zone agents] zone {self.zone.id} step {self.step} curvature diag "
+                  f"{np.array2string(diag, precision=1)}", file=sys.stderr)
+
+    def _their_curvature(self, msg: Message) -> np.ndarray | None:
+        """The sender's curvature matrix, if its message has one of the right size."""
+        flat = msg.payload.get("curvature")
+        n = 2 * len(self.shared_of.get(msg.sender, ()))
+        if not isinstance(flat, list) or len(flat) != n * n:
+            return None
+        return np.asarray(flat, dtype=float).reshape(n, n)
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
@@ -433,7 +481,12 @@ class ZoneAgent:
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
         if self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
-                self.phase, self.phase_round = "integer", 0
+                self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
+                self.phase_round = 0
+        elif self.phase == "curvature":
+            theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
+            self.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.cons.rho)
+            self.phase, self.phase_round = "integer", 0
         elif self.phase == "integer":
             if self.phase_round >= s.integer_rounds:
                 self.phase, self.phase_round = "polish", 0

@@ -12,7 +12,8 @@ Payload fields by kind:
   overrides of the solver time limit).
 * ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
   steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
-  steps have not changed).
+  steps have not changed); optional ``curvature`` (row-major Hessian of the zone's value function
+  in its shared V then theta, sent once per step before the integer round).
 * ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
   ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``, ``degraded``
   (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from).
@@ -48,6 +49,7 @@ _PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "heartbeat": {},
     "stop": {},
 }
+_OPTIONAL_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {"boundary": {"curvature": list}}
 
 
 class DecodeError(ValueError):
@@ -110,8 +112,11 @@ def decode(data: bytes) -> Message:
     if raw["kind"] not in KINDS:
         raise _reject(f"kind {raw['kind']!r}")
     payload = raw["payload"]
-    for name, kind in _PAYLOAD_FIELDS[raw["kind"]].items():
+    optional = _OPTIONAL_FIELDS.get(raw["kind"], {})
+    for name, kind in {**_PAYLOAD_FIELDS[raw["kind"]], **optional}.items():
         if name not in payload:
+            if name in optional:
+                continue
             raise _reject(f"{raw['kind']}: missing {name}")
         value = payload[name]
         if not isinstance(value, kind) or isinstance(value, bool):

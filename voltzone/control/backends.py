@@ -296,6 +296,81 @@ def _casadi_solve(
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret)
 
 
+def value_curvature(
+    model: pyo.ConcreteModel,
+    opts: SolverOptions,
+    time_limit_s: float,
+    held: list[tuple[pyo.Var, float]],
+    targets: list[pyo.Var],
+    copies: list[pyo.Var],
+    rho: float,
+) -> np.ndarray | None:
+    """Curvature of a model's optimal objective in the values its ``copies`` are pulled to.
+
+    The model's objective must hold the term rho/2 |copies - targets|^2 (plus anything linear),
+    with ``rho`` and the other step data held through ``held`` ((Pyomo variable, value) pairs).
+    Its optimal value as a function of the targets z is the Moreau envelope of the value function
+    V(s) of the copies s; its Hessian is E = rho (I - ds*/dz).  ds*/dz comes from the KKT system
+    of one continuous solve (Ipopt) with its active set: [H A'; A 0] [dx; dmu] = [0; e_z], H the
+    Hessian of the Lagrangian, A the active constraints and bounds.  Returned: the Hessian of V
+    itself, E (I - E / rho)^-1, through the eigenvalues of E, clipped below 0.99 rho (a copy that
+    cannot move gets 99 rho).  None if the solve fails or the KKT matrix is singular.
+    """
+    import casadi
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    sess, _ = _session(model)
+    lbx, ubx = sess.bounds()
+    for var, val in held:
+        if id(var) in sess.position:
+            lbx[sess.position[id(var)]] = ubx[sess.position[id(var)]] = val
+    tpos = [sess.position[id(v)] for v in targets]
+    cpos = [sess.position.get(id(v)) for v in copies]
+    solver = sess.solver("ipopt", opts, time_limit_s)
+    with _captured_fds():
+        out = solver(x0=sess.start(lbx, ubx), lbx=lbx, ubx=ubx, lbg=sess.lbg, ubg=sess.ubg)
+    if str(solver.stats().get("return_status")) not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        if os.environ.get("VOLTZONE_DEBUG"):
+            print(f"[curvature] {solver.stats().get('return_status')}", file=sys.stderr)
+        return None
+    x = np.asarray(out["x"]).ravel()
+    lam_g = np.asarray(out["lam_g"]).ravel()
+    if not hasattr(sess, "kkt"):
+        lam = casadi.SX.sym("lam", sess.g.shape[0])
+        hess = casadi.hessian(sess.f + casadi.dot(lam, sess.g), sess.x)[0]
+        sess.kkt = casadi.Function("kkt", [sess.x, lam], [hess, casadi.jacobian(sess.g, sess.x)])
+    h, jac = (sp.csc_matrix(m) for m in sess.kkt(x, lam_g))
+    # the active set from the primal slacks: Ipopt's barrier leaves multipliers of ~1e-7 on
+    # constraints far from their bounds, so their size would mark inactive rows as active
+    g = np.asarray(out["g"]).ravel()
+    near = 1e-6
+    rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
+    rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
+    nx = len(x)
+    a = sp.vstack([jac[rows_g, :], sp.identity(nx, format="csc")[rows_x, :]], format="csc")
+    # a tiny regularisation keeps the matrix regular where constraints repeat a held bound
+    reg = 1e-10
+    kkt = sp.bmat([[h + reg * sp.identity(nx), a.T], [a, -reg * sp.identity(a.shape[0])]], format="csc")
+    where = {int(r): len(rows_g) + k for k, r in enumerate(rows_x)}
+    rhs = np.zeros((nx + a.shape[0], len(tpos)))
+    for c, p in enumerate(tpos):
+        rhs[nx + where[p], c] = 1.0
+    try:
+        with np.errstate(all="raise"):
+            sol = spla.splu(kkt).solve(rhs)
+    except (RuntimeError, FloatingPointError) as exc:
+        if os.environ.get("VOLTZONE_DEBUG"):
+            print(f"[curvature] KKT: {exc}", file=sys.stderr)
+        return None
+    n = len(tpos)
+    ds = np.array([sol[p, :] if p is not None else np.zeros(n) for p in cpos])
+    env = rho * (np.eye(n) - ds)
+    w, v = np.linalg.eigh(0.5 * (env + env.T))
+    w = np.clip(w, 0.0, 0.99 * rho)
+    return (v * (w / (1.0 - w / rho))) @ v.T
+
+
 # ---------------------------------------------------------------------------- SCIP (Pyomo scip_direct)
 
 

@@ -109,14 +109,15 @@ class OptimalController:
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
                  scope: F.Scope | None = None, name: str = "centralized",
-                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
+                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT, switch_envelope: bool = False) -> None:
         self.name = name
         self.net = net
         self.devices = devices
         self.weights = weights
         self.options = options
         t = time.perf_counter()
-        self.model = F.build_model(net, devices, weights, scope, stability_limit=stability_limit)
+        self.model = F.build_model(net, devices, weights, scope, stability_limit=stability_limit,
+                                   switch_envelope=switch_envelope)
         self.build_seconds = time.perf_counter() - t
 
     def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float]:

@@ -73,11 +73,14 @@ def build_model(
     weights: Weights,
     scope: Scope | None = None,
     stability_limit: float | None = DEFAULT_STABILITY_LIMIT,
+    switch_envelope: bool = False,
 ) -> pyo.ConcreteModel:
     """Create the model; loads, previous steps, weights and boundary values are mutable parameters.
 
     ``stability_limit`` (pu V per pu Q; None = off) adds the voltage-stability
-    constraint of :func:`_declare_stability`.
+    constraint of :func:`_declare_stability`.  ``switch_envelope`` writes the switching
+    cost through :func:`_declare_switch_envelope`: the same value at integer steps, a
+    tighter continuous relaxation.
     """
     scope = scope or Scope.whole(net)
     idx = net.bus_index
@@ -218,7 +221,10 @@ def build_model(
         return mm.n[k] * devs.banks[k].step_mvar / devs.s_base_mva
 
     m.cost_voltage = pyo.Expression(expr=sum(m.eps[i] ** 2 for i in owned))
-    m.cost_switch = pyo.Expression(expr=sum((q_bank_dev(m, k) - m.q_prev[k]) ** 2 for k in m.K))
+    if switch_envelope:
+        m.cost_switch = pyo.Expression(expr=_declare_switch_envelope(m, devs))
+    else:
+        m.cost_switch = pyo.Expression(expr=sum((q_bank_dev(m, k) - m.q_prev[k]) ** 2 for k in m.K))
     m.cost_comp = pyo.Expression(expr=sum(q_bank_dev(m, k) ** 2 for k in m.K))
     m.cost_svc = pyo.Expression(expr=sum(devs.svcs[s].cost * (m.qsvc[s] * dscale) ** 2 for s in m.S))
     m.cost_flat = pyo.Expression(expr=sum((m.vm[i] - 1.0) ** 2 for i in owned))
@@ -235,6 +241,30 @@ def build_model(
         sense=pyo.minimize,
     )
     return m
+
+
+def _declare_switch_envelope(m: pyo.ConcreteModel, devs: DeviceSet):
+    """The switching cost sum_k q_k^2 (n_k - n_prev_k)^2 as its convex envelope over the integers.
+
+    The move n_k - n_prev_k is split into unit segments u_kj, d_kj in [0, 1] (up and down,
+    j = 1 .. the bank's range) with cost q_k^2 (2j - 1) per segment: the cheap segments fill
+    first, so at an integer move m the cost is q_k^2 (1 + 3 + ... + 2m - 1) = q_k^2 m^2, as in
+    the quadratic form, while a fractional move pays its share of the next step linearly.  The
+    continuous relaxation then no longer prefers many half-steps (half a step costs 1/2, not
+    1/4, of a whole one).  Returns the cost expression (device pu^2).
+    """
+    seg = [(k, j) for k in m.K for j in range(1, devs.banks[k].max_steps - devs.banks[k].min_steps + 1)]
+    m.SEG = pyo.Set(initialize=seg, dimen=2, ordered=True)
+    m.sw_up = pyo.Var(m.SEG, bounds=(0.0, 1.0), initialize=0.0)
+    m.sw_down = pyo.Var(m.SEG, bounds=(0.0, 1.0), initialize=0.0)
+    step_pu = [b.step_mvar / devs.s_base_mva for b in devs.banks]
+
+    def link(mm, k):
+        moved = sum(mm.sw_up[k, j] - mm.sw_down[k, j] for kk, j in mm.SEG if kk == k)
+        return mm.n[k] - mm.q_prev[k] / step_pu[k] == moved
+
+    m.sw_link = pyo.Constraint(m.K, rule=link)
+    return sum(step_pu[k] ** 2 * (2 * j - 1) * (m.sw_up[k, j] + m.sw_down[k, j]) for k, j in m.SEG)
 
 
 def _declare_stability(

@@ -183,6 +183,39 @@ def simulate(
     return records
 
 
+def side_by_side(
+    net: Network,
+    devices: DeviceSet,
+    weights: Weights,
+    reference: Controller,
+    others: Sequence[Controller],
+    injections: Sequence[tuple[np.ndarray, np.ndarray]],
+    progress: bool = True,
+) -> list[list[StepRecord]]:
+    """Every controller decides every step from the same state: the one ``reference``'s decisions
+    lead to.  Per-step objectives are then those of one problem (in :func:`simulate` each
+    controller's own earlier decisions set its next starting state).  Returns the records of the
+    reference, then of each other controller; every decision is verified by the plant flow."""
+    prev = devices.initial_steps()
+    prev_svc = np.zeros(len(devices.svcs))
+    prev_set: np.ndarray | None = devices.initial_setpoints()
+    bar = Progress(len(injections), f"{reference.name} side by side", progress)
+    out: list[list[StepRecord]] = [[] for _ in range(1 + len(others))]
+    for k, (p, q) in enumerate(injections):
+        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
+                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+        ref = reference.decide(inp)
+        rec = record_step(net, devices, weights, inp, ref)
+        out[0].append(rec)
+        for records, ctrl in zip(out[1:], others, strict=True):
+            records.append(record_step(net, devices, weights, inp, ctrl.decide(inp)))
+        prev = ref.bank_steps.copy()
+        prev_set = ref.svc_setpoint_pu
+        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else ref.svc_mvar
+        bar.update(k + 1, f"{rec.status:<11} {rec.seconds:6.2f} s")
+    return out
+
+
 def totals(records: Sequence[StepRecord]) -> dict:
     """Totals over a run (violation counts need the network: see :func:`summarize`)."""
     ok = [r for r in records if r.plant_ok]

@@ -1,0 +1,149 @@
+"""The pieces of ``exchange``'s integer round: the switching-cost envelope, the value-function
+curvature of a zone, and how a zone adds up its neighbours' curvature."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voltzone.agents.coordination import (
+    CURVATURE_FLOOR,
+    RHO_MAX,
+    ConsensusState,
+    add_consensus_terms,
+    combined_curvature,
+    coordination_variables,
+    free_boundary,
+    load_consensus,
+    shared_variables,
+    target_variables,
+)
+from voltzone.agents.zone_agent import region, shared_buses
+from voltzone.control import formulation as F
+from voltzone.control.backends import solve, value_curvature
+from voltzone.control.controllers import OptimalController
+from voltzone.grid.powerflow import run_pf
+from voltzone.orchestrator.runs import RunConfig, prepare
+from voltzone.zones.model import make_zones
+
+
+@pytest.fixture(scope="module")
+def heavy():
+    prep = prepare(RunConfig(profile="light", steps=2, progress=False))
+    net = prep.case.network
+    zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
+    return prep, zoning
+
+
+def _whole(prep, envelope: bool):
+    net = prep.case.network
+    m = F.build_model(net, prep.devices, prep.weights, switch_envelope=envelope)
+    p, q = prep.injections[1]
+    F.set_step_data(m, p, q, prep.devices.initial_steps(), prep.weights, first_step=False)
+    return m
+
+
+def test_switch_envelope_costs_the_same_at_whole_steps_and_relaxes_tighter(heavy) -> None:
+    prep, _ = heavy
+    quad, env = _whole(prep, False), _whole(prep, True)
+    start = prep.devices.initial_steps()
+    rng = np.random.default_rng(3)
+    lo = np.array([b.min_steps for b in prep.devices.banks])
+    hi = np.array([b.max_steps for b in prep.devices.banks])
+    for moves in (np.zeros_like(start), rng.integers(-2, 3, size=len(start))):
+        steps = np.clip(start + moves, lo, hi)
+        a = solve(quad, prep.options, 60.0, fixed_steps=steps)
+        b = solve(env, prep.options, 60.0, fixed_steps=steps)
+        assert a.has_solution and b.has_solution
+        # equal up to Ipopt's accuracy: it relaxes every bound by 1e-8, and the ~400 segments, weighted
+        # by up to 2j - 1 = 23, may sum to about -1e-4 where no bank moves
+        assert b.objective == pytest.approx(a.objective, abs=2e-4)
+        # the envelope's cost term at those steps is q^2 m^2, the quadratic form's
+        assert float(env.cost_switch()) == pytest.approx(float(quad.cost_switch()), rel=1e-4, abs=2e-4)
+    ra = solve(quad, prep.options, 60.0, "ipopt")
+    rb = solve(env, prep.options, 60.0, "ipopt")
+    assert ra.has_solution and rb.has_solution
+    # both relax the same integer problem; the envelope never lies below the quadratic form
+    assert rb.objective >= ra.objective - 1e-7
+
+
+def _zone_model(prep, zoning, zone_id: int):
+    net = prep.case.network
+    zone = zoning.zones[zone_id]
+    inside, ring = region(zone, net, 0)
+    ctrl = OptimalController(net, prep.devices, prep.weights, prep.options, F.Scope(inside, ring),
+                             name=f"zone{zone_id}")
+    m = ctrl.model
+    shared = shared_buses(zoning, net)[zone_id]
+    idx = net.bus_index
+    add_consensus_terms(m, [idx[b] for b in shared], curvature=True)
+    free_boundary(m)
+    p, q = prep.injections[1]
+    F.set_step_data(m, p, q, ctrl._local(prep.devices.initial_steps()), prep.weights, first_step=False)
+    pf = run_pf(net, p, q)
+    for b in (*inside, *ring):
+        m.vm[idx[b]].set_value(float(pf.vm_pu[idx[b]]), skip_validation=True)
+        m.va[idx[b]].set_value(float(pf.va_rad[idx[b]]), skip_validation=True)
+    state = ConsensusState(shared, {b: float(pf.vm_pu[idx[b]]) for b in shared},
+                           {b: float(pf.va_rad[idx[b]]) for b in shared},
+                           dict.fromkeys(shared, 0.0), dict.fromkeys(shared, 0.0))
+    return m, state
+
+
+def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy) -> None:
+    """value_curvature's KKT solution against finite differences of re-solved NLPs."""
+    prep, zoning = heavy
+    rho = 1e4
+    m, state = _zone_model(prep, zoning, 0)
+    for k in m.K:  # bank steps held where they are, as the agent holds its relaxed steps
+        F.hold(m.n[k], float(m.n[k].value))
+    import dataclasses
+
+    load_consensus(m, dataclasses.replace(state, rho=rho))
+    assert solve(m, prep.options, 60.0, "ipopt").has_solution
+    held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
+    h = value_curvature(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho)
+    assert h is not None
+    n = len(h)
+    assert np.allclose(h, h.T) and np.linalg.eigvalsh(h).min() >= -1e-6
+    env = h @ np.linalg.inv(np.eye(n) + h / rho)  # back to the envelope's Hessian rho (I - ds/dz)
+
+    targets, copies = target_variables(m), shared_variables(m)
+    base_z = np.array([t.value for t in targets])
+
+    def copies_at(z):
+        for t, v in zip(targets, z, strict=True):
+            F.hold(t, float(v))
+        assert solve(m, prep.options, 60.0, "ipopt").has_solution
+        return np.array([c.value for c in copies])
+
+    delta = 1e-4
+    s0 = copies_at(base_z)
+    ds = np.empty((n, n))
+    for c in range(n):
+        z = base_z.copy()
+        z[c] += delta
+        ds[:, c] = (copies_at(z) - s0) / delta
+    env_fd = rho * (np.eye(n) - ds)
+    assert np.allclose(0.5 * (env_fd + env_fd.T), env, atol=1e-2 * rho)
+
+
+def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:
+    # this zone shares buses 1 and 2; zone 5 shares 2 and 3; zone 6 shares 1 and sent nothing
+    shared = [1, 2]
+    shared_of = {4: [1, 2], 5: [2, 3], 6: [1]}
+    h5 = np.array([[40.0, 0.0, 5.0, 0.0],   # order: V2, V3, theta2, theta3
+                   [0.0, 90.0, 0.0, 0.0],
+                   [5.0, 0.0, 30.0, 0.0],
+                   [0.0, 0.0, 0.0, 70.0]])
+    q = combined_curvature(shared, shared_of, {5: h5, 6: None}, rho=1e3)
+    # own order: V1, V2, theta1, theta2
+    want = np.array([[1e3, 0.0, 0.0, 0.0],
+                     [0.0, 40.0, 0.0, 5.0],
+                     [0.0, 0.0, 1e3, 0.0],
+                     [0.0, 5.0, 0.0, 30.0]])
+    assert np.allclose(q, want)
+    # an indefinite sum is clipped to [CURVATURE_FLOOR, RHO_MAX]
+    bad = np.diag([-5.0, 1e9, 0.0, 2.0])
+    w = np.linalg.eigvalsh(combined_curvature(shared, {4: shared, 5: shared}, {5: bad}, rho=1.0))
+    assert w.min() == pytest.approx(CURVATURE_FLOOR) and w.max() == pytest.approx(RHO_MAX)
