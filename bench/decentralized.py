@@ -1,8 +1,10 @@
 """Decentralized ``exchange`` with 3 agent processes over Zenoh against centralized, on the same steps.
 
-Run: .venv/bin/python bench/decentralized.py [--profile heavy] [--steps 12] [--zones 3]
+Run: .venv/bin/python bench/decentralized.py [--profile heavy] [--steps 12] [--zones 3] [--own-trajectory]
 Prints per-step wall time, rounds and messages, the objective (whole, at the plant) of both and
-their ratio, and the steps where exchange is within 1 % of centralized.
+their ratio, and the steps where exchange is within 1 % of centralized.  By default both decide
+every step from the same state (centralized's trajectory, ``side_by_side``); ``--own-trajectory``
+runs each closed loop on its own decisions (``voltzone compare``).
 """
 
 from __future__ import annotations
@@ -10,8 +12,10 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from voltzone.orchestrator.compare import compare
-from voltzone.orchestrator.runs import RunConfig, prepare
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
+from voltzone.orchestrator.compare import compare, controller_for, zoning_of
+from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
+from voltzone.orchestrator.simulate import side_by_side
 
 
 def main() -> None:
@@ -20,11 +24,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--zones", type=int, default=3)
     ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
+    ap.add_argument("--own-trajectory", action="store_true")
     args = ap.parse_args()
     cfg = RunConfig(profile=args.profile, steps=args.steps, progress=False)
     prep = prepare(cfg)
-    out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
-    cen, exc = out["results"]["centralized"], out["results"]["exchange"]
+    if args.own_trajectory:
+        out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
+        cen, exc = out["results"]["centralized"], out["results"]["exchange"]
+    else:
+        zoning = zoning_of(prep, args.zones)
+        with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS) as ctrl:
+            c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
+                                [ctrl], prep.injections, progress=False)
+        cen, exc = {"records": c}, {"records": e}
     print(f"{'step':>4} {'cen obj':>10} {'exc obj':>10} {'gap %':>7} {'cen s':>6} {'exc s':>6} {'rounds':>6} "
           f"{'msgs':>5} {'plant':>6}")
     within = 0
@@ -41,7 +53,10 @@ def main() -> None:
     ct = statistics.median(r.seconds + r.overhead_seconds for r in cen["records"])
     et = statistics.median(r.seconds for r in exc["records"])
     print(f"median s per step: centralized {ct:.2f}, exchange {et:.2f}, ratio exchange/centralized {et / ct:.2f}")
-    print(f"steps with exchange within 1 % of centralized: {within} of {len(cen['records'])}")
+    day_c = sum(r.grid_objective or 0.0 for r in cen["records"])
+    day_e = sum(r.grid_objective or 0.0 for r in exc["records"])
+    print(f"steps with exchange within 1 % of centralized: {within} of {len(cen['records'])}; "
+          f"day {day_e:.4f} against {day_c:.4f} ({100 * (day_e - day_c) / day_c:+.2f} %)")
 
 
 if __name__ == "__main__":

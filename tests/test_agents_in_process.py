@@ -86,20 +86,21 @@ def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
 def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> None:
     """south_norway16 heavy, 3 zones, 12 steps: the issue's acceptance, measured against centralized.
 
-    Every step ends with the boundary copies within 1e-4 and no plant violation above 0.1 kV.
-    The objective gap is a regression guard (measured: the day 4.4 % above centralized, median
-    step 4.4 %, 2 of 12 steps within 1 %), not the 1 % the design aims at; see docs/decentralized.md.
+    Both controllers decide every step from the same state (the one centralized's decisions lead
+    to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
+    boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
+    1 % of centralized on at least 10 of the 12 steps (measured: 10, the day 0.7 % above; the
+    cold first step is the worst, about 10 %).  See docs/decentralized.md.
     """
-    import statistics
-
     from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
 
     prep = prepare(RunConfig(profile="heavy", steps=12, progress=False))
     net = prep.case.network
-    cen = simulate(net, prep.devices, prep.weights, make_controller("centralized", prep), prep.injections, False)
     ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning_of(prep, 3), "exchange")
     try:
-        exc = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        cen, exc = side_by_side(net, prep.devices, prep.weights, make_controller("centralized", prep), [ctrl],
+                                prep.injections, progress=False)
     finally:
         ctrl.close()
     gaps = []
@@ -108,4 +109,4 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
         assert re.max_violation_kv <= 0.1, (re.step, re.max_violation_kv)
         gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
     print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
-    assert statistics.median(gaps) <= 10.0
+    assert sum(g <= 1.0 for g in gaps) >= 10, gaps

@@ -147,3 +147,22 @@ def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:
     bad = np.diag([-5.0, 1e9, 0.0, 2.0])
     w = np.linalg.eigvalsh(combined_curvature(shared, {4: shared, 5: shared}, {5: bad}, rho=1.0))
     assert w.min() == pytest.approx(CURVATURE_FLOOR) and w.max() == pytest.approx(RHO_MAX)
+
+
+def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
+    """Two zones share bus 7 with V_A = (V-1)^2 + 2 (th-0.1)^2 and V_B = 3 (V-2)^2 + th^2, from z = 0."""
+    from voltzone.agents.coordination import newton_step
+
+    shared_of = {0: [7], 1: [7]}
+    data = {0: (np.diag([2.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
+    dv, da = newton_step(shared_of, data, damping=0.0, max_step=10.0)[7]
+    assert dv == pytest.approx(14.0 / 8.0) and da == pytest.approx(0.4 / 6.0)
+    damped = newton_step(shared_of, data, damping=8.0, max_step=10.0)[7]
+    assert damped[0] == pytest.approx(14.0 / 16.0)  # (8 + 8) dV = 14
+    capped = newton_step(shared_of, data, damping=0.0, max_step=0.5)[7]
+    assert max(abs(capped[0]), abs(capped[1])) == pytest.approx(0.5)
+    assert capped[1] / capped[0] == pytest.approx(da / dv)  # scaled, not clipped per component
+    # a non-convex zone's negative curvature is not followed uphill
+    bent = {0: (np.diag([-50.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
+    dv_bent, _ = newton_step(shared_of, bent, damping=0.0, max_step=10.0)[7]
+    assert dv_bent > 0  # still downhill: the summed curvature -44 is taken as 0 (plus the floor)

@@ -206,3 +206,43 @@ def combined_curvature(shared: list[int], shared_of: dict[int, list[int]], their
         q[np.ix_(mine, mine)] += h[np.ix_(idx, idx)]
     w, v = np.linalg.eigh(0.5 * (q + q.T))
     return (v * np.clip(w, CURVATURE_FLOOR, RHO_MAX)) @ v.T
+
+
+NEWTON_RHO = 1e6
+"""penalty pulling a zone's copies to the common targets in the Newton rounds (objective units per
+pu^2 or rad^2): the copies end within |gradient| / NEWTON_RHO of the targets"""
+NEWTON_MAX_STEP = 0.01
+"""largest change of a target in one Newton round (pu or rad)"""
+NEWTON_DAMPING = (1.0, 1e-3, 1e9)
+"""Levenberg-Marquardt damping (objective units per pu^2 or rad^2): start, smallest, largest"""
+
+
+def newton_step(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
+                damping: float = 0.0, max_step: float = NEWTON_MAX_STEP) -> dict[int, tuple[float, float]]:
+    """The damped Newton step on the common targets z of every shared bus, from every zone's envelope.
+
+    Zone j's optimal value as a function of the targets of its copies, V_j(z), has gradient g_j and
+    Hessian E_j (:func:`voltzone.control.backends.envelope`; order: V of ``shared_of[j]``, then
+    theta).  The step minimises the second-order model of sum_j V_j plus damping/2 |dz|^2:
+    (K + damping I) dz = -sum_j P_j' g_j, with K = sum_j P_j' E_j P_j made positive semidefinite
+    (its negative eigenvalues, from non-convex zones, set to 0) and P_j picking zone j's copies out
+    of z (Levenberg-Marquardt).  Every zone solves this same small system from the same messages,
+    so all get the same step.  Scaled so no component exceeds ``max_step``.  Returns bus -> (dV, dtheta).
+    """
+    buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
+    pos = {b: k for k, b in enumerate(buses)}
+    n = len(buses)
+    k_mat = np.zeros((2 * n, 2 * n))
+    grad = np.zeros(2 * n)
+    for z in sorted(data):
+        e, g = data[z]
+        idx = [pos[b] for b in shared_of[z]] + [n + pos[b] for b in shared_of[z]]
+        k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
+        grad[idx] += g
+    w, v = np.linalg.eigh(k_mat)
+    floor = 1e-9 * max(1.0, float(np.max(np.abs(w), initial=0.0)))
+    dz = -(v / (np.maximum(w, 0.0) + damping + floor)) @ (v.T @ grad)
+    biggest = float(np.max(np.abs(dz), initial=0.0))
+    if biggest > max_step:
+        dz *= max_step / biggest
+    return {b: (float(dz[pos[b]]), float(dz[n + pos[b]])) for b in buses}

@@ -7,10 +7,14 @@ transport and the clock are injected, so tests drive several agents in one proce
 deterministically (:func:`drive`), and ``voltzone agent`` runs one per process over Zenoh.
 
 Methods: ``independent`` (the study's scheme: boundary voltages held at the values measured at
-the start of the step, one solve) and ``exchange`` (consensus rounds on the shared boundary
-voltages, :mod:`voltzone.agents.coordination`, in three phases: relaxed rounds with the bank
-steps continuous until the boundary copies roughly agree, ``integer_rounds`` rounds of the zonal
-MINLP, then the steps frozen and only the continuous part re-solved until they agree exactly).
+the start of the step, one solve) and ``exchange`` (:mod:`voltzone.agents.coordination`,
+docs/decentralized.md): ADMM rounds on the shared boundary voltages with the bank steps
+continuous until the copies roughly agree; one round in which every zone sends the curvature
+of its value function in its shared voltages; the zonal MINLP against that curvature; Newton
+rounds on common targets (every zone sends its value's gradient and Hessian in them) with the
+steps frozen until the copies agree; further integer passes and fixed candidates (previous
+steps held, relaxed steps rounded), each agreed the same way; the candidate with the lowest
+summed objective is the decision.
 All zones wait for every zone's message of a round, so they all see the same residuals, change
 phase and stop at the same round.
 """
@@ -30,6 +34,8 @@ import pyomo.environ as pyo
 
 from voltzone.agents.coordination import (
     CURVATURE_RHO,
+    NEWTON_DAMPING,
+    NEWTON_RHO,
     RHO0,
     ConsensusState,
     add_consensus_terms,
@@ -38,6 +44,7 @@ from voltzone.agents.coordination import (
     free_boundary,
     load_consensus,
     load_curvature,
+    newton_step,
     shared_variables,
     spread,
     target_variables,
@@ -47,7 +54,7 @@ from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
-from voltzone.control.backends import Status, solve, value_curvature
+from voltzone.control.backends import Status, envelope, solve, unsmoothed, value_curvature
 from voltzone.control.controllers import OptimalController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
@@ -56,6 +63,7 @@ from voltzone.zones.model import Zoning
 
 METHODS = ("independent", "exchange")
 COUPLINGS = ("curvature", "penalty")
+POLISHES = ("newton", "admm")
 DEFAULT_MAX_ROUNDS = 600
 _DEBUG = bool(os.environ.get("VOLTZONE_DEBUG"))
 
@@ -71,6 +79,14 @@ class AgentSettings:
     relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
+    integer_passes: int = 3
+    """times the zones decide their steps: after the first pass agrees, each zone decides again
+    against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
+    candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
+    candidates: tuple[str, ...] = ("held", "rounded")
+    """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
+    its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
+    upper bounds (``newton`` polish only)"""
     """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
@@ -85,6 +101,12 @@ class AgentSettings:
     switch_envelope: bool = False
     """zone models write the switching cost as its convex envelope over the integers (the same cost
     at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
+    polish: str = "newton"
+    """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
+    gradient and Hessian of its optimal value in the common targets; all take the same Newton
+    step) or ``admm`` (the consensus rounds of the relaxed phase)"""
+    newton_tol: float = 1e-5
+    """largest Newton step (pu or rad) at which the Newton rounds may stop"""
     integer_coupling: str = "curvature"
     """what a zone's integer round sees of its neighbours: ``curvature`` (their value functions' Hessians
     in the shared voltages, exchanged in one extra round) or ``penalty`` (the ADMM penalty rho)"""
@@ -102,6 +124,10 @@ class AgentSettings:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        if self.polish not in POLISHES:
+            raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
+        if set(self.candidates) - {"held", "rounded"}:
+            raise ValueError(f"unknown candidates {self.candidates!r}; known: held, rounded")
         if self.integer_coupling not in COUPLINGS:
             raise ValueError(f"unknown integer_coupling {self.integer_coupling!r}; known: {', '.join(COUPLINGS)}")
         if self.max_rounds < self.integer_rounds + 4:
@@ -370,6 +396,9 @@ class ZoneAgent:
         self.frozen: np.ndarray | None = None
         self.decision = None
         self.my_curvature: np.ndarray | None = None
+        self.my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
+        self.passes: list[tuple[float, object]] = []  # (summed objective, decision) of each agreed candidate
+        self.fixed_candidates: list[np.ndarray] = []
         self.q_integer: np.ndarray | None = None
         self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
         self.state = "solve"
@@ -380,7 +409,8 @@ class ZoneAgent:
         return max(0.01, min(self.time_limit, self.deadline - self.clock()))
 
     def _solve_round(self) -> None:
-        """One round: relaxed (steps continuous), integer (the zonal MINLP) or polish (steps frozen)."""
+        """One round: relaxed (steps continuous), curvature, integer (the zonal MINLP), or Newton / ADMM
+        polish (steps frozen)."""
         m = self.model
         self.phase_round += 1
         if self.settings.method == "exchange":
@@ -392,6 +422,8 @@ class ZoneAgent:
         limit = self._limit()
         if self.phase == "curvature":
             self._curvature(limit)
+        elif self.phase == "newton":
+            self._newton_solve(limit)
         elif self.phase == "relax":
             solve(m, self.options, limit, "ipopt")  # on failure the last point stays
         elif self.phase == "integer":
@@ -429,6 +461,10 @@ class ZoneAgent:
         }
         if self.phase == "curvature" and self.my_curvature is not None:
             payload["curvature"] = [float(x) for x in self.my_curvature.ravel()]
+        if self.phase == "newton" and self.my_envelope is not None:
+            e, g, value = self.my_envelope
+            payload.update(curvature=[float(x) for x in e.ravel()], gradient=[float(x) for x in g],
+                           value=float(value))
         self._send("boundary", key(self.run, "zone", self.zone.id, "boundary"), payload)
         self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
         with self._lock:
@@ -457,6 +493,93 @@ class ZoneAgent:
             return None
         return np.asarray(flat, dtype=float).reshape(n, n)
 
+    # ------------------------------------------------------------------ Newton rounds
+    def _start_newton(self, states: dict[int, dict[int, tuple[float, float]]]) -> None:
+        """Common targets to start from: per shared bus the mean of its holders' last values."""
+        by_bus: dict[int, list[tuple[float, float]]] = {}
+        for st in states.values():
+            for b, va in st.items():
+                by_bus.setdefault(b, []).append(va)
+        self.targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
+                        for b, x in by_bus.items()}
+        self.newton_base: tuple[dict, dict, float] | None = None  # (targets, data, value) of the last accepted point
+        # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
+        self.newton_lam = (dict(self.cons.lam_vm), dict(self.cons.lam_va))
+        self.damping = NEWTON_DAMPING[0]
+
+    def _newton_solve(self, limit: float) -> None:
+        """Solve the zone pulled to the common targets and take the envelope's gradient and Hessian."""
+        m = self.model
+        z_vm = {b: self.targets[b][0] for b in self.shared}
+        z_va = {b: self.targets[b][1] for b in self.shared}
+        # the multipliers of the consensus rounds stay as the linear term: they carry most of the
+        # gradient, so the copies end close to the targets
+        lam_vm, lam_va = self.newton_lam
+        load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=NEWTON_RHO))
+        held = [(m.n[k], float(self.frozen[k])) for k in m.K]
+        env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), NEWTON_RHO)
+        self.my_envelope = None
+        if env is not None:
+            z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
+            lam = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
+            # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
+            self.my_envelope = (env.hessian, NEWTON_RHO * (z - env.copies) - lam, env.result.objective)
+            self.decision = self.controller.decision_from_model(self.inp, env.result)
+
+    def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
+        p = msg.payload
+        n = 2 * len(self.shared_of.get(msg.sender, ()))
+        e, g, value = p.get("curvature"), p.get("gradient"), p.get("value")
+        if not (isinstance(e, list) and isinstance(g, list) and len(e) == n * n and len(g) == n
+                and isinstance(value, int | float)):
+            return None
+        return np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value)
+
+    def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
+        """Move the common targets; True if this round's point was accepted with a step below ``newton_tol``.
+
+        A zone without envelope data this round (silent, or its solve failed) counts as a stiff
+        spring holding its copies at their last values.  A point whose summed value rose is
+        rejected: the step from the last accepted point is recomputed with ten times the damping;
+        an accepted point lowers the damping threefold.
+        """
+        data: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        total = 0.0
+        complete = True
+        for z in self.zone_ids:
+            env = self.my_envelope if z == self.zone.id else (
+                self._their_envelope(got[z]) if z in got else None)
+            buses = self.shared_of.get(z, [])
+            if not buses:
+                continue
+            if env is None:
+                complete = False
+                last = states.get(z, self.last_values.get(z, {}))
+                s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
+                zt = np.array([self.targets[b][0] for b in buses] + [self.targets[b][1] for b in buses])
+                data[z] = (NEWTON_RHO * np.eye(2 * len(buses)), NEWTON_RHO * (zt - s_last))
+                continue
+            data[z] = (env[0], env[1])
+            total += env[2]
+        start, low, high = NEWTON_DAMPING
+        base = self.newton_base
+        worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
+        if worse and self.damping < high:
+            self.damping = min(high, 10.0 * self.damping)
+            targets, base_data, value = base
+            step = newton_step(self.shared_of, base_data, self.damping)
+            self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
+            return False
+        self.damping = start if base is None else max(low, self.damping / 3.0)
+        step = newton_step(self.shared_of, data, self.damping)
+        self.newton_base = (dict(self.targets), data, total if complete else float("inf"))
+        self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
+        biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
+        if _DEBUG and self.zone.id == 0:
+            print(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
+                  f"step {biggest:.2e}, damping {self.damping:.1e}", file=sys.stderr)
+        return complete and biggest <= self.settings.newton_tol
+
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
             return {b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
@@ -471,7 +594,8 @@ class ZoneAgent:
         # every zone sees the same messages of a round, so every zone computes the same spread and
         # takes the same decisions (phase change, stop)
         pv, pa = spread(list(states.values()))
-        self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
+        if self.phase != "newton":
+            self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
         mismatch = max(pv, pa)
         self.last_mismatch = mismatch
         if self.phase != "relax" and self.decision is not None and mismatch < self.most_agreed[0]:
@@ -481,6 +605,10 @@ class ZoneAgent:
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
         if self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
+                m = self.model
+                options = {"held": self.controller._local(self.inp.prev_steps),
+                           "rounded": np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)}
+                self.fixed_candidates = [options[c] for c in s.candidates]
                 self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
                 self.phase_round = 0
         elif self.phase == "curvature":
@@ -489,8 +617,47 @@ class ZoneAgent:
             self.phase, self.phase_round = "integer", 0
         elif self.phase == "integer":
             if self.phase_round >= s.integer_rounds:
-                self.phase, self.phase_round = "polish", 0
+                self.phase = "newton" if s.polish == "newton" else "polish"
+                self.phase_round = 0
                 self.frozen = self.last_steps
+                self._start_newton(states)
+        elif self.phase == "newton":
+            settled = self._newton_round(got, states)
+            if settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
+                # the targets are optimal, the copies still apart: a multiplier update (method of
+                # multipliers) moves each zone's linear term to the gradient it reported, then Newton
+                # goes on with the new value functions
+                z = self.newton_base[0]
+                lam_vm, lam_va = self.newton_lam
+                for b, (v, a) in self.mine.items():
+                    lam_vm[b] += NEWTON_RHO * (v - z[b][0])
+                    lam_va[b] += NEWTON_RHO * (a - z[b][1])
+                self.newton_base, self.damping = None, NEWTON_DAMPING[0]
+            elif settled:
+                self.passes.append((self.newton_base[2], self.decision))
+                if len(self.passes) < s.integer_passes:
+                    theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
+                    self.q_integer = combined_curvature(
+                        self.shared, self.shared_of,
+                        {z: None if e is None else unsmoothed(e[0], NEWTON_RHO) for z, e in theirs.items()},
+                        self.cons.rho)
+                    # the integer round expands the neighbours around the agreed point: the targets
+                    # there, and the multipliers that agree them (the neighbours' marginal values)
+                    z = self.newton_base[0]
+                    self.cons.z_vm.update({b: z[b][0] for b in self.shared})
+                    self.cons.z_va.update({b: z[b][1] for b in self.shared})
+                    self.cons.lam_vm.update(self.newton_lam[0])
+                    self.cons.lam_va.update(self.newton_lam[1])
+                    self.phase, self.phase_round = "integer", 0
+                elif self.fixed_candidates:
+                    self.frozen = self.fixed_candidates.pop(0)
+                    self.phase, self.phase_round = "newton", 0
+                    self._start_newton(states)
+                else:
+                    # every zone saw the same sums, so all keep the same pass
+                    self.decision = min(self.passes, key=lambda p: p[0])[1]
+                    self._publish_decision(rounds=self.round, mismatch=mismatch)
+                    return
         else:
             heard = [msg for z, msg in got.items() if z not in self.silent]
             everyone_done = len(heard) == len(self.zone_ids) - len(self.silent) and all(

@@ -13,7 +13,9 @@ Payload fields by kind:
 * ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
   steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
   steps have not changed); optional ``curvature`` (row-major Hessian of the zone's value function
-  in its shared V then theta, sent once per step before the integer round).
+  in its shared V then theta, sent once per step before the integer round, and in the Newton
+  rounds the Hessian of its optimal value in the targets), ``gradient`` and ``value`` (that
+  optimal value's gradient and value, Newton rounds).
 * ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
   ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``, ``degraded``
   (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from).
@@ -49,7 +51,8 @@ _PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "heartbeat": {},
     "stop": {},
 }
-_OPTIONAL_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {"boundary": {"curvature": list}}
+_OPTIONAL_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "boundary": {"curvature": list, "gradient": list, "value": (int, float)}}
 
 
 class DecodeError(ValueError):

@@ -296,7 +296,18 @@ def _casadi_solve(
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret)
 
 
-def value_curvature(
+@dataclass(frozen=True)
+class Envelope:
+    """One solve of a model pulled to targets z by rho/2 |copies - z|^2, and its sensitivity."""
+
+    result: SolveResult
+    copies: np.ndarray
+    """s*(z): the copies at the solution"""
+    hessian: np.ndarray
+    """E = rho (I - ds*/dz): the Hessian of the optimal value in z (objective units per unit^2)"""
+
+
+def envelope(
     model: pyo.ConcreteModel,
     opts: SolverOptions,
     time_limit_s: float,
@@ -304,23 +315,24 @@ def value_curvature(
     targets: list[pyo.Var],
     copies: list[pyo.Var],
     rho: float,
-) -> np.ndarray | None:
-    """Curvature of a model's optimal objective in the values its ``copies`` are pulled to.
+) -> Envelope | None:
+    """Solve a model whose objective pulls its ``copies`` to ``targets`` with rho/2 |copies - targets|^2
+    (continuous, Ipopt) and differentiate the solution in the targets.
 
-    The model's objective must hold the term rho/2 |copies - targets|^2 (plus anything linear),
-    with ``rho`` and the other step data held through ``held`` ((Pyomo variable, value) pairs).
-    Its optimal value as a function of the targets z is the Moreau envelope of the value function
-    V(s) of the copies s; its Hessian is E = rho (I - ds*/dz).  ds*/dz comes from the KKT system
-    of one continuous solve (Ipopt) with its active set: [H A'; A 0] [dx; dmu] = [0; e_z], H the
-    Hessian of the Lagrangian, A the active constraints and bounds.  Returned: the Hessian of V
-    itself, E (I - E / rho)^-1, through the eigenvalues of E, clipped below 0.99 rho (a copy that
-    cannot move gets 99 rho).  None if the solve fails or the KKT matrix is singular.
+    ``held``: (Pyomo variable, value) pairs held for this solve besides the model's own held
+    variables (``rho`` and the targets are held by the model).  The optimal value as a function of
+    the targets z is the Moreau envelope of the value function V(s) of the copies; its gradient is
+    rho (z - s*) and its Hessian E = rho (I - ds*/dz).  ds*/dz comes from the KKT system at the
+    solution with its active set: [H A'; A 0] [dx; dmu] = [0; e_z], H the Hessian of the Lagrangian,
+    A the active constraints and bounds.  On success the solution is loaded into the model.  None
+    if the solve fails or the KKT matrix is singular.
     """
     import casadi
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    sess, _ = _session(model)
+    t0 = time.perf_counter()
+    sess, build = _session(model)
     lbx, ubx = sess.bounds()
     for var, val in held:
         if id(var) in sess.position:
@@ -328,11 +340,14 @@ def value_curvature(
     tpos = [sess.position[id(v)] for v in targets]
     cpos = [sess.position.get(id(v)) for v in copies]
     solver = sess.solver("ipopt", opts, time_limit_s)
+    t1 = time.perf_counter()
     with _captured_fds():
         out = solver(x0=sess.start(lbx, ubx), lbx=lbx, ubx=ubx, lbg=sess.lbg, ubg=sess.ubg)
-    if str(solver.stats().get("return_status")) not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+    seconds = time.perf_counter() - t1
+    ret = str(solver.stats().get("return_status"))
+    if ret not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
         if os.environ.get("VOLTZONE_DEBUG"):
-            print(f"[curvature] {solver.stats().get('return_status')}", file=sys.stderr)
+            print(f"[envelope] {ret}", file=sys.stderr)
         return None
     x = np.asarray(out["x"]).ravel()
     lam_g = np.asarray(out["lam_g"]).ravel()
@@ -361,12 +376,40 @@ def value_curvature(
             sol = spla.splu(kkt).solve(rhs)
     except (RuntimeError, FloatingPointError) as exc:
         if os.environ.get("VOLTZONE_DEBUG"):
-            print(f"[curvature] KKT: {exc}", file=sys.stderr)
+            print(f"[envelope] KKT: {exc}", file=sys.stderr)
         return None
     n = len(tpos)
     ds = np.array([sol[p, :] if p is not None else np.zeros(n) for p in cpos])
-    env = rho * (np.eye(n) - ds)
-    w, v = np.linalg.eigh(0.5 * (env + env.T))
+    for var, val in zip(sess.variables, x, strict=True):
+        var.set_value(float(val), skip_validation=True)
+    s_star = np.array([float(v.value) for v in copies])
+    result = SolveResult(Status.OPTIMAL, float(out["f"]), None, seconds,
+                         build + time.perf_counter() - t0 - seconds, None, "ipopt", ret)
+    return Envelope(result, s_star, rho * (np.eye(n) - ds))
+
+
+def value_curvature(
+    model: pyo.ConcreteModel,
+    opts: SolverOptions,
+    time_limit_s: float,
+    held: list[tuple[pyo.Var, float]],
+    targets: list[pyo.Var],
+    copies: list[pyo.Var],
+    rho: float,
+) -> np.ndarray | None:
+    """Hessian of the value function V(s) of a model's ``copies`` (see :func:`envelope`).
+
+    From the envelope's E by :func:`unsmoothed` (a copy that cannot move gets 99 rho).  The
+    solution is left in the model.  None if :func:`envelope` fails.
+    """
+    env = envelope(model, opts, time_limit_s, held, targets, copies, rho)
+    return None if env is None else unsmoothed(env.hessian, rho)
+
+
+def unsmoothed(e: np.ndarray, rho: float) -> np.ndarray:
+    """The Hessian of a value function from that of its Moreau envelope with penalty ``rho``:
+    E (I - E / rho)^-1, through E's eigenvalues clipped to [0, 0.99 rho]."""
+    w, v = np.linalg.eigh(0.5 * (e + e.T))
     w = np.clip(w, 0.0, 0.99 * rho)
     return (v * (w / (1.0 - w / rho))) @ v.T
 

@@ -7,11 +7,14 @@ import socket
 import statistics
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
+from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
 from voltzone.orchestrator.atomic import atomic_dir
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
@@ -36,18 +39,23 @@ def zoning_of(prep: Prepared, k: int) -> Zoning:
     return zoning_for(prep.case, prep.devices, str(k))
 
 
-def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
-               max_rounds: int) -> list[StepRecord]:
+@contextmanager
+def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
+                   max_rounds: int) -> Iterator[Controller]:
+    """The controller of ``method``; decentralized ones with their agents (in process, or one
+    process each over Zenoh on loopback), stopped when the block ends."""
     net = prep.case.network
     if method not in DECENTRALIZED:
-        return simulate(net, prep.devices, prep.weights, make_controller(method, prep), prep.injections, cfg.progress)
+        yield make_controller(method, prep)
+        return
     if transport == "inprocess":
         ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, method,
                           AgentSettings(method=method, max_rounds=max_rounds))
         try:
-            return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
+            yield ctrl
         finally:
             ctrl.close()
+        return
     run = uuid.uuid4().hex[:8]
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
@@ -58,11 +66,17 @@ def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg:
                                weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
     try:
         ctrl.wait_for_agents(120)
-        return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
+        yield ctrl
     finally:
         ctrl.close()
         terminate(procs)
         zt.close()
+
+
+def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
+               max_rounds: int) -> list[StepRecord]:
+    with controller_for(method, prep, zoning, transport, cfg, max_rounds) as ctrl:
+        return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
 
 
 def compare(cfg: RunConfig, prep: Prepared, methods: list[str], k: int, transport: str = "inprocess",
