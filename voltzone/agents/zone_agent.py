@@ -674,9 +674,12 @@ class ZoneAgent:
         self.state = "solve"
 
     def _settle(self) -> None:
-        """Out of rounds or time without agreement: the decision of the round with the smallest spread
-        (every zone saw the same spreads, so the zones' decisions come from the same round)."""
-        if self.most_agreed[1] is not None:
+        """Out of rounds or time: the cheapest candidate agreed so far, else the decision of the round
+        with the smallest spread (every zone saw the same sums and spreads, so the zones' decisions
+        come from the same candidate or round)."""
+        if self.passes:
+            self.decision = min(self.passes, key=lambda p: p[0])[1]
+        elif self.most_agreed[1] is not None:
             self.decision = self.most_agreed[1]
 
     def _publish_decision(self, rounds: int, mismatch: float, late: bool = False) -> None:
