@@ -89,8 +89,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
     boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
-    1 % of centralized on at least 10 of the 12 steps (measured: 10, the day 0.7 % above; the
-    cold first step is the worst, about 10 %).  See docs/decentralized.md.
+    1 % of centralized on at least 10 of the 12 steps (measured: 11, the day 0.5 % above; the
+    cold first step is the one outside, +9.9 %).  See docs/decentralized.md.
     """
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side

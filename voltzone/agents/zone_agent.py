@@ -101,6 +101,10 @@ class AgentSettings:
     switch_envelope: bool = False
     """zone models write the switching cost as its convex envelope over the integers (the same cost
     at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
+    relax: str = "newton"
+    """how the relaxed phase (bank steps continuous) agrees: ``admm`` or ``newton`` (the Newton rounds
+    of the polish; the curvature then comes with them).  A cold model (its first step, or rebuilt
+    after an outage) always starts with ADMM: from the measured state Newton did not converge"""
     polish: str = "newton"
     """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
     gradient and Hessian of its optimal value in the common targets; all take the same Newton
@@ -124,6 +128,8 @@ class AgentSettings:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        if self.relax not in POLISHES:
+            raise ValueError(f"unknown relax {self.relax!r}; known: {', '.join(POLISHES)}")
         if self.polish not in POLISHES:
             raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
         if set(self.candidates) - {"held", "rounded"}:
@@ -203,6 +209,7 @@ class ZoneAgent:
                                             switch_envelope=self.settings.switch_envelope)
         self.model = self.controller.model
         self.warm = False
+        self.cold = True
         self.shared_of = shared_buses(self.zoning, net, self.settings.overlap)
         self.shared = self.shared_of[self.zone.id]
         if self.settings.method == "exchange":
@@ -379,6 +386,7 @@ class ZoneAgent:
                                        dict.fromkeys(self.shared, 0.0), dict.fromkeys(self.shared, 0.0),
                                        rho=self.settings.rho0)
             idx = self.net.bus_index
+            self.cold = not self.warm
             # start from the measured state: the shared buses always, every bus of the zone when this
             # model has not solved a step yet (a restarted agent, a rebuilt model)
             for b in self.shared if self.warm else (*self.inside, *self.ring):
@@ -401,6 +409,9 @@ class ZoneAgent:
         self.fixed_candidates: list[np.ndarray] = []
         self.q_integer: np.ndarray | None = None
         self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
+        if self.settings.method == "exchange" and self.settings.relax == "newton" and not self.cold:
+            self.phase = "newton"  # with no steps frozen: the relaxed problem
+            self._start_newton(self.last_values)
         self.state = "solve"
         self.round = 1
 
@@ -516,7 +527,7 @@ class ZoneAgent:
         # gradient, so the copies end close to the targets
         lam_vm, lam_va = self.newton_lam
         load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=NEWTON_RHO))
-        held = [(m.n[k], float(self.frozen[k])) for k in m.K]
+        held = [] if self.frozen is None else [(m.n[k], float(self.frozen[k])) for k in m.K]
         env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), NEWTON_RHO)
         self.my_envelope = None
         if env is not None:
@@ -525,6 +536,13 @@ class ZoneAgent:
             # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
             self.my_envelope = (env.hessian, NEWTON_RHO * (z - env.copies) - lam, env.result.objective)
             self.decision = self.controller.decision_from_model(self.inp, env.result)
+
+    def _fixed_candidates(self) -> list[np.ndarray]:
+        """The fixed step candidates of ``settings.candidates``, taken at the end of the relaxed phase."""
+        m = self.model
+        options = {"held": lambda: self.controller._local(self.inp.prev_steps),
+                   "rounded": lambda: np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)}
+        return [options[c]() for c in self.settings.candidates]
 
     def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
         p = msg.payload
@@ -605,10 +623,7 @@ class ZoneAgent:
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
         if self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
-                m = self.model
-                options = {"held": self.controller._local(self.inp.prev_steps),
-                           "rounded": np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)}
-                self.fixed_candidates = [options[c] for c in s.candidates]
+                self.fixed_candidates = self._fixed_candidates()
                 self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
                 self.phase_round = 0
         elif self.phase == "curvature":
@@ -634,8 +649,12 @@ class ZoneAgent:
                     lam_va[b] += NEWTON_RHO * (a - z[b][1])
                 self.newton_base, self.damping = None, NEWTON_DAMPING[0]
             elif settled:
-                self.passes.append((self.newton_base[2], self.decision))
-                if len(self.passes) < s.integer_passes:
+                relaxed = self.frozen is None
+                if relaxed:
+                    self.fixed_candidates = self._fixed_candidates()
+                else:
+                    self.passes.append((self.newton_base[2], self.decision))
+                if relaxed or len(self.passes) < s.integer_passes:
                     theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
                     self.q_integer = combined_curvature(
                         self.shared, self.shared_of,
