@@ -405,8 +405,11 @@ class ZoneAgent:
         self.decision = None
         self.my_curvature: np.ndarray | None = None
         self.my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
-        self.passes: list[tuple[float, object]] = []  # (summed objective, decision) of each agreed candidate
+        self.passes: list[tuple[float, object, float]] = []  # (summed objective, decision, spread) per agreed candidate
         self.fixed_candidates: list[np.ndarray] = []
+        self.evaluated: list[tuple] = []  # every zone's steps of each agreed candidate
+        self.integer_left = self.settings.integer_passes  # integer passes still to run
+        self.kind = "pass"  # what the current Newton rounds agree: an integer "pass" or a "fixed" candidate
         self.q_integer: np.ndarray | None = None
         self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
         if self.settings.method == "exchange" and self.settings.relax == "newton" and not self.cold:
@@ -626,10 +629,13 @@ class ZoneAgent:
                 self.fixed_candidates = self._fixed_candidates()
                 self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
                 self.phase_round = 0
+                if self.phase == "integer":
+                    self.kind, self.integer_left = "pass", self.integer_left - 1
         elif self.phase == "curvature":
             theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
             self.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.cons.rho)
-            self.phase, self.phase_round = "integer", 0
+            self.phase, self.phase_round, self.kind = "integer", 0, "pass"
+            self.integer_left -= 1
         elif self.phase == "integer":
             if self.phase_round >= s.integer_rounds:
                 self.phase = "newton" if s.polish == "newton" else "polish"
@@ -637,8 +643,16 @@ class ZoneAgent:
                 self.frozen = self.last_steps
                 self._start_newton(states)
         elif self.phase == "newton":
+            config = self._configuration(got) if self.frozen is not None and self.phase_round == 1 else None
             settled = self._newton_round(got, states)
-            if settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
+            if config is not None and config in self.evaluated:
+                # these steps (every zone's) were agreed already: a repeated integer pass means the
+                # passes have settled, a repeated fixed candidate adds nothing
+                if self.kind == "pass":
+                    self.integer_left = 0
+                if self._next_candidate(got, states, mismatch):
+                    return
+            elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
                 # the targets are optimal, the copies still apart: a multiplier update (method of
                 # multipliers) moves each zone's linear term to the gradient it reported, then Newton
                 # goes on with the new value functions
@@ -649,33 +663,12 @@ class ZoneAgent:
                     lam_va[b] += NEWTON_RHO * (a - z[b][1])
                 self.newton_base, self.damping = None, NEWTON_DAMPING[0]
             elif settled:
-                relaxed = self.frozen is None
-                if relaxed:
+                if self.frozen is None:  # the relaxed problem agreed
                     self.fixed_candidates = self._fixed_candidates()
                 else:
-                    self.passes.append((self.newton_base[2], self.decision))
-                if relaxed or len(self.passes) < s.integer_passes:
-                    theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
-                    self.q_integer = combined_curvature(
-                        self.shared, self.shared_of,
-                        {z: None if e is None else unsmoothed(e[0], NEWTON_RHO) for z, e in theirs.items()},
-                        self.cons.rho)
-                    # the integer round expands the neighbours around the agreed point: the targets
-                    # there, and the multipliers that agree them (the neighbours' marginal values)
-                    z = self.newton_base[0]
-                    self.cons.z_vm.update({b: z[b][0] for b in self.shared})
-                    self.cons.z_va.update({b: z[b][1] for b in self.shared})
-                    self.cons.lam_vm.update(self.newton_lam[0])
-                    self.cons.lam_va.update(self.newton_lam[1])
-                    self.phase, self.phase_round = "integer", 0
-                elif self.fixed_candidates:
-                    self.frozen = self.fixed_candidates.pop(0)
-                    self.phase, self.phase_round = "newton", 0
-                    self._start_newton(states)
-                else:
-                    # every zone saw the same sums, so all keep the same pass
-                    self.decision = min(self.passes, key=lambda p: p[0])[1]
-                    self._publish_decision(rounds=self.round, mismatch=mismatch)
+                    self.passes.append((self.newton_base[2], self.decision, mismatch))
+                    self.evaluated.append(self._configuration(got))
+                if self._next_candidate(got, states, mismatch):
                     return
         else:
             heard = [msg for z, msg in got.items() if z not in self.silent]
@@ -685,19 +678,58 @@ class ZoneAgent:
                 self._publish_decision(rounds=self.round, mismatch=mismatch)
                 return
         if self.round >= s.max_rounds:
+            self.last_mismatch = mismatch
             self._settle()
-            self._publish_decision(rounds=self.round, mismatch=mismatch)
+            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch)
             return
         self.inbox.pop((self.step, self.round), None)
         self.round += 1
         self.state = "solve"
+
+    def _configuration(self, got: dict[int, Message]) -> tuple | None:
+        """Every zone's bank steps of this round (None if a zone's message is missing)."""
+        if set(got) | {self.zone.id} != set(self.zone_ids):
+            return None
+        steps = {z: tuple(sorted(msg.payload["steps"].items())) for z, msg in got.items()}
+        steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.model._devices.banks,
+                                                                             self.frozen, strict=True)))
+        return tuple(sorted(steps.items()))
+
+    def _next_candidate(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """After an agreed point: the next integer pass, else the next fixed candidate, else publish the
+        cheapest agreed candidate (every zone saw the same sums, so all keep the same).  True if published."""
+        if self.integer_left > 0:
+            self.integer_left -= 1
+            theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
+            self.q_integer = combined_curvature(
+                self.shared, self.shared_of,
+                {z: None if e is None else unsmoothed(e[0], NEWTON_RHO) for z, e in theirs.items()},
+                self.cons.rho)
+            # the integer round expands the neighbours around the agreed point: the targets there,
+            # and the multipliers that agree them (the neighbours' marginal values)
+            z = self.newton_base[0]
+            self.cons.z_vm.update({b: z[b][0] for b in self.shared})
+            self.cons.z_va.update({b: z[b][1] for b in self.shared})
+            self.cons.lam_vm.update(self.newton_lam[0])
+            self.cons.lam_va.update(self.newton_lam[1])
+            self.phase, self.phase_round, self.kind = "integer", 0, "pass"
+            return False
+        if self.fixed_candidates:
+            self.frozen = self.fixed_candidates.pop(0)
+            self.phase, self.phase_round, self.kind = "newton", 0, "fixed"
+            self._start_newton(states)
+            return False
+        if self.passes:
+            _, self.decision, mismatch = min(self.passes, key=lambda p: p[0])
+        self._publish_decision(rounds=self.round, mismatch=mismatch)
+        return True
 
     def _settle(self) -> None:
         """Out of rounds or time: the cheapest candidate agreed so far, else the decision of the round
         with the smallest spread (every zone saw the same sums and spreads, so the zones' decisions
         come from the same candidate or round)."""
         if self.passes:
-            self.decision = min(self.passes, key=lambda p: p[0])[1]
+            _, self.decision, self.last_mismatch = min(self.passes, key=lambda p: p[0])
         elif self.most_agreed[1] is not None:
             self.decision = self.most_agreed[1]
 
