@@ -83,6 +83,8 @@ class AgentSettings:
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
+    candidate_rounds: int = 30
+    """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
     candidates: tuple[str, ...] = ("held", "rounded")
     """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
     its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
@@ -645,7 +647,12 @@ class ZoneAgent:
         elif self.phase == "newton":
             config = self._configuration(got) if self.frozen is not None and self.phase_round == 1 else None
             settled = self._newton_round(got, states)
-            if config is not None and config in self.evaluated:
+            repeated = config is not None and config in self.evaluated
+            # a candidate not agreed within its budget is dropped once another one has been agreed
+            # (they are the same rounds in every zone)
+            over = (self.frozen is not None and self.passes and not settled
+                    and self.phase_round >= s.candidate_rounds)
+            if repeated or over:
                 # these steps (every zone's) were agreed already: a repeated integer pass means the
                 # passes have settled, a repeated fixed candidate adds nothing
                 if self.kind == "pass":
