@@ -296,6 +296,26 @@ def _casadi_solve(
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret)
 
 
+class _KktParts:
+    """The Hessian of the Lagrangian and the constraint Jacobian of a session as casadi functions of
+    (x, multipliers) that return their structural nonzeros, with the (row, column) of each."""
+
+    def __init__(self, sess: _NlSession) -> None:
+        import casadi
+
+        lam = casadi.SX.sym("lam", sess.g.shape[0])
+        hess = casadi.hessian(sess.f + casadi.dot(lam, sess.g), sess.x)[0]
+        jac = casadi.jacobian(sess.g, sess.x)
+        self.h_row, self.h_col = (np.asarray(a, dtype=int) for a in hess.sparsity().get_triplet())
+        self.j_row, self.j_col = (np.asarray(a, dtype=int) for a in jac.sparsity().get_triplet())
+        self.fun = casadi.Function("kkt_nz", [sess.x, lam],
+                                   [casadi.vertcat(*hess.nonzeros()), casadi.vertcat(*jac.nonzeros())])
+
+    def values(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, j = self.fun(x, lam)
+        return np.asarray(h).ravel(), np.asarray(j).ravel()
+
+
 @dataclass(frozen=True)
 class Envelope:
     """One solve of a model pulled to targets z by rho/2 |copies - z|^2, and its sensitivity."""
@@ -327,7 +347,6 @@ def envelope(
     A the active constraints and bounds.  On success the solution is loaded into the model.  None
     if the solve fails or the KKT matrix is singular.
     """
-    import casadi
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -352,10 +371,9 @@ def envelope(
     x = np.asarray(out["x"]).ravel()
     lam_g = np.asarray(out["lam_g"]).ravel()
     if not hasattr(sess, "kkt"):
-        lam = casadi.SX.sym("lam", sess.g.shape[0])
-        hess = casadi.hessian(sess.f + casadi.dot(lam, sess.g), sess.x)[0]
-        sess.kkt = casadi.Function("kkt", [sess.x, lam], [hess, casadi.jacobian(sess.g, sess.x)])
-    h, jac = (sp.csc_matrix(m) for m in sess.kkt(x, lam_g))
+        sess.kkt = _KktParts(sess)
+    parts = sess.kkt
+    h_val, j_val = parts.values(x, lam_g)
     # the active set from the primal slacks: Ipopt's barrier leaves multipliers of ~1e-7 on
     # constraints far from their bounds, so their size would mark inactive rows as active
     g = np.asarray(out["g"]).ravel()
@@ -363,12 +381,23 @@ def envelope(
     rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
     rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
     nx = len(x)
-    a = sp.vstack([jac[rows_g, :], sp.identity(nx, format="csc")[rows_x, :]], format="csc")
-    # a tiny regularisation keeps the matrix regular where constraints repeat a held bound
+    # [H + reg I, A'; A, -reg I], A = the active rows of the Jacobian and the active bounds;
+    # a tiny regularisation keeps it regular where constraints repeat a held bound
     reg = 1e-10
-    kkt = sp.bmat([[h + reg * sp.identity(nx), a.T], [a, -reg * sp.identity(a.shape[0])]], format="csc")
+    n_act = len(rows_g) + len(rows_x)
+    g_new = np.full(len(sess.lbg), -1)
+    g_new[rows_g] = np.arange(len(rows_g))
+    keep = g_new[parts.j_row] >= 0
+    a_row = np.concatenate([nx + g_new[parts.j_row[keep]], nx + len(rows_g) + np.arange(len(rows_x))])
+    a_col = np.concatenate([parts.j_col[keep], rows_x])
+    a_val = np.concatenate([j_val[keep], np.ones(len(rows_x))])
+    diag = np.arange(nx + n_act)
+    kkt = sp.csc_matrix((
+        np.concatenate([h_val, a_val, a_val, np.where(diag < nx, reg, -reg)]),
+        (np.concatenate([parts.h_row, a_row, a_col, diag]), np.concatenate([parts.h_col, a_col, a_row, diag]))),
+        shape=(nx + n_act, nx + n_act))
     where = {int(r): len(rows_g) + k for k, r in enumerate(rows_x)}
-    rhs = np.zeros((nx + a.shape[0], len(tpos)))
+    rhs = np.zeros((nx + n_act, len(tpos)))
     for c, p in enumerate(tpos):
         rhs[nx + where[p], c] = 1.0
     try:
