@@ -151,12 +151,16 @@ def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:
 
 def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     """Two zones share bus 7 with V_A = (V-1)^2 + 2 (th-0.1)^2 and V_B = 3 (V-2)^2 + th^2, from z = 0."""
-    from voltzone.agents.coordination import newton_step
+    from voltzone.agents.coordination import model_decrease, newton_step
 
     shared_of = {0: [7], 1: [7]}
     data = {0: (np.diag([2.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
     dv, da = newton_step(shared_of, data, damping=0.0, max_step=10.0)[7]
     assert dv == pytest.approx(14.0 / 8.0) and da == pytest.approx(0.4 / 6.0)
+    # the model is exact on quadratics: 13.02 at z = 0, 0.756667 at the minimum (by hand)
+    drop = model_decrease(shared_of, data, {7: (dv, da)})
+    assert drop == pytest.approx(13.02 - (0.75**2 + 2 * (0.4 / 6 - 0.1) ** 2 + 3 * 0.25**2 + (0.4 / 6) ** 2))
+    assert model_decrease(shared_of, data, {7: (0.0, 0.0)}) == 0.0
     damped = newton_step(shared_of, data, damping=8.0, max_step=10.0)[7]
     assert damped[0] == pytest.approx(14.0 / 16.0)  # (8 + 8) dV = 14
     capped = newton_step(shared_of, data, damping=0.0, max_step=0.5)[7]

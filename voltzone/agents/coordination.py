@@ -212,9 +212,41 @@ NEWTON_RHO = 1e6
 """penalty pulling a zone's copies to the common targets in the Newton rounds (objective units per
 pu^2 or rad^2): the copies end within |gradient| / NEWTON_RHO of the targets"""
 NEWTON_MAX_STEP = 0.01
-"""largest change of a target in one Newton round (pu or rad)"""
+"""largest change of a target in the first Newton round of a candidate (pu or rad): the trust radius,
+doubled after each accepted step that went the whole radius, cut fourfold after a rejected one"""
+NEWTON_MAX_RADIUS = 0.08
+"""largest trust radius of the Newton rounds (pu or rad)"""
 NEWTON_DAMPING = (1.0, 1e-3, 1e9)
 """Levenberg-Marquardt damping (objective units per pu^2 or rad^2): start, smallest, largest"""
+
+
+def _newton_model(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]]
+                  ) -> tuple[list[int], dict[int, int], np.ndarray, np.ndarray]:
+    """The summed second-order model of :func:`newton_step`: buses, their positions, K and the gradient."""
+    buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
+    pos = {b: k for k, b in enumerate(buses)}
+    n = len(buses)
+    k_mat = np.zeros((2 * n, 2 * n))
+    grad = np.zeros(2 * n)
+    for z in sorted(data):
+        e, g = data[z]
+        idx = [pos[b] for b in shared_of[z]] + [n + pos[b] for b in shared_of[z]]
+        k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
+        grad[idx] += g
+    return buses, pos, k_mat, grad
+
+
+def model_decrease(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
+                   step: dict[int, tuple[float, float]]) -> float:
+    """The decrease of the summed value the second-order model of :func:`newton_step` predicts for
+    ``step`` (bus -> (dV, dtheta)): -(g'dz + dz'K dz / 2), K as given (not projected)."""
+    buses, pos, k_mat, grad = _newton_model(shared_of, data)
+    n = len(buses)
+    dz = np.zeros(2 * n)
+    for b, (dv, da) in step.items():
+        if b in pos:
+            dz[pos[b]], dz[n + pos[b]] = dv, da
+    return float(-(grad @ dz + 0.5 * dz @ k_mat @ dz))
 
 
 def newton_step(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
@@ -229,16 +261,8 @@ def newton_step(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarra
     of z (Levenberg-Marquardt).  Every zone solves this same small system from the same messages,
     so all get the same step.  Scaled so no component exceeds ``max_step``.  Returns bus -> (dV, dtheta).
     """
-    buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
-    pos = {b: k for k, b in enumerate(buses)}
+    buses, pos, k_mat, grad = _newton_model(shared_of, data)
     n = len(buses)
-    k_mat = np.zeros((2 * n, 2 * n))
-    grad = np.zeros(2 * n)
-    for z in sorted(data):
-        e, g = data[z]
-        idx = [pos[b] for b in shared_of[z]] + [n + pos[b] for b in shared_of[z]]
-        k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
-        grad[idx] += g
     w, v = np.linalg.eigh(k_mat)
     floor = 1e-9 * max(1.0, float(np.max(np.abs(w), initial=0.0)))
     dz = -(v / (np.maximum(w, 0.0) + damping + floor)) @ (v.T @ grad)

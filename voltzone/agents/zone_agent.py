@@ -35,6 +35,8 @@ import pyomo.environ as pyo
 from voltzone.agents.coordination import (
     CURVATURE_RHO,
     NEWTON_DAMPING,
+    NEWTON_MAX_RADIUS,
+    NEWTON_MAX_STEP,
     NEWTON_RHO,
     RHO0,
     ConsensusState,
@@ -44,6 +46,7 @@ from voltzone.agents.coordination import (
     free_boundary,
     load_consensus,
     load_curvature,
+    model_decrease,
     newton_step,
     shared_variables,
     spread,
@@ -79,17 +82,21 @@ class AgentSettings:
     relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
+    """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
     integer_passes: int = 3
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
     candidate_rounds: int = 30
     """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
+    candidate_margin: float = 0.01
+    """a candidate is dropped once the Newton model expects its summed objective more than this share
+    above the cheapest agreed one (measured: the expectation after one round was 0.5 % below to
+    1 % above the agreed value)"""
     candidates: tuple[str, ...] = ("held", "rounded")
     """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
     its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
     upper bounds (``newton`` polish only)"""
-    """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     rho0: float = RHO0
@@ -522,6 +529,8 @@ class ZoneAgent:
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
         self.newton_lam = (dict(self.cons.lam_vm), dict(self.cons.lam_va))
         self.damping = NEWTON_DAMPING[0]
+        self.radius, self.clipped = NEWTON_MAX_STEP, False  # trust radius of the target steps (pu, rad)
+        self.expected = float("-inf")
 
     def _newton_solve(self, limit: float) -> None:
         """Solve the zone pulled to the common targets and take the envelope's gradient and Hessian."""
@@ -589,18 +598,28 @@ class ZoneAgent:
         worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
         if worse and self.damping < high:
             self.damping = min(high, 10.0 * self.damping)
+            self.radius, self.clipped = max(NEWTON_MAX_STEP, self.radius / 4.0), False
             targets, base_data, value = base
-            step = newton_step(self.shared_of, base_data, self.damping)
+            step = newton_step(self.shared_of, base_data, self.damping, self.radius)
             self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
             return False
         self.damping = start if base is None else max(low, self.damping / 3.0)
-        step = newton_step(self.shared_of, data, self.damping)
+        if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
+            self.radius = min(NEWTON_MAX_RADIUS, 2.0 * self.radius)
+        step = newton_step(self.shared_of, data, self.damping, self.radius)
+        # the value the model expects at its own minimum (not limited by the radius): a candidate
+        # whose expected value is clearly above an agreed one is not agreed further
+        self.expected = (total - model_decrease(self.shared_of, data,
+                                                newton_step(self.shared_of, data, low, float("inf"))))\
+            if complete else float("-inf")
         self.newton_base = (dict(self.targets), data, total if complete else float("inf"))
         self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
         biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
+        self.clipped = biggest >= 0.999 * self.radius
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
-                  f"step {biggest:.2e}, damping {self.damping:.1e}", file=sys.stderr)
+                  f"step {biggest:.2e}, damping {self.damping:.1e}, radius {self.radius:.2g}, "
+                  f"expected {self.expected:.6f}", file=sys.stderr)
         return complete and biggest <= self.settings.newton_tol
 
     def _end_round(self, got: dict[int, Message]) -> None:
@@ -652,7 +671,10 @@ class ZoneAgent:
             # (they are the same rounds in every zone)
             over = (self.frozen is not None and self.passes and not settled
                     and self.phase_round >= s.candidate_rounds)
-            if repeated or over:
+            # ... or as soon as the model expects it to end clearly above the cheapest agreed one
+            hopeless = (self.frozen is not None and self.passes and not settled
+                        and self.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
+            if repeated or over or hopeless:
                 # these steps (every zone's) were agreed already: a repeated integer pass means the
                 # passes have settled, a repeated fixed candidate adds nothing
                 if self.kind == "pass":
@@ -730,6 +752,10 @@ class ZoneAgent:
             _, self.decision, mismatch = min(self.passes, key=lambda p: p[0])
         self._publish_decision(rounds=self.round, mismatch=mismatch)
         return True
+
+    def _cheapest(self) -> float:
+        """The lowest summed objective of the candidates agreed so far (inf: none)."""
+        return min((p[0] for p in self.passes), default=float("inf"))
 
     def _settle(self) -> None:
         """Out of rounds or time: the cheapest candidate agreed so far, else the decision of the round
