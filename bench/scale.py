@@ -2,7 +2,7 @@
 processes over Zenoh) from 14 to 1354 buses.
 
 Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase]
-     [--k 2,4,8] [--steps 3] [--start 17] [--out out/bench-scale]
+     [--k 2,4,8] [--steps 3] [--start 17] [--max-share 0.6] [--out out/bench-scale]
 Each grid runs ``--steps`` hours of its generated day (from hour ``--start``, the evening peak by
 default) with the default device placement.  Prints one row per grid and method: median and
 largest seconds per step, objective gap of exchange against centralized (whole objective at the
@@ -27,7 +27,7 @@ from voltzone.orchestrator.simulate import summarize
 
 
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
-            centralized: bool = True) -> list[dict]:
+            centralized: bool = True, max_share: float = 0.6) -> list[dict]:
     cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
@@ -38,7 +38,7 @@ def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float
     for method, k in methods:
         t0 = time.perf_counter()
         try:
-            zoning = zoning_of(prep, k) if k else None
+            zoning = zoning_of(prep, k, max_share) if k else None
             records = run_method(method, prep, zoning, "zenoh", cfg, 60)
         except (VoltzoneError, RuntimeError) as exc:
             rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
@@ -54,6 +54,7 @@ def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float
         rows.append({
             "case": case, "buses": net.n_bus, "method": method, "k": k,
             "zones": len(zoning.zones) if zoning else None,
+            "zone_sizes": sorted((len(z.buses) for z in zoning.zones), reverse=True) if zoning else None,
             "median_s": statistics.median(secs), "max_s": max(secs), "objective": obj, "gap_pct": gap,
             "violations_0.1kv": s["violations_above_0.1_kv"], "plant_failures": s["plant_failures"],
             "switches": s["switches"], "median_rounds": statistics.median(rounds) if k else None,
@@ -97,6 +98,8 @@ def main() -> None:
     ap.add_argument("--start", type=int, default=17, help="first hour of the generated day (0-23)")
     ap.add_argument("--out", default="out/bench-scale")
     ap.add_argument("--first-time-limit", type=float, help="solver time limit of the cold first step (s)")
+    ap.add_argument("--max-share", type=float, default=0.6,
+                    help="largest zone as a share of the buses (as voltzone zones --max-share)")
     ap.add_argument("--no-centralized", action="store_true", help="only the decentralized runs (no gap then)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
@@ -107,7 +110,8 @@ def main() -> None:
     rows: list[dict] = []
     for case in args.cases.split(","):
         try:
-            rows += measure(case, ks, args.steps, args.start, args.first_time_limit, not args.no_centralized)
+            rows += measure(case, ks, args.steps, args.start, args.first_time_limit, not args.no_centralized,
+                         args.max_share)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))

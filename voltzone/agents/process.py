@@ -48,12 +48,13 @@ class AgentConfig:
     free_q: bool = False
 
 
-def zoning_for(case, devices, zones: str) -> Zoning:
-    """The same zoning in every process: a zone file, or the deterministic partition for k zones."""
+def zoning_for(case, devices, zones: str, max_share: float = 0.6) -> Zoning:
+    """The same zoning in every process: a zone file, or the deterministic partition for k zones
+    (no zone above ``max_share`` of the buses)."""
     profile = "light" if "light" in case.profiles else (next(iter(case.profiles), None))
     pf = run_pf(case.network, *case.injections(profile, 0)) if profile or not case.profiles else None
     if zones.isdigit():
-        return make_zones(case.network, devices, int(zones), pf=pf)
+        return make_zones(case.network, devices, int(zones), max_share=max_share, pf=pf)
     return load_zones(zones, case.network, devices, pf)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import socket
 import statistics
+import tempfile
 import time
 import uuid
 from collections.abc import Iterator
@@ -22,7 +23,7 @@ from voltzone.orchestrator.figures import run_figures
 from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.orchestrator.tables import kpi_rows
-from voltzone.zones.model import Zoning
+from voltzone.zones.model import Zoning, write_zones
 
 DECENTRALIZED = ("independent", "exchange")
 METHODS = CONTROLLERS + DECENTRALIZED
@@ -34,9 +35,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def zoning_of(prep: Prepared, k: int) -> Zoning:
+def zoning_of(prep: Prepared, k: int, max_share: float = 0.6) -> Zoning:
     """The zoning every process computes the same way (see :func:`voltzone.agents.process.zoning_for`)."""
-    return zoning_for(prep.case, prep.devices, str(k))
+    return zoning_for(prep.case, prep.devices, str(k), max_share)
 
 
 @contextmanager
@@ -58,19 +59,23 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         return
     run = uuid.uuid4().hex[:8]
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
-    ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
-    ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
-    procs = launch(AgentConfig(case=cfg.case, zones=str(len(zoning.zones)), zone=-1, run=run, method=method,
-                               connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
-                               weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
-    try:
-        ctrl.wait_for_agents(120)
-        yield ctrl
-    finally:
-        ctrl.close()
-        terminate(procs)
-        zt.close()
+    # the agents read this zoning from a file, so they hold exactly the orchestrator's zones
+    with tempfile.TemporaryDirectory(prefix="voltzone-zones-") as tmp:
+        zones_file = Path(tmp) / "zones.json"
+        write_zones(zoning, zones_file)
+        zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+        ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
+        ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
+        procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run, method=method,
+                                   connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
+                                   weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
+        try:
+            ctrl.wait_for_agents(120)
+            yield ctrl
+        finally:
+            ctrl.close()
+            terminate(procs)
+            zt.close()
 
 
 def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
