@@ -77,3 +77,27 @@ def test_bonmin_and_scip_agree_within_gap() -> None:
         F.set_step_data(m, p, q, np.zeros(1, dtype=int), w, first_step=True)
         objs.append(solve(m, SolverOptions(solver=solver), 60.0).objective)
     assert abs(objs[0] - objs[1]) <= SolverOptions().absolute_gap
+
+
+def test_warm_step_within_the_gap_of_its_relaxation_skips_bonmin_with_its_answer() -> None:
+    """A warm step whose best bounding point (the hand answer held) is within the gap of the
+    relaxation is decided without BONMIN, and BONMIN, run on the same step, agrees."""
+    from voltzone.control.controllers import OptimalController, StepInput
+
+    n_star = expected_steps()
+    w = Weights(w_loss=0.0)
+    devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
+    net = network()
+    p, q = net.scheduled_mw_mvar()
+    inp = StepInput(step=1, p_mw=p, q_mvar=q, prev_steps=np.array([n_star]), prev_svc_mvar=np.zeros(0))
+    opts = SolverOptions(solver="bonmin")
+    ctrl = OptimalController(net, devices, w, opts)
+    d = ctrl.decide(inp)
+    assert d.message == "incumbent within the gap of the relaxation"
+    assert d.bank_steps[0] == n_star
+    assert d.objective - d.bound <= opts.absolute_gap
+    m = ctrl.model
+    res = solve(m, opts, 60.0)  # BONMIN on the step data decide loaded
+    assert res.status == Status.OPTIMAL
+    assert F.extract(m).bank_steps[0] == n_star
+    assert abs(res.objective - d.objective) <= opts.absolute_gap

@@ -120,8 +120,9 @@ class OptimalController:
                                    switch_envelope=switch_envelope)
         self.build_seconds = time.perf_counter() - t
 
-    def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float]:
-        """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved)."""
+    def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float, float | None]:
+        """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved);
+        also the relaxation's objective (the bound BONMIN's root node starts from)."""
         m, opts = self.model, self.options
         best: tuple[float | None, _ModelSnapshot | None] = (None, None)
         spent = 0.0
@@ -130,6 +131,7 @@ class OptimalController:
             candidates.append(self._local(inp.prev_steps))
         r = solve(m, opts, opts.time_limit_s, "ipopt")
         spent += r.seconds + r.overhead_seconds
+        relaxed = r.objective if r.has_solution else None
         if r.has_solution:
             candidates.append(self._rounded())
         for steps in candidates:
@@ -137,7 +139,7 @@ class OptimalController:
             spent += r.seconds + r.overhead_seconds
             if r.has_solution and (best[0] is None or r.objective < best[0]):
                 best = (r.objective, _ModelSnapshot(m))
-        return best[0], best[1], spent
+        return best[0], best[1], spent, relaxed
 
     def _rounded(self) -> np.ndarray:
         """The model's current (relaxed) steps rounded into their limits."""
@@ -156,11 +158,17 @@ class OptimalController:
         F.set_step_data(m, inp.p_mw, inp.q_mvar, self._local(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
-        ub, incumbent, ub_seconds = (None, None, 0.0)
+        ub, incumbent, ub_seconds, relaxed = (None, None, 0.0, None)
         if opts.solver == "bonmin" and self.model._devices.banks:
-            ub, incumbent, ub_seconds = self._upper_bound(inp)
+            ub, incumbent, ub_seconds, relaxed = self._upper_bound(inp)
             if incumbent is not None:
                 incumbent.restore()
+            if incumbent is not None and relaxed is not None and inp.step > 0 and ub - relaxed <= opts.absolute_gap:
+                # the bounding point is within the gap of the relaxation: BONMIN would prune its root
+                # and return it (a warm step; the cold one re-solves its root from other starts)
+                res = SolveResult(Status.OPTIMAL, ub, relaxed, 0.0, 0.0, 0, opts.solver,
+                                  "incumbent within the gap of the relaxation")
+                return self.decision_from_model(inp, res, extra_seconds=ub_seconds + self._polish())
         run = opts
         cutoff = None
         if opts.solver == "bonmin":
