@@ -2,7 +2,7 @@
 processes over Zenoh) from 14 to 1354 buses.
 
 Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase]
-     [--k 2,4,8] [--steps 3] [--start 17] [--max-share 0.6] [--out out/bench-scale]
+     [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--out out/bench-scale]
 Each grid runs ``--steps`` hours of its generated day (from hour ``--start``, the evening peak by
 default) with the default device placement.  Prints one row per grid and method: median and
 largest seconds per step, objective gap of exchange against centralized (whole objective at the
@@ -20,14 +20,30 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from voltzone.errors import VoltzoneError
+from voltzone.errors import InputError, VoltzoneError
 from voltzone.orchestrator.compare import run_method, zoning_of
 from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.orchestrator.simulate import summarize
+from voltzone.zones.model import Zoning
+
+BALANCE = 1.4
+"""default size cap of a zone: 1.4 times the mean zone size (the largest zone sets the pace of every
+round; case118, k=4: zones of 57/33/18/10 buses took 6.7 s a step, 37/35/35/11 took 4.5 s)"""
+
+
+def _zoning(prep, k: int, max_share: float | None) -> Zoning:
+    """The k zones, none above ``max_share`` of the buses (default: BALANCE times the mean, or the
+    partitioner's 0.6 where no connected partition with a device in every zone fits that cap)."""
+    if max_share is not None:
+        return zoning_of(prep, k, max_share)
+    try:
+        return zoning_of(prep, k, min(0.6, BALANCE / k))
+    except InputError:
+        return zoning_of(prep, k)
 
 
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
-            centralized: bool = True, max_share: float = 0.6) -> list[dict]:
+            centralized: bool = True, max_share: float | None = None) -> list[dict]:
     cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
@@ -38,7 +54,7 @@ def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float
     for method, k in methods:
         t0 = time.perf_counter()
         try:
-            zoning = zoning_of(prep, k, max_share) if k else None
+            zoning = _zoning(prep, k, max_share) if k else None
             records = run_method(method, prep, zoning, "zenoh", cfg, 60)
         except (VoltzoneError, RuntimeError) as exc:
             rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
@@ -98,8 +114,9 @@ def main() -> None:
     ap.add_argument("--start", type=int, default=17, help="first hour of the generated day (0-23)")
     ap.add_argument("--out", default="out/bench-scale")
     ap.add_argument("--first-time-limit", type=float, help="solver time limit of the cold first step (s)")
-    ap.add_argument("--max-share", type=float, default=0.6,
-                    help="largest zone as a share of the buses (as voltzone zones --max-share)")
+    ap.add_argument("--max-share", type=float, default=None,
+                    help="largest zone as a share of the buses (as voltzone zones --max-share; "
+                         f"default min(0.6, {BALANCE}/k))")
     ap.add_argument("--no-centralized", action="store_true", help="only the decentralized runs (no gap then)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
