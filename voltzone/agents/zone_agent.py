@@ -607,11 +607,12 @@ class ZoneAgent:
         if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
             self.radius = min(NEWTON_MAX_RADIUS, 2.0 * self.radius)
         step = newton_step(self.shared_of, data, self.damping, self.radius)
-        # the value the model expects at its own minimum (not limited by the radius): a candidate
-        # whose expected value is clearly above an agreed one is not agreed further
-        self.expected = (total - model_decrease(self.shared_of, data,
-                                                newton_step(self.shared_of, data, low, float("inf"))))\
-            if complete else float("-inf")
+        # the value the model expects at its own minimum, where that lies within the trust radius
+        # (farther out the model is not trusted: a cold step's pass expected 6.3 and agreed at 2.14):
+        # a candidate whose expected value is clearly above an agreed one is not agreed further
+        full = newton_step(self.shared_of, data, low, float("inf"))
+        near = max((max(abs(dv), abs(da)) for dv, da in full.values()), default=0.0) <= self.radius
+        self.expected = total - model_decrease(self.shared_of, data, full) if complete and near else float("-inf")
         self.newton_base = (dict(self.targets), data, total if complete else float("inf"))
         self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
         biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
@@ -671,8 +672,10 @@ class ZoneAgent:
             # (they are the same rounds in every zone)
             over = (self.frozen is not None and self.passes and not settled
                     and self.phase_round >= s.candidate_rounds)
-            # ... or as soon as the model expects it to end clearly above the cheapest agreed one
-            hopeless = (self.frozen is not None and self.passes and not settled
+            # ... and a fixed candidate as soon as the model expects it to end clearly above the cheapest
+            # agreed one (not an integer pass: the next pass starts from its agreed point, and a cold
+            # step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
+            hopeless = (self.kind == "fixed" and self.passes and not settled
                         and self.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
             if repeated or over or hopeless:
                 # these steps (every zone's) were agreed already: a repeated integer pass means the
