@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.control.devices import case_device_set
@@ -37,9 +38,9 @@ def fault_table(tmp_path_factory):
 KNOWN_SHORT = {
     # line 1-16 carries bus 1's 1460 MW load: without it the heavy day is near voltage collapse for
     # every model (centralized: 28 bus-steps above 0.1 kV); a meshed line (5: 4-5) is survived cleanly
-    "line-out:2@3": "measured on 4 steps before the Newton rounds: exchange did not agree on the tripped "
-                    "grid (spread 4e-3 and 0.25 after 600 rounds); the safety check's automatics kept step 3 "
-                    "standing (65 kV), step 4 collapsed: 31 bus-steps above 0.1 kV where centralized has 28",
+    "line-out:2@3": "measured on 3 steps: exchange does not agree on the tripped grid (spread 4.4e-3 after "
+                    "600 rounds, the step's automatics keep it standing): 15 bus-steps above 0.1 kV where "
+                    "centralized with the same outage has 13",
 }
 
 
@@ -66,6 +67,10 @@ def test_faults_are_seen_where_they_should_be(fault_table):
     rows = {r["fault"]: r for r in result["rows"]}
     assert rows["none"]["fallbacks_used"] == 0
     assert rows["kill:1@2"]["fallbacks_used"] >= 1  # the dead zone was taken over at step 2
+    # the survivors agree without it, and all three again once it has restarted with a cold model
+    kill = [e["record"]["extra"] for e in DecisionLog(rows["kill:1@2"]["log"]).entries]
+    assert kill[1]["rounds"] < DEFAULT_MAX_ROUNDS and not kill[1]["unconverged"], kill[1]
+    assert kill[2]["rounds"] < DEFAULT_MAX_ROUNDS and not kill[2]["unconverged"], kill[2]
     assert rows["hang:2@2"]["fallbacks_used"] >= 1
     assert rows["partition:0@2-3"]["steps_degraded"] >= 2
     assert rows["corrupt:0.2"]["rejected"] > 0  # corrupted messages were rejected, not acted on

@@ -112,8 +112,9 @@ class AgentSettings:
     at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
     relax: str = "newton"
     """how the relaxed phase (bank steps continuous) agrees: ``admm`` or ``newton`` (the Newton rounds
-    of the polish; the curvature then comes with them).  A cold model (its first step, or rebuilt
-    after an outage) always starts with ADMM: from the measured state Newton did not converge"""
+    of the polish; the curvature then comes with them).  A cold model (its first step, restarted, or
+    rebuilt after an outage) starts with ADMM, and then every zone does (from round 2): from the
+    measured state Newton did not converge"""
     polish: str = "newton"
     """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
     gradient and Hessian of its optimal value in the common targets; all take the same Newton
@@ -220,6 +221,7 @@ class ZoneAgent:
         self.warm = False
         self.cold = True
         self.shared_of = shared_buses(self.zoning, net, self.settings.overlap)
+        self.owned = {z.id: set(z.buses) for z in self.zoning.zones}
         self.shared = self.shared_of[self.zone.id]
         if self.settings.method == "exchange":
             idx = net.bus_index
@@ -347,8 +349,9 @@ class ZoneAgent:
             got = self.inbox.get((self.step, self.round), {})
             expected = self._expected()
             if expected <= set(got) or self.clock() > self.wait_deadline:
-                newly_silent = expected - set(got)
-                self.silent |= newly_silent
+                # a zone without a message of this round is silent for the rest of the step: one that
+                # timed out, and one no longer expected (its liveliness token or heartbeat gone)
+                self.silent |= set(self.zone_ids) - set(got) - {self.zone.id}
                 self._end_round(got)
                 acted = True
         return acted
@@ -570,8 +573,9 @@ class ZoneAgent:
     def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
         """Move the common targets; True if this round's point was accepted with a step below ``newton_tol``.
 
-        A zone without envelope data this round (silent, or its solve failed) counts as a stiff
-        spring holding its copies at their last values.  A point whose summed value rose is
+        A zone without envelope data this round counts as a stiff spring: a silent zone on the buses
+        it owns (at their last values; it does not keep the round from settling), a zone whose solve
+        failed on all its copies.  A point whose summed value rose is
         rejected: the step from the last accepted point is recomputed with ten times the damping;
         an accepted point lowers the damping threefold.
         """
@@ -585,11 +589,16 @@ class ZoneAgent:
             if not buses:
                 continue
             if env is None:
-                complete = False
-                last = states.get(z, self.last_values.get(z, {}))
+                # a silent zone is a spring on the buses it owns (their last values), nothing on its
+                # copies of the others' buses, and does not keep the round from settling; a zone that
+                # answered without envelope data (a failed solve) is a spring on all its copies
+                silent = z in self.silent
+                complete = complete and silent
+                last = self.last_values.get(z, {})
+                hold = np.array([not silent or b in self.owned[z] for b in buses] * 2, dtype=float)
                 s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
                 zt = np.array([self.targets[b][0] for b in buses] + [self.targets[b][1] for b in buses])
-                data[z] = (NEWTON_RHO * np.eye(2 * len(buses)), NEWTON_RHO * (zt - s_last))
+                data[z] = (NEWTON_RHO * np.diag(hold), NEWTON_RHO * hold * (zt - s_last))
                 continue
             data[z] = (env[0], env[1])
             total += env[2]
@@ -630,8 +639,10 @@ class ZoneAgent:
         for z, msg in got.items():
             self.last_values[z] = values(msg)
         self.last_values[self.zone.id] = self.mine
-        # a silent zone counts with its last values of this step (the measured ones before its first message)
-        states = {z: v for z, v in self.last_values.items() if z in got or z in self.silent or z == self.zone.id}
+        # a silent zone counts with its last values of this step (the measured ones before its first
+        # message) on the buses it owns; its copies of the others' buses no longer count
+        states = {z: v if z not in self.silent else {b: x for b, x in v.items() if b in self.owned[z]}
+                  for z, v in self.last_values.items() if z in got or z in self.silent or z == self.zone.id}
         others = [v for z, v in sorted(states.items()) if z != self.zone.id]
         s = self.settings
         # every zone sees the same messages of a round, so every zone computes the same spread and
@@ -646,7 +657,11 @@ class ZoneAgent:
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
-        if self.phase == "relax":
+        if self.round == 1 and self.phase == "newton" and any(
+                msg.payload["phase"] == "relax" for msg in got.values()):
+            # a zone with a cold model (restarted, rebuilt) relaxes with ADMM: so does every zone
+            self.phase, self.phase_round = "relax", 0
+        elif self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
                 self.fixed_candidates = self._fixed_candidates()
                 self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
