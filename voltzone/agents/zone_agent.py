@@ -349,16 +349,23 @@ class ZoneAgent:
             got = self.inbox.get((self.step, self.round), {})
             expected = self._expected()
             if expected <= set(got) or self.clock() > self.wait_deadline:
-                # a zone without a message of this round is silent for the rest of the step: one that
-                # timed out, and one no longer expected (its liveliness token or heartbeat gone)
-                self.silent |= set(self.zone_ids) - set(got) - {self.zone.id}
+                # a zone without a message of this round is silent for the rest of the step if it timed
+                # out, and gone if its liveliness token is too (a slow zone still counts whole with its
+                # last values; a gone one only on the buses it owns)
+                self.gone |= set(self.zone_ids) - self._alive() - set(got) - {self.zone.id}
+                self.silent |= (expected - set(got)) | self.gone
                 self._end_round(got)
                 acted = True
         return acted
 
+    def _alive(self) -> set[int]:
+        """The zones whose liveliness token is up."""
+        return {int(n[4:]) for n in self.alive.names() if n.startswith("zone") and n[4:].isdigit()}
+
     def _expected(self) -> set[int]:
-        """The zones whose message of this round is awaited: alive, and not silent earlier in this step."""
-        alive = {int(n[4:]) for n in self.alive.names() if n.startswith("zone") and n[4:].isdigit()}
+        """The zones whose message of this round is awaited: alive, heard from lately, and not silent
+        earlier in this step."""
+        alive = self._alive()
         return ({z for z in self.zone_ids if z in alive and z in self._fresh()} | {self.zone.id}) - self.silent
 
     # ------------------------------------------------------------------ the step
@@ -385,6 +392,7 @@ class ZoneAgent:
                              prev_steps=np.asarray(p["prev_steps"], dtype=int),
                              prev_svc_mvar=np.asarray(p["prev_svc_mvar"], dtype=float))
         self.silent: set[int] = set()
+        self.gone: set[int] = set()  # silent zones whose liveliness token is down (a subset)
         vm, va = p["boundary_vm"], p["boundary_va"]
         # until a zone is heard from, its values are the measured state: a zone silent from the start
         # of the step holds its side at the measured voltages (as in ``independent``)
@@ -423,6 +431,7 @@ class ZoneAgent:
         self.integer_left = self.settings.integer_passes  # integer passes still to run
         self.kind = "pass"  # what the current Newton rounds agree: an integer "pass" or a "fixed" candidate
         self.q_integer: np.ndarray | None = None
+        self.admm_step = False  # the step's relaxed phase is ADMM (a zone's model was cold), from round 1
         self.most_agreed: tuple[float, object] = (float("inf"), None)  # (spread, decision) of the most agreed round
         if self.settings.method == "exchange" and self.settings.relax == "newton" and not self.cold:
             self.phase = "newton"  # with no steps frozen: the relaxed problem
@@ -573,9 +582,9 @@ class ZoneAgent:
     def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
         """Move the common targets; True if this round's point was accepted with a step below ``newton_tol``.
 
-        A zone without envelope data this round counts as a stiff spring: a silent zone on the buses
-        it owns (at their last values; it does not keep the round from settling), a zone whose solve
-        failed on all its copies.  A point whose summed value rose is
+        A zone without envelope data this round counts as a stiff spring: a gone zone (its liveliness
+        token down) on the buses it owns (at their last values; it does not keep the round from
+        settling), a silent one or one whose solve failed on all its copies.  A point whose summed value rose is
         rejected: the step from the last accepted point is recomputed with ten times the damping;
         an accepted point lowers the damping threefold.
         """
@@ -589,13 +598,13 @@ class ZoneAgent:
             if not buses:
                 continue
             if env is None:
-                # a silent zone is a spring on the buses it owns (their last values), nothing on its
-                # copies of the others' buses, and does not keep the round from settling; a zone that
-                # answered without envelope data (a failed solve) is a spring on all its copies
-                silent = z in self.silent
-                complete = complete and silent
+                # a gone zone is a spring on the buses it owns (their last values), nothing on its
+                # copies of the others' buses, and does not keep the round from settling; a silent or
+                # failed one is a spring on all its copies
+                gone = z in self.gone
+                complete = complete and gone
                 last = self.last_values.get(z, {})
-                hold = np.array([not silent or b in self.owned[z] for b in buses] * 2, dtype=float)
+                hold = np.array([not gone or b in self.owned[z] for b in buses] * 2, dtype=float)
                 s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
                 zt = np.array([self.targets[b][0] for b in buses] + [self.targets[b][1] for b in buses])
                 data[z] = (NEWTON_RHO * np.diag(hold), NEWTON_RHO * hold * (zt - s_last))
@@ -640,8 +649,8 @@ class ZoneAgent:
             self.last_values[z] = values(msg)
         self.last_values[self.zone.id] = self.mine
         # a silent zone counts with its last values of this step (the measured ones before its first
-        # message) on the buses it owns; its copies of the others' buses no longer count
-        states = {z: v if z not in self.silent else {b: x for b, x in v.items() if b in self.owned[z]}
+        # message), a gone one only on the buses it owns: its copies of the others' buses no longer count
+        states = {z: v if z in got or z not in self.gone else {b: x for b, x in v.items() if b in self.owned[z]}
                   for z, v in self.last_values.items() if z in got or z in self.silent or z == self.zone.id}
         others = [v for z, v in sorted(states.items()) if z != self.zone.id]
         s = self.settings
@@ -657,8 +666,9 @@ class ZoneAgent:
         if _DEBUG and self.zone.id == 0:
             print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
                   f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
-        if self.round == 1 and self.phase == "newton" and any(
-                msg.payload["phase"] == "relax" for msg in got.values()):
+        if self.round == 1:  # the same messages in every zone
+            self.admm_step = any(msg.payload["phase"] == "relax" for msg in got.values())
+        if self.round == 1 and self.phase == "newton" and self.admm_step:
             # a zone with a cold model (restarted, rebuilt) relaxes with ADMM: so does every zone
             self.phase, self.phase_round = "relax", 0
         elif self.phase == "relax":
@@ -687,10 +697,11 @@ class ZoneAgent:
             # (they are the same rounds in every zone)
             over = (self.frozen is not None and self.passes and not settled
                     and self.phase_round >= s.candidate_rounds)
-            # ... and a fixed candidate as soon as the model expects it to end clearly above the cheapest
-            # agreed one (not an integer pass: the next pass starts from its agreed point, and a cold
-            # step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
-            hopeless = (self.kind == "fixed" and self.passes and not settled
+            # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
+            # an integer pass of a step that started with ADMM: the next pass starts from its agreed
+            # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
+            hopeless = (self.frozen is not None and self.passes and not settled
+                        and (self.kind == "fixed" or not self.admm_step)
                         and self.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
             if repeated or over or hopeless:
                 # these steps (every zone's) were agreed already: a repeated integer pass means the
