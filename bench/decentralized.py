@@ -25,6 +25,8 @@ def main() -> None:
     ap.add_argument("--zones", type=int, default=3)
     ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
     ap.add_argument("--own-trajectory", action="store_true")
+    ap.add_argument("--max-share", type=float, default=0.6,
+                    help="largest zone as a share of the buses (the partitioner's cap)")
     args = ap.parse_args()
     cfg = RunConfig(profile=args.profile, steps=args.steps, progress=False)
     prep = prepare(cfg)
@@ -32,7 +34,7 @@ def main() -> None:
         out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
         cen, exc = out["results"]["centralized"], out["results"]["exchange"]
     else:
-        zoning = zoning_of(prep, args.zones)
+        zoning = zoning_of(prep, args.zones, args.max_share)
         with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS) as ctrl:
             c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
                                 [ctrl], prep.injections, progress=False)

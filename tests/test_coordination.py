@@ -4,6 +4,7 @@ curvature of a zone, and how a zone adds up its neighbours' curvature."""
 from __future__ import annotations
 
 import numpy as np
+import pyomo.environ as pyo
 import pytest
 
 from voltzone.agents.coordination import (
@@ -126,6 +127,34 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy) -> N
         ds[:, c] = (copies_at(z) - s0) / delta
     env_fd = rho * (np.eye(n) - ds)
     assert np.allclose(0.5 * (env_fd + env_fd.T), env, atol=1e-2 * rho)
+
+
+def test_warm_started_ipopt_reaches_the_cold_solution_on_moved_targets(heavy) -> None:
+    """A warm start (the last solve's multipliers, a tiny barrier) must land on the same optimum as
+    Ipopt's default start, solve after solve, as the targets move the way consensus rounds move them."""
+    from voltzone.control.backends import _session
+
+    prep, zoning = heavy
+    m, state = _zone_model(prep, zoning, 1)
+    load_consensus(m, state)
+    assert solve(m, prep.options, 60.0, "ipopt").has_solution
+    sess, _ = _session(m)
+    assert sess.multipliers is not None
+    targets, copies = target_variables(m), shared_variables(m)
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        for t in targets:
+            F.hold(t, float(t.value) + float(rng.uniform(-3e-3, 3e-3)))
+        start = [(v, v.value) for v in m.component_data_objects(pyo.Var)]
+        warm = solve(m, prep.options, 60.0, "ipopt", warm=True)
+        warm_copies = np.array([c.value for c in copies])
+        for v, x in start:
+            v.set_value(x, skip_validation=True)
+        cold = solve(m, prep.options, 60.0, "ipopt")
+        assert warm.has_solution and cold.has_solution
+        assert warm.objective == pytest.approx(cold.objective, rel=1e-6, abs=1e-8)
+        assert np.allclose(warm_copies, [c.value for c in copies], atol=1e-6)
+    assert sess.warm_fallbacks == 0
 
 
 def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:

@@ -460,7 +460,7 @@ class ZoneAgent:
         elif self.phase == "newton":
             self._newton_solve(limit)
         elif self.phase == "relax":
-            solve(m, self.options, limit, "ipopt")  # on failure the last point stays
+            solve(m, self.options, limit, "ipopt", warm=True)  # on failure the last point stays
         elif self.phase == "integer":
             opts = self.options
             if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
