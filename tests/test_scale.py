@@ -88,3 +88,24 @@ def test_free_q_generators_bring_their_buses_into_the_band():
     gens = [s for s in prep.devices.svcs if s.cost == 0.0]
     assert {s.bus for s in gens} == {2, 3, 6, 8}  # the PV buses; the reference bus 1 keeps its set point
     assert all(s.initial_setpoint_pu is not None and s.min_mvar <= 0 <= s.max_mvar for s in gens)
+
+
+def test_bonmin_keeps_to_its_time_limit_through_the_root_resolves():
+    """case118's cold step: BONMIN checks its limit only between NLPs, and each of the root's ten
+    re-solves from random starts ran about 9 s, so an 8 s limit ended after 103 s.  Each Ipopt call
+    now gets a share of the limit; a tenfold margin leaves room for a loaded machine."""
+    import time
+
+    from voltzone.control.controllers import OptimalController, StepInput
+
+    limit = 4.0
+    prep = prepare(RunConfig(case="case118", progress=False, first_step_time_limit_s=limit, time_limit_s=limit))
+    assert prep.options.num_resolve_at_root == 10
+    c = OptimalController(prep.case.network, prep.devices, prep.weights, prep.options,
+                          stability_limit=prep.stability_limit)
+    p, q = prep.injections[17]
+    t = time.perf_counter()
+    d = c.decide(StepInput(step=0, p_mw=p, q_mvar=q, prev_steps=prep.devices.initial_steps(),
+                           prev_svc_mvar=np.zeros(len(prep.devices.svcs))))
+    assert time.perf_counter() - t < 10 * limit
+    assert d.status in ("optimal", "interrupted") and d.objective is not None

@@ -200,6 +200,10 @@ class _NlSession:
                 "bonmin.algorithm": "B-BB",
                 "bonmin.allowable_gap": opts.absolute_gap,
                 "bonmin.time_limit": time_limit_s,
+                # BONMIN checks its time limit between NLPs, and the root's re-solves from random
+                # starts each ran ~9 s on case118 (8 s limit, 10 re-solves: 103 s); each Ipopt call
+                # gets a share of the limit, so the root phase fits in it
+                "bonmin.max_cpu_time": time_limit_s / (opts.num_resolve_at_root + 1),
                 "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
                 "bonmin.node_comparison": opts.node_comparison,
                 "bonmin.bb_log_level": 1,
