@@ -90,8 +90,18 @@ def run_agent(cfg: AgentConfig) -> int:
     return 0
 
 
+SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""set to 1 in the agents :func:`launch` starts, unless already set: agents launched together share one
+machine, and OpenBLAS threads (numpy's, and the one casadi's MUMPS uses) that wait by spinning took
+the cores from the other agents (case118, 4 agents on 2 cores: a warm step 3.3 s -> 1.6 s)"""
+
+
 def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
-    """Start one ``voltzone agent`` process per zone (spawned fresh, never forked with a session)."""
+    """Start one ``voltzone agent`` process per zone (spawned fresh, never forked with a session),
+    each with single-threaded linear algebra (:data:`SINGLE_THREADED`)."""
+    env = dict(os.environ)
+    for name in SINGLE_THREADED:
+        env.setdefault(name, "1")
     procs = []
     for z in zone_ids:
         argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "agent", "--case", cfg.case, "--zones", cfg.zones,
@@ -111,7 +121,7 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
         argv += ["--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s)]
         if cfg.free_q:
             argv.append("--free-q")
-        procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL))
+        procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=env))
     return procs
 
 
