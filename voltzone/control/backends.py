@@ -44,6 +44,12 @@ on south_norway16's zones 4.2 iterations a solve against 14.7 from the barrier's
 
 _IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
+RANDOM_POINT_RADIUS = 1.0
+"""largest coordinate of BONMIN's random starting points for the root re-solves (its default, 1e5,
+applies to the unbounded stability sensitivities and such starts failed after 3000 iterations each:
+the cold step of case118 took 107 s, of case30 31 s; with 1.0 it takes 12 s and 3 s, the same
+objective; south_norway16's cold step is unchanged)"""
+
 FEAS_TOL = 1e-4
 """largest constraint, bound or integrality violation accepted in a returned point (polished afterwards)"""
 
@@ -204,6 +210,7 @@ class _NlSession:
                 # starts each ran ~9 s on case118 (8 s limit, 10 re-solves: 103 s); each Ipopt call
                 # gets a share of the limit, so the root phase fits in it
                 "bonmin.max_cpu_time": time_limit_s / (opts.num_resolve_at_root + 1),
+                "bonmin.max_random_point_radius": RANDOM_POINT_RADIUS,
                 "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
                 "bonmin.node_comparison": opts.node_comparison,
                 "bonmin.bb_log_level": 1,
