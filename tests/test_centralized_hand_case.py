@@ -101,3 +101,29 @@ def test_warm_step_within_the_gap_of_its_relaxation_skips_bonmin_with_its_answer
     assert res.status == Status.OPTIMAL
     assert F.extract(m).bank_steps[0] == n_star
     assert abs(res.objective - d.objective) <= opts.absolute_gap
+
+
+@pytest.mark.parametrize("start", [0, 30])
+def test_local_search_descends_to_the_hand_step_from_either_end(start: int) -> None:
+    """One bank: the objective falls step by step to n* (violation shrinking) and rises above it
+    (compensation cost), so single-step descent from either end of the range stops at n*."""
+    from voltzone.control.controllers import local_search
+
+    n_star = expected_steps()
+    w = Weights(w_loss=0.0)
+    devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
+    net = network()
+    m = F.build_model(net, devices, w)
+    p, q = net.scheduled_mw_mvar()
+    F.set_step_data(m, p, q, np.zeros(1, dtype=int), w, first_step=True)
+    # a tight gap, as above: steps near n* differ by w_comp amounts of 1e-5 to 1e-3
+    steps = local_search(m, SolverOptions(absolute_gap=1e-9), 60.0, np.array([start]))
+    assert steps is not None and steps[0] == n_star
+    # the model is left at the result
+    assert F.extract(m).bank_steps[0] == n_star
+    assert F.extract(m).vm_pu[3] == pytest.approx(receiving_voltage(n_star * STEP_MVAR / 100), abs=1e-6)
+    # with the default gap the descent may stop early, but only within the gap of the optimum
+    opts = SolverOptions()
+    steps = local_search(m, opts, 60.0, np.array([start]))
+    at = solve(m, opts, 60.0, fixed_steps=steps)
+    assert at.objective <= w.w_comp * (n_star * STEP_MVAR / 100) ** 2 + opts.absolute_gap + 1e-7

@@ -199,3 +199,30 @@ def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     bent = {0: (np.diag([-50.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
     dv_bent, _ = newton_step(shared_of, bent, damping=0.0, max_step=10.0)[7]
     assert dv_bent > 0  # still downhill: the summed curvature -44 is taken as 0 (plus the floor)
+
+
+def test_local_search_ends_at_a_point_no_single_step_move_improves() -> None:
+    """On the whole 16-bus grid, heavy hour, from one step on every bank: the descent moves (the
+    start costs 29.8, far above), the result is no worse than the start, and every bank moved one
+    step either way (re-solved from scratch) is no better."""
+    from voltzone.control.controllers import local_search
+
+    prep = prepare(RunConfig(profile="heavy", steps=2, progress=False))
+    m = _whole(prep, False)
+    start = np.ones(len(prep.devices.banks), dtype=int)
+    lo = np.array([b.min_steps for b in prep.devices.banks])
+    hi = np.array([b.max_steps for b in prep.devices.banks])
+    first = solve(m, prep.options, 60.0, fixed_steps=start)
+    steps = local_search(m, prep.options, 60.0, start)
+    assert first.has_solution and steps is not None
+    best = solve(m, prep.options, 60.0, fixed_steps=steps)
+    assert not np.array_equal(steps, start) and best.objective < first.objective - 1.0
+    relaxed = solve(m, prep.options, 60.0, "ipopt")  # far below: the descent ended by local minimality
+    assert relaxed.objective + prep.options.absolute_gap < best.objective
+    for k in range(len(steps)):
+        for d in (-1, 1):
+            trial = steps.copy()
+            trial[k] += d
+            if lo[k] <= trial[k] <= hi[k]:
+                r = solve(m, prep.options, 60.0, fixed_steps=trial)
+                assert not r.has_solution or r.objective >= best.objective - 1e-6, (k, d)

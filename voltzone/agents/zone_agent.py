@@ -58,7 +58,7 @@ from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
 from voltzone.control.backends import Status, envelope, solve, unsmoothed, value_curvature
-from voltzone.control.controllers import OptimalController, StepInput
+from voltzone.control.controllers import OptimalController, StepInput, local_search
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.grid.network import Network
@@ -87,6 +87,12 @@ class AgentSettings:
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
+    later_passes: str = "local"
+    """how the integer passes after the first decide on a warm step: ``local`` (steepest descent over
+    one-step moves of single banks from the last pass's steps, :func:`~voltzone.control.controllers.
+    local_search`: the same decisions over the heavy day, 0.98 s a step against 1.15 s) or ``minlp``
+    (the zonal MINLP again).  A step that started with ADMM (a cold model) always runs the MINLP:
+    there its pass 3 found what the descent missed (+12.4 % against +9.9 %)"""
     candidate_rounds: int = 30
     """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
     candidate_margin: float = 0.01
@@ -142,6 +148,8 @@ class AgentSettings:
             raise ValueError(f"unknown relax {self.relax!r}; known: {', '.join(POLISHES)}")
         if self.polish not in POLISHES:
             raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
+        if self.later_passes not in ("local", "minlp"):
+            raise ValueError(f"unknown later_passes {self.later_passes!r}; known: local, minlp")
         if set(self.candidates) - {"held", "rounded"}:
             raise ValueError(f"unknown candidates {self.candidates!r}; known: held, rounded")
         if self.integer_coupling not in COUPLINGS:
@@ -465,11 +473,17 @@ class ZoneAgent:
             opts = self.options
             if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
                 opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
-            self.controller.options = opts
-            try:
-                self.decision = self.controller.decide(self.inp)
-            finally:
-                self.controller.options = self.options
+            if self.settings.later_passes == "local" and self.frozen is not None and not self.admm_step:
+                # a later pass of a warm step: descend from the last pass's steps
+                steps = local_search(m, self.options, limit, self.frozen)
+                r = None if steps is None else solve(m, self.options, limit, fixed_steps=steps, warm=True)
+                self.decision = self.controller.decision_from_model(self.inp, r) if r and r.has_solution else None
+            else:
+                self.controller.options = opts
+                try:
+                    self.decision = self.controller.decide(self.inp)
+                finally:
+                    self.controller.options = self.options
             if self.decision.status in (Status.ERROR, Status.INFEASIBLE):
                 self.decision = None  # nothing safe: the previous steps are held
         else:

@@ -97,6 +97,42 @@ class _ModelSnapshot:
             v.set_value(x, skip_validation=True)
 
 
+def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
+                 steps: np.ndarray) -> np.ndarray | None:
+    """Steepest descent over the bank steps from ``steps``: each round tries every bank one step up
+    and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
+    the best move that lowers the objective, until none does, or until the current point is
+    within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
+    The result is a local minimum over single-step moves (or within the gap); None if ``steps``
+    itself has no solution.  The model is left at the result."""
+    lo = np.array([b.min_steps for b in m._devices.banks])
+    hi = np.array([b.max_steps for b in m._devices.banks])
+    best = np.clip(np.asarray(steps, dtype=int), lo, hi)
+    relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
+    bound = relaxed.objective if relaxed.has_solution else float("-inf")
+    r = solve(m, options, time_limit_s, fixed_steps=best, warm=True)
+    if not r.has_solution:
+        return None
+    value, at_best = r.objective, _ModelSnapshot(m)
+    while value - bound > options.absolute_gap:
+        moves = []
+        for k in range(len(best)):
+            for d in (-1, 1):
+                trial = best.copy()
+                trial[k] += d
+                if not lo[k] <= trial[k] <= hi[k]:
+                    continue
+                at_best.restore()  # every neighbour starts from the current best point
+                r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True)
+                if r.has_solution and r.objective < value - 1e-7:
+                    moves.append((r.objective, trial, _ModelSnapshot(m)))
+        if not moves:
+            break
+        value, best, at_best = min(moves, key=lambda mv: mv[0])
+    at_best.restore()
+    return best
+
+
 class OptimalController:
     """MINLP voltage control over ``scope`` (default: the whole grid).
 
