@@ -87,12 +87,14 @@ class AgentSettings:
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
-    later_passes: str = "local"
-    """how the integer passes after the first decide on a warm step: ``local`` (steepest descent over
-    one-step moves of single banks from the last pass's steps, :func:`~voltzone.control.controllers.
-    local_search`: the same decisions over the heavy day, 0.98 s a step against 1.15 s) or ``minlp``
-    (the zonal MINLP again).  A step that started with ADMM (a cold model) always runs the MINLP:
-    there its pass 3 found what the descent missed (+12.4 % against +9.9 %)"""
+    warm_passes: str = "local"
+    """how the integer passes of a warm step decide: ``local`` (steepest descent over one-step moves of
+    single banks, :func:`~voltzone.control.controllers.local_search`, pass 1 from the relaxed steps
+    rounded, later passes from the last pass's steps: over the heavy day one step ends 0.10 % above
+    centralized instead of 0.01 %, the others alike, and a step takes 0.76 s instead of 1.15 s over
+    Zenoh) or ``minlp`` (the zonal MINLP each pass).  A step that started with ADMM (a cold model)
+    and the ``scip`` solver (it proves its zonal optimum) always run the MINLP: on the cold step
+    the descent ended at +12.4 % against +9.9 %"""
     candidate_rounds: int = 30
     """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
     candidate_margin: float = 0.01
@@ -148,8 +150,8 @@ class AgentSettings:
             raise ValueError(f"unknown relax {self.relax!r}; known: {', '.join(POLISHES)}")
         if self.polish not in POLISHES:
             raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
-        if self.later_passes not in ("local", "minlp"):
-            raise ValueError(f"unknown later_passes {self.later_passes!r}; known: local, minlp")
+        if self.warm_passes not in ("local", "minlp"):
+            raise ValueError(f"unknown warm_passes {self.warm_passes!r}; known: local, minlp")
         if set(self.candidates) - {"held", "rounded"}:
             raise ValueError(f"unknown candidates {self.candidates!r}; known: held, rounded")
         if self.integer_coupling not in COUPLINGS:
@@ -473,12 +475,15 @@ class ZoneAgent:
             opts = self.options
             if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
                 opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
-            if self.settings.later_passes == "local" and self.frozen is not None and not self.admm_step:
-                # a later pass of a warm step: descend from the last pass's steps
-                steps = local_search(m, self.options, limit, self.frozen)
+            self.decision = None
+            if self.settings.warm_passes == "local" and not self.admm_step and self.options.solver == "bonmin":
+                # a warm step: descend from the relaxed steps rounded (pass 1) or the last pass's steps
+                start = self.controller._rounded() if self.frozen is None else self.frozen
+                steps = local_search(m, self.options, limit, start)
                 r = None if steps is None else solve(m, self.options, limit, fixed_steps=steps, warm=True)
-                self.decision = self.controller.decision_from_model(self.inp, r) if r and r.has_solution else None
-            else:
+                if r is not None and r.has_solution:
+                    self.decision = self.controller.decision_from_model(self.inp, r)
+            if self.decision is None:  # the MINLP (also when the descent found no feasible start)
                 self.controller.options = opts
                 try:
                     self.decision = self.controller.decide(self.inp)
