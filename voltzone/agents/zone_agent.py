@@ -10,7 +10,8 @@ Methods: ``independent`` (the study's scheme: boundary voltages held at the valu
 the start of the step, one solve) and ``exchange`` (:mod:`voltzone.agents.coordination`,
 docs/decentralized.md): ADMM rounds on the shared boundary voltages with the bank steps
 continuous until the copies roughly agree; one round in which every zone sends the curvature
-of its value function in its shared voltages; the zonal MINLP against that curvature; Newton
+of its value function in its shared voltages; the zonal MINLP against that curvature (on a warm
+step searched by descent over one-step bank moves, :func:`~voltzone.control.controllers.local_search`); Newton
 rounds on common targets (every zone sends its value's gradient and Hessian in them) with the
 steps frozen until the copies agree; further integer passes and fixed candidates (previous
 steps held, relaxed steps rounded), each agreed the same way; the candidate with the lowest
