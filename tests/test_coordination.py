@@ -201,6 +201,47 @@ def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     assert dv_bent > 0  # still downhill: the summed curvature -44 is taken as 0 (plus the floor)
 
 
+def test_held_step_gradient_and_curvature_bound_every_single_step_move(heavy) -> None:
+    """The gradient a held-step solve reports matches central differences of the continuous problem
+    with the steps held at n +- h (bounds moved, solved from scratch); the curvature is the switching
+    and compensation weights times the bank size squared, by hand; and g d + c d^2 stays below the
+    re-solved change of every single-step move (the descent's pruning rule)."""
+    prep, _ = heavy
+    m = _whole(prep, False)
+    start = prep.devices.initial_steps()
+    at = solve(m, prep.options, 60.0, fixed_steps=start)
+    assert at.has_solution and at.step_gradient is not None
+    base = prep.devices.s_base_mva
+    w = pyo.value(m.w_switch) + pyo.value(m.w_comp)
+    want = np.array([w * (b.step_mvar / base) ** 2 for b in prep.devices.banks])
+    np.testing.assert_allclose(at.step_curvature, want, rtol=1e-9)
+    h = 1e-3
+    for k in (0, len(start) // 2, len(start) - 1):
+        values = []
+        for d in (-h, h):
+            for j in m.K:
+                F.hold(m.n[j], float(start[j]) + (d if j == k else 0.0))
+            r = solve(m, prep.options, 60.0, "ipopt")  # continuous: steps held by bounds only
+            assert r.has_solution
+            values.append(r.objective)
+        fd = (values[1] - values[0]) / (2 * h)
+        assert abs(at.step_gradient[k] - fd) <= 1e-6 + 1e-3 * abs(fd), (k, at.step_gradient[k], fd)
+    F.set_step_data(m, *prep.injections[1], prep.devices.initial_steps(), prep.weights, first_step=False)
+    lo = np.array([b.min_steps for b in prep.devices.banks])
+    hi = np.array([b.max_steps for b in prep.devices.banks])
+    for k in m.K:
+        m.n[k].setlb(lo[k])
+        m.n[k].setub(hi[k])
+    for k in range(len(start)):
+        for d in (-1, 1):
+            if lo[k] <= start[k] + d <= hi[k]:
+                trial = start.copy()
+                trial[k] += d
+                r = solve(m, prep.options, 60.0, fixed_steps=trial)
+                bound = at.step_gradient[k] * d + at.step_curvature[k]
+                assert r.has_solution and bound <= r.objective - at.objective + 1e-7, (k, d)
+
+
 def test_local_search_ends_at_a_point_no_single_step_move_improves() -> None:
     """On the whole 16-bus grid, heavy hour, from one step on every bank: the descent moves (the
     start costs 29.8, far above), the result is no worse than the start, and every bank moved one

@@ -21,7 +21,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -77,6 +77,12 @@ class SolveResult:
     nodes: int | None
     solver: str
     message: str = ""
+    step_gradient: np.ndarray | None = None
+    """with the bank steps held (casadi backend): d(optimal objective)/dn per bank (objective units per
+    step), the negated bound multipliers of the held steps"""
+    step_curvature: np.ndarray | None = None
+    """with the bank steps held (casadi backend): half the objective's own second derivative in each
+    step, the exact quadratic of the switching and compensation costs (objective units per step^2)"""
 
     @property
     def has_solution(self) -> bool:
@@ -151,6 +157,7 @@ class _NlSession:
         self.ubg = np.asarray(builder.g_ub, dtype=float)
         self.discrete = np.asarray(builder.discrete, dtype=bool)
         self.g_fun = casadi.Function("g", [self.x], [self.g])
+        self._f_diag: object | None = None
         self.position = {id(v): k for k, v in enumerate(self.variables)}
         self.solvers: dict[tuple, object] = {}
         self.multipliers: tuple[np.ndarray, np.ndarray] | None = None
@@ -167,6 +174,14 @@ class _NlSession:
     def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
         x0 = np.array([0.0 if v.value is None else v.value for v in self.variables], dtype=float)
         return np.clip(x0, lb, ub)
+
+    def objective_curvature(self, x: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Half the diagonal of the objective's Hessian at ``x`` at ``positions`` (built on first use)."""
+        import casadi
+
+        if self._f_diag is None:
+            self._f_diag = casadi.Function("f_diag", [self.x], [casadi.diag(casadi.hessian(self.f, self.x)[0])])
+        return 0.5 * np.asarray(self._f_diag(x)).ravel()[positions]
 
     def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, integral: bool = True) -> float:
         """Largest constraint, bound or (``integral``) integrality violation of ``x``."""
@@ -347,6 +362,11 @@ def _casadi_solve(
         objective = float(out["f"]) if exact else float(pyo.value(model.objective))
         if os.environ.get("VOLTZONE_CHECK_F"):
             assert abs(objective - float(pyo.value(model.objective))) <= 1e-7 * max(1.0, abs(objective)), objective
+    held_grad = held_curv = None
+    if objective is not None and plugin == "ipopt" and fixed:
+        pos = np.fromiter(fixed.keys(), dtype=int)
+        held_grad = -np.asarray(out["lam_x"]).ravel()[pos]
+        held_curv = sess.objective_curvature(xs, pos)
     nodes = bound = None
     text = log[0] if log else ""
     if plugin == "bonmin":
@@ -355,7 +375,7 @@ def _casadi_solve(
         bounds = _CBC_BOUND.findall(text)
         bound = float(bounds[-1]) if bounds else None
     overhead = prep + build + time.perf_counter() - t2
-    return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret)
+    return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret, held_grad, held_curv)
 
 
 class _KktParts:
@@ -570,10 +590,16 @@ def solve(
         fixed = None
         if fixed_steps is not None:
             sess, _ = _session(model)
-            fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in model.K
-                     if id(model.n[k]) in sess.position}
+            held = [k for k in model.K if id(model.n[k]) in sess.position]
+            fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in held}
             name = "ipopt"
-        return _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff, warm=warm)
+        r = _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff, warm=warm)
+        if r.step_gradient is not None and len(held) != len(model.K):
+            # a bank outside the NL (it affects nothing): no information on its moves
+            grad, curv = np.full(len(model.K), np.nan), np.full(len(model.K), np.nan)
+            grad[held], curv[held] = r.step_gradient, r.step_curvature
+            r = replace(r, step_gradient=grad, step_curvature=curv)
+        return r
     if name == "scip":
         from voltzone.control.formulation import fix_steps
 
