@@ -93,6 +93,34 @@ def test_in_process_transport_patterns_and_liveliness() -> None:
     assert b.alive("r") == set()
 
 
+def _wake_time(waiter, publisher, k: str) -> float:
+    """Seconds ``waiter.wait(5)`` blocks while ``publisher`` sends on ``k`` 0.1 s after it started."""
+    import threading
+
+    timer = threading.Timer(0.1, publisher.publish, (k, b"x"))
+    t0 = time.monotonic()
+    timer.start()
+    waiter.wait(5.0)
+    timer.join()
+    return time.monotonic() - t0
+
+
+def test_wait_returns_when_a_message_arrives_and_times_out_without_one() -> None:
+    hub = InProcessHub()
+    a, b = InProcessTransport(hub), InProcessTransport(hub)
+    sub = b.subscribe(key("r", "zone", "*", "boundary"))
+    f = FaultyTransport(b, FaultSpec())
+    assert 0.09 <= _wake_time(f, a, key("r", "zone", 1, "boundary")) < 2.0  # woken by the message
+    assert sub.queue.get_nowait()[1] == b"x"
+    t0 = time.monotonic()
+    b.wait(0.2)  # the event was cleared: nothing new, so the full timeout
+    assert time.monotonic() - t0 >= 0.19
+    a.publish(key("r", "zone", 1, "decision"), b"y")  # not one of b's subscriptions: still the timeout
+    t0 = time.monotonic()
+    b.wait(0.2)
+    assert time.monotonic() - t0 >= 0.19
+
+
 def test_fault_injection_rates_and_kinds() -> None:
     hub = InProcessHub()
     sink = InProcessTransport(hub).subscribe("t/**")
@@ -140,6 +168,12 @@ def test_zenoh_peers_on_loopback() -> None:
             time.sleep(0.1)
         k, data = sub.queue.get(timeout=5)
         assert k == "voltzone/zt/zone/1/boundary" and data == b"hello"
+        time.sleep(0.3)
+        while not sub.queue.empty():  # the discovery loop's extra copies
+            sub.queue.get_nowait()
+        a.wait(0.0)
+        assert 0.09 <= _wake_time(a, b, key("zt", "zone", 1, "boundary")) < 2.0  # woken by the sample
+        assert sub.queue.get(timeout=1)[1] == b"x"
     finally:
         b.close()
         a.close()

@@ -83,12 +83,16 @@ def run_agent(cfg: AgentConfig) -> int:
     try:
         while not agent.stopped and os.getppid() == parent:
             if not agent.poll():
-                time.sleep(0.002)
+                transport.wait(IDLE_WAIT_S)
     finally:
         agent.stop()
         transport.close()
     return 0
 
+
+IDLE_WAIT_S = 0.02
+"""longest an idle agent waits for a message before it looks at its deadlines again (s); a message
+wakes it at once (a 2 ms sleep before: up to 2 ms of every round, and the polling took CPU)"""
 
 SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """set to 1 in the agents :func:`launch` starts, unless already set: agents launched together share one

@@ -89,6 +89,9 @@ class FaultyTransport:
     def subscribe(self, pattern: str):
         return self.inner.subscribe(pattern)
 
+    def wait(self, timeout_s: float) -> None:
+        self.inner.wait(timeout_s)
+
     def declare_alive(self, name: str, run: str) -> None:
         self.inner.declare_alive(name, run)
 

@@ -41,6 +41,11 @@ class Transport(Protocol):
 
     def subscribe(self, pattern: str) -> Subscription: ...
 
+    def wait(self, timeout_s: float) -> None:
+        """Block until a message arrives on one of this transport's subscriptions (it may have been
+        taken already), or for ``timeout_s``: an idle agent waits here instead of sleeping."""
+        ...
+
     def declare_alive(self, name: str, run: str) -> None: ...
 
     def alive(self, run: str) -> set[str]: ...
@@ -60,6 +65,8 @@ class _QueueSubscription:
     queue: queue.Queue
     pattern: str
     hub: InProcessHub | None = None
+    arrived: threading.Event | None = None
+    """set after every delivery (the owning transport's :meth:`wait`)"""
 
     def close(self) -> None:
         if self.hub is not None:
@@ -118,18 +125,30 @@ class InProcessHub:
             targets = [s for s in self.subs if _matches(s.pattern, k)]
         for s in targets:
             s.queue.put((k, data))
+            if s.arrived is not None:
+                s.arrived.set()
+
+
+def _wait(arrived: threading.Event, timeout_s: float) -> None:
+    # cleared before the caller drains its queues: a message after the drain sets it again
+    arrived.wait(timeout_s)
+    arrived.clear()
 
 
 class InProcessTransport:
     def __init__(self, hub: InProcessHub) -> None:
         self.hub = hub
         self.my_tokens: set[str] = set()
+        self.arrived = threading.Event()
 
     def publish(self, key: str, data: bytes) -> None:
         self.hub.deliver(key, data)
 
+    def wait(self, timeout_s: float) -> None:
+        _wait(self.arrived, timeout_s)
+
     def subscribe(self, pattern: str) -> _QueueSubscription:
-        sub = _QueueSubscription(queue.Queue(), pattern, self.hub)
+        sub = _QueueSubscription(queue.Queue(), pattern, self.hub, self.arrived)
         with self.hub.lock:
             self.hub.subs.append(sub)
         return sub
@@ -164,10 +183,15 @@ class ZenohSettings:
 
 
 class _ZenohSubscription:
-    def __init__(self, session, pattern: str) -> None:
+    def __init__(self, session, pattern: str, arrived: threading.Event) -> None:
         self.queue: queue.Queue = queue.Queue()
         q = self.queue
-        self._sub = session.declare_subscriber(pattern, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+
+        def on_sample(sample) -> None:  # only enqueue: never block Zenoh's thread
+            q.put((str(sample.key_expr), sample.payload.to_bytes()))
+            arrived.set()
+
+        self._sub = session.declare_subscriber(pattern, on_sample)
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -191,6 +215,7 @@ class ZenohTransport:
         self.publishers: dict[str, object] = {}
         self.subs: list[_ZenohSubscription] = []
         self.tokens: list[object] = []
+        self.arrived = threading.Event()
 
     def publish(self, key: str, data: bytes) -> None:
         pub = self.publishers.get(key)
@@ -198,8 +223,11 @@ class ZenohTransport:
             pub = self.publishers[key] = self.session.declare_publisher(key)
         pub.put(data)
 
+    def wait(self, timeout_s: float) -> None:
+        _wait(self.arrived, timeout_s)
+
     def subscribe(self, pattern: str) -> _ZenohSubscription:
-        sub = _ZenohSubscription(self.session, pattern)
+        sub = _ZenohSubscription(self.session, pattern, self.arrived)
         self.subs.append(sub)
         return sub
 

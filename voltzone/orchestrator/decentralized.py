@@ -172,7 +172,7 @@ class DecentralizedController:
                 if boundary_msgs == 0 and not got and now > resend:  # the step may have been lost: send again
                     self.transport.publish(key(self.run, "step"), encode(msg))
                     resend = now + 5.0
-                time.sleep(0.005)
+                self.transport.wait(0.005)
         return self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0, vm if measured is not None else None)
 
     def _assemble(self, inp: StepInput, got: dict[int, Message], boundary_msgs: int, wall: float,
