@@ -429,8 +429,6 @@ def envelope(
     A the active constraints and bounds.  On success the solution is loaded into the model.  None
     if the solve fails or the KKT matrix is singular.
     """
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
 
     t0 = time.perf_counter()
     sess, build = _session(model)
@@ -459,35 +457,40 @@ def envelope(
     near = 1e-6
     rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
     rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
+    # the held variables and those at an active bound do not move (dx = 0), except the targets (dx = e_z):
+    # the system is solved for the free variables only, [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] =
+    # -[H_ft; A_t] (dense: a zone's free part is small); active rows without a free variable constrain
+    # nothing that moves; a tiny regularisation keeps it regular where active rows repeat each other
     nx = len(x)
-    # [H + reg I, A'; A, -reg I], A = the active rows of the Jacobian and the active bounds;
-    # a tiny regularisation keeps it regular where constraints repeat a held bound
+    fixed = np.zeros(nx, dtype=bool)
+    fixed[rows_x] = True
+    free = np.flatnonzero(~fixed)
+    hess = np.zeros((nx, nx))
+    hess[parts.h_row, parts.h_col] = h_val
+    jac = np.zeros((len(sess.lbg), nx))
+    jac[parts.j_row, parts.j_col] = j_val
+    act = jac[rows_g]
+    act = act[np.any(act[:, free] != 0.0, axis=1)]
+    nf, na = len(free), len(act)
     reg = 1e-10
-    n_act = len(rows_g) + len(rows_x)
-    g_new = np.full(len(sess.lbg), -1)
-    g_new[rows_g] = np.arange(len(rows_g))
-    keep = g_new[parts.j_row] >= 0
-    a_row = np.concatenate([nx + g_new[parts.j_row[keep]], nx + len(rows_g) + np.arange(len(rows_x))])
-    a_col = np.concatenate([parts.j_col[keep], rows_x])
-    a_val = np.concatenate([j_val[keep], np.ones(len(rows_x))])
-    diag = np.arange(nx + n_act)
-    kkt = sp.csc_matrix((
-        np.concatenate([h_val, a_val, a_val, np.where(diag < nx, reg, -reg)]),
-        (np.concatenate([parts.h_row, a_row, a_col, diag]), np.concatenate([parts.h_col, a_col, a_row, diag]))),
-        shape=(nx + n_act, nx + n_act))
-    where = {int(r): len(rows_g) + k for k, r in enumerate(rows_x)}
-    rhs = np.zeros((nx + n_act, len(tpos)))
-    for c, p in enumerate(tpos):
-        rhs[nx + where[p], c] = 1.0
+    kkt = np.zeros((nf + na, nf + na))
+    kkt[:nf, :nf] = hess[np.ix_(free, free)] + reg * np.eye(nf)
+    kkt[nf:, :nf] = act[:, free]
+    kkt[:nf, nf:] = act[:, free].T
+    kkt[nf:, nf:] = -reg * np.eye(na)
+    rhs = -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]])
     try:
         with np.errstate(all="raise"):
-            sol = spla.splu(kkt).solve(rhs)
-    except (RuntimeError, FloatingPointError) as exc:
+            sol_f = np.linalg.solve(kkt, rhs)
+    except (np.linalg.LinAlgError, FloatingPointError) as exc:
         if os.environ.get("VOLTZONE_DEBUG"):
             print(f"[envelope] KKT: {exc}", file=sys.stderr)
         return None
     n = len(tpos)
-    ds = np.array([sol[p, :] if p is not None else np.zeros(n) for p in cpos])
+    dx = np.zeros((nx, n))
+    dx[free] = sol_f[:nf]
+    dx[tpos, np.arange(n)] = 1.0
+    ds = np.array([dx[p] if p is not None else np.zeros(n) for p in cpos])
     for var, val in zip(sess.variables, x, strict=True):
         var.set_value(float(val), skip_validation=True)
     s_star = np.array([float(v.value) for v in copies])
