@@ -61,6 +61,10 @@ def _raw(**changes) -> bytes:
     (_raw(payload={**EXAMPLES["boundary"], "curvature": [1.0, float("nan")]}),
      "boundary: curvature holds a non-number"),
     (_raw(payload={**EXAMPLES["boundary"], "curvature": {3: 1.0}}), "boundary: type of curvature"),
+    (_raw(payload={**EXAMPLES["boundary"], "gradient": [1.0, True]}), "boundary: gradient holds a non-number"),
+    (_raw(payload={**EXAMPLES["boundary"], "gradient": [1, "2"]}), "boundary: gradient holds a non-number"),
+    (_raw(payload={**EXAMPLES["boundary"], "vm": {3: False}}), "boundary: vm must map bus ids to numbers"),
+    (_raw(payload={**EXAMPLES["boundary"], "vm": {"3": 1.0}}), "boundary: vm must map bus ids to numbers"),
 ])
 def test_malformed_messages_are_rejected_and_counted(data: bytes, reason: str) -> None:
     before = sum(REJECTED.values())

@@ -89,9 +89,13 @@ def _reject(reason: str) -> DecodeError:
     return DecodeError(reason)
 
 
-def _number(x: Any) -> bool:
-    """A finite number (inside lists and maps; a scalar field such as ``objective`` may be NaN)."""
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+_NUMBER_TYPES = {int, float}
+
+
+def _numbers(xs: Any) -> bool:
+    """Every item a finite int or float (not a bool; a scalar field such as ``objective`` may be NaN),
+    checked by builtins: a Newton round's curvature holds up to a few hundred numbers."""
+    return set(map(type, xs)) <= _NUMBER_TYPES and all(map(math.isfinite, xs))
 
 
 def decode(data: bytes) -> Message:
@@ -124,9 +128,9 @@ def decode(data: bytes) -> Message:
         value = payload[name]
         if not isinstance(value, kind) or isinstance(value, bool):
             raise _reject(f"{raw['kind']}: type of {name}")
-        if isinstance(value, list) and not all(_number(x) for x in value):
+        if isinstance(value, list) and not _numbers(value):
             raise _reject(f"{raw['kind']}: {name} holds a non-number")
-        if isinstance(value, dict) and not all(isinstance(k, int) and _number(x) for k, x in value.items()):
+        if isinstance(value, dict) and not (set(map(type, value)) <= {int} and _numbers(value.values())):
             raise _reject(f"{raw['kind']}: {name} must map bus ids to numbers")
     return Message(kind=raw["kind"], run=raw["run"], step=raw["step"], round=raw["round"], sender=raw["sender"],
                    seq=raw["seq"], payload=payload)
