@@ -110,3 +110,24 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
         gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
     print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
     assert sum(g <= 1.0 for g in gaps) >= 10, gaps
+
+
+def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
+    """With the step deadline inside the solver time limit, every round's limit is a halving of the
+    configured one (one solver is built per limit): before, each round's own time-to-deadline built
+    a new Ipopt solver, on the 16-bus cold step 179 of them."""
+    from voltzone.orchestrator.decentralized import FailSafe
+
+    prep, zoning = setup
+    net = prep.case.network
+    assert prep.options.time_limit_s > 0.8 * 200.0  # the deadline below cuts into the limit
+    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
+                      failsafe=FailSafe(step_deadline_s=200.0))
+    records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert all(r.extra["missing_zones"] == [] for r in records)
+    for a in ctrl.agents:
+        limits = {k[1] for sess in a.model.__dict__["_nl_sessions"].values() for k in sess.solvers
+                  if k[0].startswith("ipopt")}
+        halvings = {prep.options.time_limit_s / 2**j for j in range(12)}
+        # the two prepared limits, and halvings of the configured one
+        assert limits <= halvings | {prep.options.first_step_time_limit_s} and len(limits) <= 4, limits

@@ -58,7 +58,7 @@ from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
-from voltzone.control.backends import Status, envelope, solve, unsmoothed, value_curvature
+from voltzone.control.backends import Status, envelope, prepare_solvers, solve, unsmoothed, value_curvature
 from voltzone.control.controllers import OptimalController, StepInput, local_search
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
@@ -227,7 +227,7 @@ class ZoneAgent:
         scope = F.Scope(owned=self.inside, boundary=self.ring)
         self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
                                             name=f"zone{self.zone.id}",
-                                            switch_envelope=self.settings.switch_envelope)
+                                            switch_envelope=self.settings.switch_envelope, prepare=False)
         self.model = self.controller.model
         self.warm = False
         self.cold = True
@@ -239,6 +239,7 @@ class ZoneAgent:
             add_consensus_terms(self.model, [idx[b] for b in self.shared],
                                 curvature=self.settings.integer_coupling == "curvature")
             free_boundary(self.model)
+        prepare_solvers(self.model, self.options, sensitivity=self.settings.method == "exchange")
 
     @property
     def rejected(self) -> int:
@@ -451,8 +452,13 @@ class ZoneAgent:
         self.round = 1
 
     def _limit(self) -> float:
-        """Solver time limit of a round: this step's limit, never past the step's deadline (s)."""
-        return max(0.01, min(self.time_limit, self.deadline - self.clock()))
+        """Solver time limit of a round: this step's limit, or near the step's deadline the largest
+        halving of it that ends before the deadline (s).  Halvings keep the distinct limits, and so the
+        solvers built for them (one per limit, 0.3 s each for a 35-bus zone), few."""
+        left, limit = self.deadline - self.clock(), self.time_limit
+        while limit > left and limit > 0.01:
+            limit /= 2.0
+        return max(0.01, limit)
 
     def _solve_round(self) -> None:
         """One round: relaxed (steps continuous), curvature, integer (the zonal MINLP), or Newton / ADMM

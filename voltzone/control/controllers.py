@@ -18,7 +18,7 @@ import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.control import formulation as F
-from voltzone.control.backends import SolveResult, Status, solve
+from voltzone.control.backends import SolveResult, Status, prepare_solvers, solve
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import PowerFlowError
@@ -162,7 +162,10 @@ class OptimalController:
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
                  scope: F.Scope | None = None, name: str = "centralized",
-                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT, switch_envelope: bool = False) -> None:
+                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT, switch_envelope: bool = False,
+                 prepare: bool = True) -> None:
+        """``prepare``: build the solvers now (:func:`~voltzone.control.backends.prepare_solvers`); off
+        for a model whose structure is still to change (a zone agent adds its consensus terms)."""
         self.name = name
         self.net = net
         self.devices = devices
@@ -171,6 +174,8 @@ class OptimalController:
         t = time.perf_counter()
         self.model = F.build_model(net, devices, weights, scope, stability_limit=stability_limit,
                                    switch_envelope=switch_envelope)
+        if prepare:
+            prepare_solvers(self.model, options)
         self.build_seconds = time.perf_counter() - t
 
     def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float, float | None]:
