@@ -465,7 +465,7 @@ class ZoneAgent:
         polish (steps frozen)."""
         m = self.model
         self.phase_round += 1
-        if self.settings.method == "exchange":
+        if self.settings.method == "exchange" and self.phase != "newton":  # Newton rounds load their own
             load_consensus(m, self.cons)
             if self.phase == "integer" and self.settings.integer_coupling == "curvature":
                 load_curvature(m, self.q_integer)
