@@ -55,6 +55,9 @@ def main() -> None:
     ct = statistics.median(r.seconds + r.overhead_seconds for r in cen["records"])
     et = statistics.median(r.seconds for r in exc["records"])
     print(f"median s per step: centralized {ct:.2f}, exchange {et:.2f}, ratio exchange/centralized {et / ct:.2f}")
+    ct_day = sum(r.seconds + r.overhead_seconds for r in cen["records"])
+    et_day = sum(r.seconds for r in exc["records"])
+    print(f"s over all steps: centralized {ct_day:.2f}, exchange {et_day:.2f}, ratio {et_day / ct_day:.2f}")
     day_c = sum(r.grid_objective or 0.0 for r in cen["records"])
     day_e = sum(r.grid_objective or 0.0 for r in exc["records"])
     print(f"steps with exchange within 1 % of centralized: {within} of {len(cen['records'])}; "

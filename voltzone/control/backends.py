@@ -167,8 +167,9 @@ class _NlSession:
         self.build_seconds = time.perf_counter() - t0
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lb = np.array([-np.inf if v.lb is None else v.lb for v in self.variables], dtype=float)
-        ub = np.array([np.inf if v.ub is None else v.ub for v in self.variables], dtype=float)
+        both = [v.bounds for v in self.variables]  # one domain lookup per variable, not two
+        lb = np.array([-np.inf if lo is None else lo for lo, _ in both], dtype=float)
+        ub = np.array([np.inf if hi is None else hi for _, hi in both], dtype=float)
         return lb, ub
 
     def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
