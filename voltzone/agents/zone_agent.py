@@ -439,6 +439,7 @@ class ZoneAgent:
         self.my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
         self.passes: list[tuple[float, object, float]] = []  # (summed objective, decision, spread) per agreed candidate
         self.fixed_candidates: list[np.ndarray] = []
+        self.candidate_configs: list[tuple | None] = []  # every zone's steps of each fixed candidate
         self.evaluated: list[tuple] = []  # every zone's steps of each agreed candidate
         self.integer_left = self.settings.integer_passes  # integer passes still to run
         self.kind = "pass"  # what the current Newton rounds agree: an integer "pass" or a "fixed" candidate
@@ -589,12 +590,26 @@ class ZoneAgent:
             self.my_envelope = (env.hessian, NEWTON_RHO * (z - env.copies) - lam, env.result.objective)
             self.decision = self.controller.decision_from_model(self.inp, env.result)
 
-    def _fixed_candidates(self) -> list[np.ndarray]:
-        """The fixed step candidates of ``settings.candidates``, taken at the end of the relaxed phase."""
+    def _fixed_candidates(self, got: dict[int, Message]) -> list[np.ndarray]:
+        """The fixed step candidates of ``settings.candidates``, taken at the end of the relaxed phase
+        (this round's messages ``got``), and in :attr:`candidate_configs` every zone's steps of each."""
         m = self.model
         options = {"held": lambda: self.controller._local(self.inp.prev_steps),
                    "rounded": lambda: np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)}
-        return [options[c]() for c in self.settings.candidates]
+        mine = [options[c]() for c in self.settings.candidates]
+        # the others' steps of each candidate: "held" their previous ones, "rounded" the relaxed steps
+        # they sent this round (what their own candidate is); None if a zone's message is missing
+        self.candidate_configs: list[tuple | None] = [None] * len(mine)
+        if set(got) | {self.zone.id} == set(self.zone_ids):
+            pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
+            banks = self.model._devices.banks
+            for c, (name, steps) in enumerate(zip(self.settings.candidates, mine, strict=True)):
+                config = {z: tuple(sorted((b, int(self.inp.prev_steps[pos[b]]) if name == "held" else int(n))
+                                          for b, n in msg.payload["steps"].items()))
+                          for z, msg in got.items() if z != self.zone.id}
+                config[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(banks, steps, strict=True)))
+                self.candidate_configs[c] = tuple(sorted(config.items()))
+        return mine
 
     def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
         p = msg.payload
@@ -699,7 +714,7 @@ class ZoneAgent:
             self.phase, self.phase_round = "relax", 0
         elif self.phase == "relax":
             if mismatch <= s.relax_tol or self.phase_round >= s.relax_limit:
-                self.fixed_candidates = self._fixed_candidates()
+                self.fixed_candidates = self._fixed_candidates(got)
                 self.phase = "curvature" if s.integer_coupling == "curvature" else "integer"
                 self.phase_round = 0
                 if self.phase == "integer":
@@ -748,7 +763,7 @@ class ZoneAgent:
                 self.newton_base, self.damping = None, NEWTON_DAMPING[0]
             elif settled:
                 if self.frozen is None:  # the relaxed problem agreed
-                    self.fixed_candidates = self._fixed_candidates()
+                    self.fixed_candidates = self._fixed_candidates(got)
                 else:
                     self.passes.append((self.newton_base[2], self.decision, mismatch))
                     self.evaluated.append(self._configuration(got))
@@ -798,8 +813,11 @@ class ZoneAgent:
             self.cons.lam_va.update(self.newton_lam[1])
             self.phase, self.phase_round, self.kind = "integer", 0, "pass"
             return False
-        if self.fixed_candidates:
-            self.frozen = self.fixed_candidates.pop(0)
+        while self.fixed_candidates:
+            steps, config = self.fixed_candidates.pop(0), self.candidate_configs.pop(0)
+            if config is not None and config in self.evaluated:
+                continue  # every zone's steps of this candidate were agreed already: not a round more
+            self.frozen = steps
             self.phase, self.phase_round, self.kind = "newton", 0, "fixed"
             self._start_newton(states)
             return False
