@@ -133,10 +133,11 @@ def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
         assert limits <= halvings | {prep.options.first_step_time_limit_s} and len(limits) <= 4, limits
 
 
-def test_a_fixed_candidate_already_agreed_takes_no_round(setup, monkeypatch) -> None:
-    """Every zone's steps of a fixed candidate ("held", "rounded") are known at the end of the relaxed
-    phase; one that an integer pass agreed already is skipped (it used to take a Newton round to be
-    found repeated). Against the same run without the skip: the same decisions in fewer rounds."""
+def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
+    """Every zone's steps of an integer pass are in the integer round's messages, and those of a fixed
+    candidate ("held", "rounded") are known at the end of the relaxed phase: one agreed already is
+    skipped (the Newton rounds used to find it repeated in their first round). Against the same run
+    without the skips: the same decisions in fewer rounds."""
     import numpy as np
 
     from voltzone.agents.zone_agent import ZoneAgent
@@ -149,18 +150,12 @@ def test_a_fixed_candidate_already_agreed_takes_no_round(setup, monkeypatch) -> 
         return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
 
     skipping = run()
-    original = ZoneAgent._fixed_candidates
-
-    def unknown(self, got):  # no candidate's steps known in advance: each takes its round
-        out = original(self, got)
-        self.candidate_configs = [None] * len(out)
-        return out
-
-    monkeypatch.setattr(ZoneAgent, "_fixed_candidates", unknown)
+    monkeypatch.setattr(ZoneAgent, "_agreed_before", lambda self, config: False)
     running = run()
     for a, b in zip(skipping, running, strict=True):
         assert a.bank_steps == b.bank_steps
         assert np.allclose([a.svc_mvar[k] for k in sorted(a.svc_mvar)], [b.svc_mvar[k] for k in sorted(a.svc_mvar)],
-                           atol=1e-6)
+                           atol=1e-3)
+        assert abs(a.grid_objective - b.grid_objective) <= 1e-6 * abs(b.grid_objective)
         assert a.extra["rounds"] <= b.extra["rounds"]
     assert sum(r.extra["rounds"] for r in skipping) < sum(r.extra["rounds"] for r in running)

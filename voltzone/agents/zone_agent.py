@@ -729,7 +729,14 @@ class ZoneAgent:
                 self.phase = "newton" if s.polish == "newton" else "polish"
                 self.phase_round = 0
                 self.frozen = self.last_steps
-                self._start_newton(states)
+                if self.phase == "newton" and self.passes and self._agreed_before(self._configuration(got)):
+                    # every zone decided steps agreed already (this round's messages carry them): the
+                    # passes have settled, with no Newton round to find it out
+                    self.integer_left = 0
+                    if self._next_candidate(got, states, mismatch):
+                        return
+                else:
+                    self._start_newton(states)
         elif self.phase == "newton":
             config = self._configuration(got) if self.frozen is not None and self.phase_round == 1 else None
             settled = self._newton_round(got, states)
@@ -815,7 +822,7 @@ class ZoneAgent:
             return False
         while self.fixed_candidates:
             steps, config = self.fixed_candidates.pop(0), self.candidate_configs.pop(0)
-            if config is not None and config in self.evaluated:
+            if self._agreed_before(config):
                 continue  # every zone's steps of this candidate were agreed already: not a round more
             self.frozen = steps
             self.phase, self.phase_round, self.kind = "newton", 0, "fixed"
@@ -825,6 +832,12 @@ class ZoneAgent:
             _, self.decision, mismatch = min(self.passes, key=lambda p: p[0])
         self._publish_decision(rounds=self.round, mismatch=mismatch)
         return True
+
+    def _agreed_before(self, config: tuple | None) -> bool:
+        """Every zone's steps ``config`` (None: unknown) were agreed already this step, known before a
+        Newton round: an integer pass that repeats one, or a fixed candidate equal to one, is skipped
+        (the Newton rounds would find it repeated in their first round)."""
+        return config is not None and config in self.evaluated
 
     def _cheapest(self) -> float:
         """The lowest summed objective of the candidates agreed so far (inf: none)."""
