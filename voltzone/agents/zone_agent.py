@@ -239,7 +239,8 @@ class ZoneAgent:
             add_consensus_terms(self.model, [idx[b] for b in self.shared],
                                 curvature=self.settings.integer_coupling == "curvature")
             free_boundary(self.model)
-        prepare_solvers(self.model, self.options, sensitivity=self.settings.method == "exchange")
+        exchange = self.settings.method == "exchange"
+        prepare_solvers(self.model, self.options, warm=exchange, sensitivity=exchange)
 
     @property
     def rejected(self) -> int:

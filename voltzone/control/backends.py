@@ -293,17 +293,18 @@ def _session(model: pyo.ConcreteModel) -> tuple[_NlSession, float]:
     return cache[key], 0.0
 
 
-def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, sensitivity: bool = False) -> None:
-    """Build the model's NL session and its Ipopt solvers (default and warm start) for both step limits
-    of ``opts`` (the first step's and the others'), and with ``sensitivity`` the KKT functions of
-    :func:`envelope`, before the first step.  A solver is built per time limit: built on first use,
-    the solvers of case118's 35-bus zones took 0.3 s each on the first warm step.  Only for the
-    casadi backends; the model's structure must be final."""
+def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False,
+                    sensitivity: bool = False) -> None:
+    """Build the model's NL session and its Ipopt solvers for both step limits of ``opts`` (the first
+    step's and the others'; with ``warm`` also the warm-start ones), and with ``sensitivity`` the KKT
+    functions of :func:`envelope`, before the first step.  A solver is built per time limit: built
+    on first use, the solvers of case118's 35-bus zones took 0.3 s each on the first warm step.
+    Only for the casadi backends; the model's structure must be final."""
     if opts.solver not in ("bonmin", "ipopt"):
         return
     sess, _ = _session(model)
     for limit in sorted({opts.time_limit_s, opts.first_step_time_limit_s}):
-        for plugin in ("ipopt", "ipopt-warm"):
+        for plugin in ("ipopt", "ipopt-warm") if warm else ("ipopt",):
             sess.solver(plugin, opts, limit)
     if sensitivity and not hasattr(sess, "kkt"):
         sess.kkt = _KktParts(sess)
