@@ -26,6 +26,7 @@ from enum import StrEnum
 
 import numpy as np
 import pyomo.environ as pyo
+from scipy import sparse
 
 from voltzone.control.options import SolverOptions
 from voltzone.errors import SolverError
@@ -483,20 +484,21 @@ def envelope(
     fixed = np.zeros(nx, dtype=bool)
     fixed[rows_x] = True
     free = np.flatnonzero(~fixed)
-    hess = np.zeros((nx, nx))
-    hess[parts.h_row, parts.h_col] = h_val
-    jac = np.zeros((len(sess.lbg), nx))
-    jac[parts.j_row, parts.j_col] = j_val
-    act = jac[rows_g]
-    act = act[np.any(act[:, free] != 0.0, axis=1)]
-    nf, na = len(free), len(act)
+    # sparse until the small free part is cut out (dense, H alone was 10 MB on a case118 zone)
+    hess = sparse.csr_array((h_val, (parts.h_row, parts.h_col)), shape=(nx, nx))
+    act = sparse.csr_array((j_val, (parts.j_row, parts.j_col)), shape=(len(sess.lbg), nx))[rows_g]
+    act_f = act[:, free]
+    moving = np.flatnonzero(np.diff(act_f.indptr) > 0)
+    act_f, act_t = act_f[moving].toarray(), act[moving][:, tpos].toarray()
+    hess_f = hess[free]
+    nf, na = len(free), len(act_f)
     reg = 1e-10
     kkt = np.zeros((nf + na, nf + na))
-    kkt[:nf, :nf] = hess[np.ix_(free, free)] + reg * np.eye(nf)
-    kkt[nf:, :nf] = act[:, free]
-    kkt[:nf, nf:] = act[:, free].T
+    kkt[:nf, :nf] = hess_f[:, free].toarray() + reg * np.eye(nf)
+    kkt[nf:, :nf] = act_f
+    kkt[:nf, nf:] = act_f.T
     kkt[nf:, nf:] = -reg * np.eye(na)
-    rhs = -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]])
+    rhs = -np.vstack([hess_f[:, tpos].toarray(), act_t])
     try:
         with np.errstate(all="raise"):
             sol_f = np.linalg.solve(kkt, rhs)
