@@ -41,6 +41,27 @@ def test_every_zone_decides_and_the_plant_verifies(setup, method: str) -> None:
         assert a.rejected == 0 and a.decisions_sent == len(records)
 
 
+def test_minlp_passes_decide_as_well_as_the_descent(setup) -> None:
+    """The zonal MINLP in every integer pass (``warm_passes`` and ``cold_passes`` "minlp", BONMIN in
+    each zone) instead of the descent: every zone decides, the copies agree, the plant keeps the band,
+    and the day costs no more than the descent's by more than 1 %."""
+    from voltzone.agents.zone_agent import AgentSettings
+
+    prep, zoning = setup
+    net = prep.case.network
+    totals = []
+    for passes in ("minlp", "local"):
+        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
+                          AgentSettings(warm_passes=passes, cold_passes=passes))
+        records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        for r in records:
+            assert r.plant_ok and r.extra["missing_zones"] == [] and r.extra["mismatch"] <= 1e-4 + 1e-9
+            assert r.max_violation_kv <= 0.1
+        totals.append(summarize(net, records)["grid_objective"])
+    print("light day, minlp / local passes:", totals)
+    assert totals[0] <= 1.01 * totals[1], totals
+
+
 def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
     """Regression: a zone's q_prev must be its own banks' entries of the full previous-steps vector."""
     import numpy as np
@@ -89,8 +110,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
     boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
-    1 % of centralized on at least 10 of the 12 steps (measured: 11, the day 0.5 % above; the
-    cold first step is the one outside, +9.9 %).  See docs/decentralized.md.
+    1 % of centralized on at least 10 of the 12 steps (measured: 11, the day 0.4 % above; the
+    cold first step is the one outside, +7.3 %).  See docs/decentralized.md.
     """
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side

@@ -117,13 +117,18 @@ def test_local_search_descends_to_the_hand_step_from_either_end(start: int) -> N
     p, q = net.scheduled_mw_mvar()
     F.set_step_data(m, p, q, np.zeros(1, dtype=int), w, first_step=True)
     # a tight gap, as above: steps near n* differ by w_comp amounts of 1e-5 to 1e-3
-    steps = local_search(m, SolverOptions(absolute_gap=1e-9), 60.0, np.array([start]))
-    assert steps is not None and steps[0] == n_star
+    found = local_search(m, SolverOptions(absolute_gap=1e-9), 60.0, np.array([start]))
+    assert found is not None
+    steps, there = found
+    assert steps[0] == n_star
     # the model is left at the result
     assert F.extract(m).bank_steps[0] == n_star
     assert F.extract(m).vm_pu[3] == pytest.approx(receiving_voltage(n_star * STEP_MVAR / 100), abs=1e-6)
+    # ... and the solve it returns is the one there (to Ipopt's tolerance: warm started, it stops
+    # 7e-7 above a cold re-solve on this 1e-5 objective)
+    assert there.objective == pytest.approx(solve(m, SolverOptions(), 60.0, fixed_steps=steps).objective, abs=1e-6)
     # with the default gap the descent may stop early, but only within the gap of the optimum
     opts = SolverOptions()
-    steps = local_search(m, opts, 60.0, np.array([start]))
+    steps, _ = local_search(m, opts, 60.0, np.array([start]))
     at = solve(m, opts, 60.0, fixed_steps=steps)
     assert at.objective <= w.w_comp * (n_star * STEP_MVAR / 100) ** 2 + opts.absolute_gap + 1e-7

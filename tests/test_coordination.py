@@ -254,9 +254,11 @@ def test_local_search_ends_at_a_point_no_single_step_move_improves() -> None:
     lo = np.array([b.min_steps for b in prep.devices.banks])
     hi = np.array([b.max_steps for b in prep.devices.banks])
     first = solve(m, prep.options, 60.0, fixed_steps=start)
-    steps = local_search(m, prep.options, 60.0, start)
-    assert first.has_solution and steps is not None
+    found = local_search(m, prep.options, 60.0, start)
+    assert first.has_solution and found is not None
+    steps, there = found
     best = solve(m, prep.options, 60.0, fixed_steps=steps)
+    assert there.objective == pytest.approx(best.objective, abs=1e-7)  # the solve it returns is the one there
     assert not np.array_equal(steps, start) and best.objective < first.objective - 1.0
     relaxed = solve(m, prep.options, 60.0, "ipopt")  # far below: the descent ended by local minimality
     assert relaxed.objective + prep.options.absolute_gap < best.objective

@@ -93,9 +93,15 @@ class AgentSettings:
     single banks, :func:`~voltzone.control.controllers.local_search`, pass 1 from the relaxed steps
     rounded, later passes from the last pass's steps: over the heavy day one step ends 0.10 % above
     centralized instead of 0.01 %, the others alike, and a step takes 0.76 s instead of 1.15 s over
-    Zenoh) or ``minlp`` (the zonal MINLP each pass).  A step that started with ADMM (a cold model)
-    and the ``scip`` solver (it proves its zonal optimum) always run the MINLP: on the cold step
-    the descent ended at +12.4 % against +9.9 %"""
+    Zenoh) or ``minlp`` (the zonal MINLP each pass).  The ``scip`` solver (it proves its zonal
+    optimum) always runs the MINLP"""
+    cold_passes: str = "local"
+    """the same for a step that started with ADMM (a zone's model was cold: the first step, a restarted
+    agent, a rebuilt model), whose switching is free on the first step.  Measured in process against
+    ``minlp``: case118 (4 zones) decides its first step in 1.5 s instead of 25 s at the same
+    objective as centralized (11 s); south_norway16's first step ends +7.3 % above centralized
+    instead of +9.9 % on the heavy day, +8.0 % instead of +2.1 % on the light one (1.1 s against
+    10.8 s); the other steps are warm"""
     candidate_rounds: int = 30
     """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
     candidate_margin: float = 0.01
@@ -151,8 +157,9 @@ class AgentSettings:
             raise ValueError(f"unknown relax {self.relax!r}; known: {', '.join(POLISHES)}")
         if self.polish not in POLISHES:
             raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
-        if self.warm_passes not in ("local", "minlp"):
-            raise ValueError(f"unknown warm_passes {self.warm_passes!r}; known: local, minlp")
+        for name in ("warm_passes", "cold_passes"):
+            if getattr(self, name) not in ("local", "minlp"):
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; known: local, minlp")
         if set(self.candidates) - {"held", "rounded"}:
             raise ValueError(f"unknown candidates {self.candidates!r}; known: held, rounded")
         if self.integer_coupling not in COUPLINGS:
@@ -440,6 +447,7 @@ class ZoneAgent:
         self.my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
         self.passes: list[tuple[float, object, float]] = []  # (summed objective, decision, spread) per agreed candidate
         self.fixed_candidates: list[np.ndarray] = []
+        self.relaxed_value = float("-inf")  # summed value of the agreed relaxed problem (Newton rounds only)
         self.candidate_configs: list[tuple | None] = []  # every zone's steps of each fixed candidate
         self.evaluated: list[tuple] = []  # every zone's steps of each agreed candidate
         self.integer_left = self.settings.integer_passes  # integer passes still to run
@@ -485,13 +493,13 @@ class ZoneAgent:
             if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
                 opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
             self.decision = None
-            if self.settings.warm_passes == "local" and not self.admm_step and self.options.solver == "bonmin":
-                # a warm step: descend from the relaxed steps rounded (pass 1) or the last pass's steps
+            passes = self.settings.cold_passes if self.admm_step else self.settings.warm_passes
+            if passes == "local" and self.options.solver == "bonmin":
+                # descend from the relaxed steps rounded (pass 1) or the last pass's steps
                 start = self.controller._rounded() if self.frozen is None else self.frozen
-                steps = local_search(m, self.options, limit, start)
-                r = None if steps is None else solve(m, self.options, limit, fixed_steps=steps, warm=True)
-                if r is not None and r.has_solution:
-                    self.decision = self.controller.decision_from_model(self.inp, r)
+                found = local_search(m, self.options, limit, start)
+                if found is not None:  # the model is at the descent's end
+                    self.decision = self.controller.decision_from_model(self.inp, found[1])
             if self.decision is None:  # the MINLP (also when the descent found no feasible start)
                 self.controller.options = opts
                 try:
@@ -697,8 +705,10 @@ class ZoneAgent:
         others = [v for z, v in sorted(states.items()) if z != self.zone.id]
         s = self.settings
         # every zone sees the same messages of a round, so every zone computes the same spread and
-        # takes the same decisions (phase change, stop)
-        pv, pa = spread(list(states.values()))
+        # takes the same decisions (phase change, stop).  A gone zone's values are a spring in the
+        # Newton rounds, not a copy to agree with: the live copies settle lambda / rho_N from them
+        # (1.6e-4 pu at a marginal value of 160, where the stop asks 1e-4)
+        pv, pa = spread([v for z, v in states.items() if z not in self.gone])
         if self.phase != "newton":
             self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
         mismatch = max(pv, pa)
@@ -770,8 +780,9 @@ class ZoneAgent:
                     lam_va[b] += NEWTON_RHO * (a - z[b][1])
                 self.newton_base, self.damping = None, NEWTON_DAMPING[0]
             elif settled:
-                if self.frozen is None:  # the relaxed problem agreed
+                if self.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
                     self.fixed_candidates = self._fixed_candidates(got)
+                    self.relaxed_value = self.newton_base[2]
                 else:
                     self.passes.append((self.newton_base[2], self.decision, mismatch))
                     self.evaluated.append(self._configuration(got))
@@ -804,7 +815,13 @@ class ZoneAgent:
 
     def _next_candidate(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
         """After an agreed point: the next integer pass, else the next fixed candidate, else publish the
-        cheapest agreed candidate (every zone saw the same sums, so all keep the same).  True if published."""
+        cheapest agreed candidate (every zone saw the same sums, so all keep the same).  True if published.
+
+        A pass agreed within ``options.absolute_gap`` of the agreed relaxed value ends the search, as
+        the centralized controller's shortcut: no other steps can be cheaper by more than the gap."""
+        gap = self._cheapest() - self.relaxed_value
+        if self.passes and np.isfinite(self.relaxed_value) and gap <= self.options.absolute_gap:
+            self.integer_left, self.fixed_candidates, self.candidate_configs = 0, [], []
         if self.integer_left > 0:
             self.integer_left -= 1
             theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}

@@ -98,13 +98,13 @@ class _ModelSnapshot:
 
 
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
-                 steps: np.ndarray) -> np.ndarray | None:
+                 steps: np.ndarray) -> tuple[np.ndarray, SolveResult] | None:
     """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
     and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
     the best move that lowers the objective, until none does, or until the current point is
     within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
-    The result is a local minimum over single-step moves (or within the gap); None if ``steps``
-    itself has no solution.  The model is left at the result.
+    The result is a local minimum over single-step moves (or within the gap) and the solve there;
+    None if ``steps`` itself has no solution.  The model is left at the result.
 
     Moves are re-solved in the order of a lower bound on their change, ``g d + c d^2`` (g the
     objective's gradient in the held steps, :attr:`SolveResult.step_gradient`, c its exact quadratic),
@@ -139,7 +139,7 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
             break
         value, best, at_best, here = found
     at_best.restore()
-    return best
+    return best, here
 
 
 def _move_bound(r: SolveResult, k: int, d: int) -> float:
