@@ -91,8 +91,13 @@ def _zone_model(prep, zoning, zone_id: int):
     return m, state
 
 
-def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy) -> None:
-    """value_curvature's KKT solution against finite differences of re-solved NLPs."""
+@pytest.mark.parametrize("kkt", ["dense", "sparse"])
+def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt, monkeypatch) -> None:
+    """value_curvature's KKT solution against finite differences of re-solved NLPs, with the KKT
+    system solved dense (a small zone's default) and by sparse LU (a large zone's)."""
+    from voltzone.control import backends
+
+    monkeypatch.setattr(backends, "DENSE_KKT_MAX", 10**9 if kkt == "dense" else 0)
     prep, zoning = heavy
     rho = 1e4
     m, state = _zone_model(prep, zoning, 0)

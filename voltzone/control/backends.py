@@ -27,6 +27,7 @@ from enum import StrEnum
 import numpy as np
 import pyomo.environ as pyo
 from scipy import sparse
+from scipy.sparse.linalg import splu
 
 from voltzone.control.options import SolverOptions
 from voltzone.errors import SolverError
@@ -417,6 +418,48 @@ class _KktParts:
         return np.asarray(h).ravel(), np.asarray(j).ravel()
 
 
+DENSE_KKT_MAX = 800
+"""largest model (variables) whose KKT system :func:`envelope` assembles and solves dense; above, sparse
+H and A, and a sparse LU.  Measured per envelope besides Ipopt: south_norway16's zones (about 200
+variables) 0.5 ms dense, 1.0 ms sparse assembly, 1.8 ms sparse LU; a 69-bus case118 zone (about 2000
+variables, 514 unknowns) 8.3 ms with a dense solve, 5.9 ms sparse LU; a 35-bus one (1100) 4.0 and 3.6 ms"""
+
+
+def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tuple[int, int], free: np.ndarray,
+               rows_g: np.ndarray, tpos: list[int]) -> np.ndarray:
+    """Solve [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] = -[H_ft; A_t] (see :func:`envelope`): H the
+    Hessian of the Lagrangian and A the active constraint rows ``rows_g`` (nonzeros ``h_val``, ``j_val``),
+    f the ``free`` variables, t the targets ``tpos``.  Active rows without a free variable constrain
+    nothing that moves and are left out; a tiny regularisation keeps the system regular where active
+    rows repeat each other."""
+    nx, ng = shape
+    reg = 1e-10
+    if nx <= DENSE_KKT_MAX:
+        hess = np.zeros((nx, nx))
+        hess[parts.h_row, parts.h_col] = h_val
+        jac = np.zeros((ng, nx))
+        jac[parts.j_row, parts.j_col] = j_val
+        act = jac[rows_g]
+        act = act[np.any(act[:, free] != 0.0, axis=1)]
+        nf, na = len(free), len(act)
+        kkt = np.zeros((nf + na, nf + na))
+        kkt[:nf, :nf] = hess[np.ix_(free, free)] + reg * np.eye(nf)
+        kkt[nf:, :nf] = act[:, free]
+        kkt[:nf, nf:] = act[:, free].T
+        kkt[nf:, nf:] = -reg * np.eye(na)
+        return np.linalg.solve(kkt, -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]]))
+    hess = sparse.csr_array((h_val, (parts.h_row, parts.h_col)), shape=(nx, nx))
+    act = sparse.csr_array((j_val, (parts.j_row, parts.j_col)), shape=(ng, nx))[rows_g]
+    act_f = act[:, free]
+    moving = np.flatnonzero(np.diff(act_f.indptr) > 0)
+    act_f = act_f[moving]
+    hess_f = hess[free]
+    nf, na = len(free), act_f.shape[0]
+    kkt = sparse.block_array([[hess_f[:, free] + reg * sparse.eye_array(nf), act_f.T],
+                              [act_f, -reg * sparse.eye_array(na)]], format="csc")
+    return splu(kkt).solve(-np.vstack([hess_f[:, tpos].toarray(), act[moving][:, tpos].toarray()]))
+
+
 @dataclass(frozen=True)
 class Envelope:
     """One solve of a model pulled to targets z by rho/2 |copies - z|^2, and its sensitivity."""
@@ -477,35 +520,21 @@ def envelope(
     rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
     rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
     # the held variables and those at an active bound do not move (dx = 0), except the targets (dx = e_z):
-    # the system is solved for the free variables only, [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] =
-    # -[H_ft; A_t] (dense: a zone's free part is small); active rows without a free variable constrain
-    # nothing that moves; a tiny regularisation keeps it regular where active rows repeat each other
+    # the system is solved for the free variables only (:func:`_kkt_solve`)
     nx = len(x)
     fixed = np.zeros(nx, dtype=bool)
     fixed[rows_x] = True
     free = np.flatnonzero(~fixed)
-    # sparse until the small free part is cut out (dense, H alone was 10 MB on a case118 zone)
-    hess = sparse.csr_array((h_val, (parts.h_row, parts.h_col)), shape=(nx, nx))
-    act = sparse.csr_array((j_val, (parts.j_row, parts.j_col)), shape=(len(sess.lbg), nx))[rows_g]
-    act_f = act[:, free]
-    moving = np.flatnonzero(np.diff(act_f.indptr) > 0)
-    act_f, act_t = act_f[moving].toarray(), act[moving][:, tpos].toarray()
-    hess_f = hess[free]
-    nf, na = len(free), len(act_f)
-    reg = 1e-10
-    kkt = np.zeros((nf + na, nf + na))
-    kkt[:nf, :nf] = hess_f[:, free].toarray() + reg * np.eye(nf)
-    kkt[nf:, :nf] = act_f
-    kkt[:nf, nf:] = act_f.T
-    kkt[nf:, nf:] = -reg * np.eye(na)
-    rhs = -np.vstack([hess_f[:, tpos].toarray(), act_t])
     try:
         with np.errstate(all="raise"):
-            sol_f = np.linalg.solve(kkt, rhs)
-    except (np.linalg.LinAlgError, FloatingPointError) as exc:
+            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos)
+        if not np.all(np.isfinite(sol_f)):
+            raise FloatingPointError("non-finite sensitivity")
+    except (np.linalg.LinAlgError, RuntimeError, FloatingPointError) as exc:
         if os.environ.get("VOLTZONE_DEBUG"):
             print(f"[envelope] KKT: {exc}", file=sys.stderr)
         return None
+    nf = len(free)
     n = len(tpos)
     dx = np.zeros((nx, n))
     dx[free] = sol_f[:nf]
