@@ -92,15 +92,19 @@ def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
         hold(m.l_vm[i], state.lam_vm[b])
         hold(m.l_va[i], state.lam_va[b])
     hold(m.rho, state.rho)
-    if hasattr(m, "q_diag"):
+    # the matrix penalty rho I (only these two functions hold its entries): a 20-bus boundary has
+    # 820 of them, held again every Newton round at the same rho before
+    if hasattr(m, "q_diag") and m.__dict__.get("_q_loaded") != state.rho:
         for a in m.q_diag:
             hold(m.q_diag[a], state.rho)
         for ab in m.QP:
             hold(m.q_off[ab], 0.0)
+        m.__dict__["_q_loaded"] = state.rho
 
 
 def load_curvature(m: pyo.ConcreteModel, q: np.ndarray) -> None:
     """Put the matrix ``q`` (symmetric, in the order of :func:`add_consensus_terms`) in the penalty."""
+    m.__dict__["_q_loaded"] = None
     for a in m.q_diag:
         hold(m.q_diag[a], float(q[a, a]))
     for a, b in m.QP:

@@ -497,7 +497,10 @@ class ZoneAgent:
             if passes == "local" and self.options.solver == "bonmin":
                 # descend from the relaxed steps rounded (pass 1) or the last pass's steps
                 start = self.controller._rounded() if self.frozen is None else self.frozen
-                found = local_search(m, self.options, limit, start)
+                # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`): the
+                # zone's own relaxation, one NLP of each pass, never changed a decision of the heavy
+                # day or of case118; a cold step's descents stop on it (case118: 34 rounds without it)
+                found = local_search(m, self.options, limit, start, gap_test=self.admm_step)
                 if found is not None:  # the model is at the descent's end
                     self.decision = self.controller.decision_from_model(self.inp, found[1])
             if self.decision is None:  # the MINLP (also when the descent found no feasible start)

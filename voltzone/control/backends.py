@@ -418,11 +418,12 @@ class _KktParts:
         return np.asarray(h).ravel(), np.asarray(j).ravel()
 
 
-DENSE_KKT_MAX = 800
-"""largest model (variables) whose KKT system :func:`envelope` assembles and solves dense; above, sparse
-H and A, and a sparse LU.  Measured per envelope besides Ipopt: south_norway16's zones (about 200
-variables) 0.5 ms dense, 1.0 ms sparse assembly, 1.8 ms sparse LU; a 69-bus case118 zone (about 2000
-variables, 514 unknowns) 8.3 ms with a dense solve, 5.9 ms sparse LU; a 35-bus one (1100) 4.0 and 3.6 ms"""
+DENSE_KKT_MAX = 300
+"""largest model (variables) whose KKT system :func:`envelope` assembles and solves dense; above, its
+triplets are picked out of H's and A's and solved by sparse LU.  Measured per solve, dense against
+sparse: south_norway16's zones (165 variables) 0.07 / 0.22 ms; case118's 4 zones (219, 355, 1095,
+1160) 0.16 / 0.38, 1.03 / 0.80, 2.09 / 1.32, 2.07 / 1.52 ms; its 2 zones (751, 904) 2.65 / 1.64 and
+7.21 / 1.88 ms"""
 
 
 def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tuple[int, int], free: np.ndarray,
@@ -448,16 +449,33 @@ def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tu
         kkt[:nf, nf:] = act[:, free].T
         kkt[nf:, nf:] = -reg * np.eye(na)
         return np.linalg.solve(kkt, -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]]))
-    hess = sparse.csr_array((h_val, (parts.h_row, parts.h_col)), shape=(nx, nx))
-    act = sparse.csr_array((j_val, (parts.j_row, parts.j_col)), shape=(ng, nx))[rows_g]
-    act_f = act[:, free]
-    moving = np.flatnonzero(np.diff(act_f.indptr) > 0)
-    act_f = act_f[moving]
-    hess_f = hess[free]
-    nf, na = len(free), act_f.shape[0]
-    kkt = sparse.block_array([[hess_f[:, free] + reg * sparse.eye_array(nf), act_f.T],
-                              [act_f, -reg * sparse.eye_array(na)]], format="csc")
-    return splu(kkt).solve(-np.vstack([hess_f[:, tpos].toarray(), act[moving][:, tpos].toarray()]))
+    # sparse: the system's triplets picked out of H's and A's by index arithmetic, one sparse LU
+    col = np.full(nx, -1)
+    col[free] = np.arange(len(free))
+    tcol = np.full(nx, -1)
+    tcol[tpos] = np.arange(len(tpos))
+    active = np.zeros(ng, dtype=bool)
+    active[rows_g] = True
+    jr, jc = parts.j_row, parts.j_col
+    in_act = active[jr]
+    moving_rows = np.unique(jr[in_act & (col[jc] >= 0) & (j_val != 0.0)])  # as the dense path: by value
+    row = np.full(ng, -1)
+    row[moving_rows] = np.arange(len(moving_rows))
+    nf, na = len(free), len(moving_rows)
+    hr, hc = col[parts.h_row], col[parts.h_col]
+    hh = (hr >= 0) & (hc >= 0)
+    ja = (row[jr] >= 0) & (col[jc] >= 0)
+    a_r, a_c, a_v = row[jr[ja]] + nf, col[jc[ja]], j_val[ja]
+    diag = np.arange(nf + na)
+    kkt = sparse.csc_array((np.concatenate([h_val[hh], a_v, a_v, np.r_[np.full(nf, reg), np.full(na, -reg)]]),
+                            (np.concatenate([hr[hh], a_r, a_c, diag]), np.concatenate([hc[hh], a_c, a_r, diag]))),
+                           shape=(nf + na, nf + na))
+    rhs = np.zeros((nf + na, len(tpos)))
+    ht = (hr >= 0) & (tcol[parts.h_col] >= 0)
+    np.add.at(rhs, (hr[ht], tcol[parts.h_col][ht]), -h_val[ht])
+    jt = (row[jr] >= 0) & (tcol[jc] >= 0)
+    np.add.at(rhs, (row[jr[jt]] + nf, tcol[jc[jt]]), -j_val[jt])
+    return splu(kkt).solve(rhs)
 
 
 @dataclass(frozen=True)

@@ -98,11 +98,13 @@ class _ModelSnapshot:
 
 
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
-                 steps: np.ndarray) -> tuple[np.ndarray, SolveResult] | None:
+                 steps: np.ndarray, gap_test: bool = True) -> tuple[np.ndarray, SolveResult] | None:
     """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
     and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
     the best move that lowers the objective, until none does, or until the current point is
     within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
+    ``gap_test`` off: no relaxation is solved and the descent ends by local minimality only (one NLP
+    fewer, for a caller that tests the gap itself).
     The result is a local minimum over single-step moves (or within the gap) and the solve there;
     None if ``steps`` itself has no solution.  The model is left at the result.
 
@@ -116,8 +118,10 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     lo = np.array([b.min_steps for b in m._devices.banks])
     hi = np.array([b.max_steps for b in m._devices.banks])
     best = np.clip(np.asarray(steps, dtype=int), lo, hi)
-    relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
-    bound = relaxed.objective if relaxed.has_solution else float("-inf")
+    bound = float("-inf")
+    if gap_test:
+        relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
+        bound = relaxed.objective if relaxed.has_solution else float("-inf")
     r = solve(m, options, time_limit_s, fixed_steps=best, warm=True)
     if not r.has_solution:
         return None
