@@ -180,3 +180,44 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
         assert abs(a.grid_objective - b.grid_objective) <= 1e-6 * abs(b.grid_objective)
         assert a.extra["rounds"] <= b.extra["rounds"]
     assert sum(r.extra["rounds"] for r in skipping) < sum(r.extra["rounds"] for r in running)
+
+
+def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) -> None:
+    """case30, 2 zones, 3 peak hours: on the warm steps the first pass agrees within the gap of the
+    agreed relaxed value, so no further pass or candidate is tried.  Against the same run without the
+    test: fewer rounds, and no candidate the longer search finds is cheaper by more than the gap."""
+    from dataclasses import replace
+
+    from voltzone.agents.zone_agent import ZoneAgent
+    from voltzone.orchestrator.compare import zoning_of
+
+    prep = prepare(RunConfig(case="case30", profile="heavy", progress=False))
+    prep = replace(prep, injections=prep.injections[17:20])
+    net = prep.case.network
+    zoning = zoning_of(prep, 2, 0.6)
+    fired = []
+    within = ZoneAgent._within_gap
+
+    def spy(self):
+        out = within(self)
+        fired.append(out)
+        return out
+
+    def run():
+        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange")
+        try:
+            return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        finally:
+            ctrl.close()
+
+    monkeypatch.setattr(ZoneAgent, "_within_gap", spy)
+    short = run()
+    assert any(fired)
+    monkeypatch.setattr(ZoneAgent, "_within_gap", lambda self: False)
+    long = run()
+    assert short[0].extra["rounds"] == long[0].extra["rounds"]  # the cold step has no relaxed value
+    for a, b in zip(short[1:], long[1:], strict=True):
+        assert a.plant_ok and a.extra["mismatch"] <= 1e-4 + 1e-9
+        assert a.extra["rounds"] < b.extra["rounds"]
+        assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
+                                                                                          b.grid_objective)

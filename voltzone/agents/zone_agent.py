@@ -822,8 +822,7 @@ class ZoneAgent:
 
         A pass agreed within ``options.absolute_gap`` of the agreed relaxed value ends the search, as
         the centralized controller's shortcut: no other steps can be cheaper by more than the gap."""
-        gap = self._cheapest() - self.relaxed_value
-        if self.passes and np.isfinite(self.relaxed_value) and gap <= self.options.absolute_gap:
+        if self._within_gap():
             self.integer_left, self.fixed_candidates, self.candidate_configs = 0, [], []
         if self.integer_left > 0:
             self.integer_left -= 1
@@ -853,6 +852,11 @@ class ZoneAgent:
             _, self.decision, mismatch = min(self.passes, key=lambda p: p[0])
         self._publish_decision(rounds=self.round, mismatch=mismatch)
         return True
+
+    def _within_gap(self) -> bool:
+        """The cheapest agreed pass is within ``options.absolute_gap`` of the agreed relaxed value."""
+        return bool(self.passes) and np.isfinite(self.relaxed_value) and (
+            self._cheapest() - self.relaxed_value <= self.options.absolute_gap)
 
     def _agreed_before(self, config: tuple | None) -> bool:
         """Every zone's steps ``config`` (None: unknown) were agreed already this step, known before a
