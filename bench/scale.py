@@ -2,7 +2,7 @@
 processes over Zenoh) from 14 to 1354 buses.
 
 Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase]
-     [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--out out/bench-scale]
+     [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--max-rounds 60] [--out out/bench-scale]
 Each grid runs ``--steps`` hours of its generated day (from hour ``--start``, the evening peak by
 default) with the default device placement.  Prints one row per grid and method: median and
 largest seconds per step, objective gap of exchange against centralized (whole objective at the
@@ -42,8 +42,14 @@ def _zoning(prep, k: int, max_share: float | None) -> Zoning:
         return zoning_of(prep, k)
 
 
+MAX_ROUNDS = 60
+"""default round cap of the agents here (the agents' own default is 600): a step that reaches it
+settles on its cheapest agreed candidate.  case14 with 2 zones needs 64-67 rounds a step and so
+ends at the cap; case118 needs 5 a warm step and 31 the cold one"""
+
+
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
-            centralized: bool = True, max_share: float | None = None) -> list[dict]:
+            centralized: bool = True, max_share: float | None = None, max_rounds: int = MAX_ROUNDS) -> list[dict]:
     cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
@@ -55,7 +61,7 @@ def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float
         t0 = time.perf_counter()
         try:
             zoning = _zoning(prep, k, max_share) if k else None
-            records = run_method(method, prep, zoning, "zenoh", cfg, 60)
+            records = run_method(method, prep, zoning, "zenoh", cfg, max_rounds)
         except (VoltzoneError, RuntimeError) as exc:
             rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
             print(f"{case} {method} k={k}: {exc}", file=sys.stderr)
@@ -118,6 +124,7 @@ def main() -> None:
                     help="largest zone as a share of the buses (as voltzone zones --max-share; "
                          f"default min(0.6, {BALANCE}/k))")
     ap.add_argument("--no-centralized", action="store_true", help="only the decentralized runs (no gap then)")
+    ap.add_argument("--max-rounds", type=int, default=MAX_ROUNDS, help="the agents' round cap (default %(default)s)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
     out = Path(args.out)
@@ -128,7 +135,7 @@ def main() -> None:
     for case in args.cases.split(","):
         try:
             rows += measure(case, ks, args.steps, args.start, args.first_time_limit, not args.no_centralized,
-                         args.max_share)
+                            args.max_share, args.max_rounds)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))
