@@ -221,3 +221,36 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
         assert a.extra["rounds"] < b.extra["rounds"]
         assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
                                                                                           b.grid_objective)
+
+
+def test_newton_rounds_stop_where_the_model_expects_little_more() -> None:
+    """case118, 3 zones, 4 evening hours: the relaxed Newton rounds stop once their model expects less
+    than the centralized gap from going on, a pass's once it expects less than a tenth of it, and
+    a point cut back twice and still above settles.  Against the same run with those stops off
+    (only the step-size test): fewer rounds over the warm steps, none more on any, and no decision
+    dearer by more than the gap."""
+    from dataclasses import replace
+
+    from voltzone.agents.zone_agent import AgentSettings
+    from voltzone.orchestrator.compare import zoning_of
+
+    prep = prepare(RunConfig(case="case118", profile="heavy", progress=False))
+    prep = replace(prep, injections=prep.injections[18:22])
+    net = prep.case.network
+    zoning = zoning_of(prep, 3, 0.6)
+
+    def run(settings):
+        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange", settings)
+        try:
+            return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        finally:
+            ctrl.close()
+
+    short = run(AgentSettings(method="exchange"))
+    long = run(AgentSettings(method="exchange", newton_decrease_tol=0.0, relaxed_decrease_tol=0.0))
+    for a, b in zip(short[1:], long[1:], strict=True):
+        assert a.plant_ok and a.extra["mismatch"] <= 1e-4 + 1e-9
+        assert a.extra["rounds"] <= b.extra["rounds"]
+        assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
+                                                                                          b.grid_objective)
+    assert sum(a.extra["rounds"] for a in short[1:]) < sum(b.extra["rounds"] for b in long[1:])

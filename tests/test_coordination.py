@@ -206,6 +206,33 @@ def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     assert dv_bent > 0  # still downhill: the summed curvature -44 is taken as 0 (plus the floor)
 
 
+def test_a_rejected_newton_step_is_cut_back_to_the_minimum_along_it() -> None:
+    """The same two quadratic zones; the value along the full step d is taken to curve four times as
+    much as the model says: f(t) = f0 + s t + 2 t^2 d'Kd.  The cut-back fraction is that
+    quadratic's minimiser -s / (4 d'Kd) (by hand 0.25), clipped to [0.1, 0.5]; no fraction for a
+    step that is no descent of the model."""
+    from voltzone.agents.coordination import BACKTRACK, NewtonModel
+
+    shared_of = {0: [7], 1: [7]}
+    data = {0: (np.diag([2.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
+    model = NewtonModel(shared_of, data)
+    d = model.step(0.0, 10.0)  # the Newton step: s = -d'Kd, so the minimiser is at t = 1/4
+    dz = model.vector(d)
+    s, curv = float(model.grad @ dz), float(dz @ model.k_mat @ dz)
+    assert s == pytest.approx(-curv)
+    f0 = 13.02
+    assert model.backtrack(d, f0, f0 + s + 2.0 * curv) == pytest.approx(0.25)
+    # a huge rise is cut to the lower bound, a small one to the upper
+    assert model.backtrack(d, f0, f0 + 1e6) == pytest.approx(BACKTRACK[0])
+    assert model.backtrack(d, f0, f0 + s + 0.6 * curv) == pytest.approx(BACKTRACK[1])
+    # uphill along the model: no fraction
+    assert model.backtrack({b: (-dv, -da) for b, (dv, da) in d.items()}, f0, f0 + 1.0) is None
+    # one decomposition serves several steps; newton_step gives the same numbers
+    from voltzone.agents.coordination import newton_step
+
+    assert model.step(8.0, 10.0)[7] == pytest.approx(newton_step(shared_of, data, 8.0, 10.0)[7])
+
+
 def test_held_step_gradient_and_curvature_bound_every_single_step_move(heavy) -> None:
     """The gradient a held-step solve reports matches central differences of the continuous problem
     with the steps held at n +- h (bounds moved, solved from scratch); the curvature is the switching

@@ -224,53 +224,81 @@ NEWTON_DAMPING = (1.0, 1e-3, 1e9)
 """Levenberg-Marquardt damping (objective units per pu^2 or rad^2): start, smallest, largest"""
 
 
-def _newton_model(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]]
-                  ) -> tuple[list[int], dict[int, int], np.ndarray, np.ndarray]:
-    """The summed second-order model of :func:`newton_step`: buses, their positions, K and the gradient."""
-    buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
-    pos = {b: k for k, b in enumerate(buses)}
-    n = len(buses)
-    k_mat = np.zeros((2 * n, 2 * n))
-    grad = np.zeros(2 * n)
-    for z in sorted(data):
-        e, g = data[z]
-        idx = [pos[b] for b in shared_of[z]] + [n + pos[b] for b in shared_of[z]]
-        k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
-        grad[idx] += g
-    return buses, pos, k_mat, grad
+class NewtonModel:
+    """The summed second-order model of every zone's envelope on the common targets z of the shared
+    buses, built once a round from the same messages in every zone (so all get the same numbers).
+
+    Zone j's optimal value as a function of the targets of its copies, V_j(z), has gradient g_j and
+    Hessian E_j (:func:`voltzone.control.backends.envelope`; order: V of ``shared_of[j]``, then
+    theta).  The model of sum_j V_j has gradient g = sum_j P_j' g_j and Hessian K = sum_j P_j' E_j P_j,
+    P_j picking zone j's copies out of z.
+    """
+
+    def __init__(self, shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        self.buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
+        self.pos = {b: k for k, b in enumerate(self.buses)}
+        n = len(self.buses)
+        self.k_mat = np.zeros((2 * n, 2 * n))
+        self.grad = np.zeros(2 * n)
+        for z in sorted(data):
+            e, g = data[z]
+            idx = [self.pos[b] for b in shared_of[z]] + [n + self.pos[b] for b in shared_of[z]]
+            self.k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
+            self.grad[idx] += g
+        self._eig: tuple[np.ndarray, np.ndarray] | None = None
+
+    def vector(self, step: dict[int, tuple[float, float]]) -> np.ndarray:
+        """``step`` (bus -> (dV, dtheta)) as a vector of the model's order (buses it lacks left out)."""
+        n = len(self.buses)
+        dz = np.zeros(2 * n)
+        for b, (dv, da) in step.items():
+            if b in self.pos:
+                dz[self.pos[b]], dz[n + self.pos[b]] = dv, da
+        return dz
+
+    def step(self, damping: float = 0.0, max_step: float = NEWTON_MAX_STEP) -> dict[int, tuple[float, float]]:
+        """The damped Newton step: (K+ + damping I) dz = -g, K+ being K made positive semidefinite (its
+        negative eigenvalues, from non-convex zones, set to 0; Levenberg-Marquardt), scaled so no
+        component exceeds ``max_step``.  K is decomposed once per model.  Returns bus -> (dV, dtheta)."""
+        if self._eig is None:
+            self._eig = np.linalg.eigh(self.k_mat)
+        w, v = self._eig
+        floor = 1e-9 * max(1.0, float(np.max(np.abs(w), initial=0.0)))
+        dz = -(v / (np.maximum(w, 0.0) + damping + floor)) @ (v.T @ self.grad)
+        biggest = float(np.max(np.abs(dz), initial=0.0))
+        if biggest > max_step:
+            dz *= max_step / biggest
+        n = len(self.buses)
+        return {b: (float(dz[self.pos[b]]), float(dz[n + self.pos[b]])) for b in self.buses}
+
+    def decrease(self, step: dict[int, tuple[float, float]]) -> float:
+        """The decrease of the summed value the model predicts for ``step``: -(g'dz + dz'K dz / 2), K as
+        given (not projected)."""
+        dz = self.vector(step)
+        return float(-(self.grad @ dz + 0.5 * dz @ self.k_mat @ dz))
+
+    def backtrack(self, step: dict[int, tuple[float, float]], base_value: float, value: float) -> float | None:
+        """The fraction of a rejected ``step`` at which the quadratic through the base value, the model's
+        slope g'd there and the ``value`` found at the full step is lowest, clipped to :data:`BACKTRACK`;
+        None if d is no descent direction of the model (then only the damping rises)."""
+        slope = float(self.grad @ self.vector(step))
+        rise = value - base_value - slope
+        if slope >= 0.0 or rise <= 0.0:
+            return None
+        return float(np.clip(-slope / (2.0 * rise), *BACKTRACK))
 
 
-def model_decrease(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
-                   step: dict[int, tuple[float, float]]) -> float:
-    """The decrease of the summed value the second-order model of :func:`newton_step` predicts for
-    ``step`` (bus -> (dV, dtheta)): -(g'dz + dz'K dz / 2), K as given (not projected)."""
-    buses, pos, k_mat, grad = _newton_model(shared_of, data)
-    n = len(buses)
-    dz = np.zeros(2 * n)
-    for b, (dv, da) in step.items():
-        if b in pos:
-            dz[pos[b]], dz[n + pos[b]] = dv, da
-    return float(-(grad @ dz + 0.5 * dz @ k_mat @ dz))
+BACKTRACK = (0.1, 0.5)
+"""bounds of :meth:`NewtonModel.backtrack` (the usual safeguards of a quadratic line search)"""
 
 
 def newton_step(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
                 damping: float = 0.0, max_step: float = NEWTON_MAX_STEP) -> dict[int, tuple[float, float]]:
-    """The damped Newton step on the common targets z of every shared bus, from every zone's envelope.
+    """The damped Newton step on the common targets from every zone's envelope (:meth:`NewtonModel.step`)."""
+    return NewtonModel(shared_of, data).step(damping, max_step)
 
-    Zone j's optimal value as a function of the targets of its copies, V_j(z), has gradient g_j and
-    Hessian E_j (:func:`voltzone.control.backends.envelope`; order: V of ``shared_of[j]``, then
-    theta).  The step minimises the second-order model of sum_j V_j plus damping/2 |dz|^2:
-    (K + damping I) dz = -sum_j P_j' g_j, with K = sum_j P_j' E_j P_j made positive semidefinite
-    (its negative eigenvalues, from non-convex zones, set to 0) and P_j picking zone j's copies out
-    of z (Levenberg-Marquardt).  Every zone solves this same small system from the same messages,
-    so all get the same step.  Scaled so no component exceeds ``max_step``.  Returns bus -> (dV, dtheta).
-    """
-    buses, pos, k_mat, grad = _newton_model(shared_of, data)
-    n = len(buses)
-    w, v = np.linalg.eigh(k_mat)
-    floor = 1e-9 * max(1.0, float(np.max(np.abs(w), initial=0.0)))
-    dz = -(v / (np.maximum(w, 0.0) + damping + floor)) @ (v.T @ grad)
-    biggest = float(np.max(np.abs(dz), initial=0.0))
-    if biggest > max_step:
-        dz *= max_step / biggest
-    return {b: (float(dz[pos[b]]), float(dz[n + pos[b]])) for b in buses}
+
+def model_decrease(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
+                   step: dict[int, tuple[float, float]]) -> float:
+    """The decrease the second-order model predicts for ``step`` (:meth:`NewtonModel.decrease`)."""
+    return NewtonModel(shared_of, data).decrease(step)

@@ -41,14 +41,13 @@ from voltzone.agents.coordination import (
     NEWTON_RHO,
     RHO0,
     ConsensusState,
+    NewtonModel,
     add_consensus_terms,
     combined_curvature,
     coordination_variables,
     free_boundary,
     load_consensus,
     load_curvature,
-    model_decrease,
-    newton_step,
     shared_variables,
     spread,
     target_variables,
@@ -136,6 +135,14 @@ class AgentSettings:
     step) or ``admm`` (the consensus rounds of the relaxed phase)"""
     newton_tol: float = 1e-5
     """largest Newton step (pu or rad) at which the Newton rounds may stop"""
+    newton_decrease_tol: float = 1e-4
+    """the Newton rounds of a pass or candidate may also stop where their model expects the summed
+    objective to fall by less than this (objective units) at its minimum: a tenth of the centralized
+    solver's absolute gap, as their values decide between candidates"""
+    relaxed_decrease_tol: float = 1e-3
+    """the same for the relaxed Newton rounds, whose value only bounds the passes (the model's expected
+    minimum is taken as that bound) and whose point seeds the integer round: the centralized absolute
+    gap.  case118, 3 zones, 11 warm steps: 4 rounds each against 4-10 with 1e-4, the same objectives"""
     integer_coupling: str = "curvature"
     """what a zone's integer round sees of its neighbours: ``curvature`` (their value functions' Hessians
     in the shared voltages, exchanged in one extra round) or ``penalty`` (the ADMM penalty rho)"""
@@ -576,11 +583,13 @@ class ZoneAgent:
                 by_bus.setdefault(b, []).append(va)
         self.targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
                         for b, x in by_bus.items()}
-        self.newton_base: tuple[dict, dict, float] | None = None  # (targets, data, value) of the last accepted point
+        # (targets, model, value) of the last accepted point
+        self.newton_base: tuple[dict, NewtonModel, float] | None = None
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
         self.newton_lam = (dict(self.cons.lam_vm), dict(self.cons.lam_va))
         self.damping = NEWTON_DAMPING[0]
         self.radius, self.clipped = NEWTON_MAX_STEP, False  # trust radius of the target steps (pu, rad)
+        self.rejections = 0  # rejected rounds since the last accepted one
         self.expected = float("-inf")
 
     def _newton_solve(self, limit: float) -> None:
@@ -668,23 +677,41 @@ class ZoneAgent:
         base = self.newton_base
         worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
         if worse and self.damping < high:
+            self.rejections += 1
+            if self.rejections >= 2 and total - base[2] <= self.settings.newton_decrease_tol:
+                # cut back twice and still (a little) above: the value rises along the model's direction
+                # (a kink where a limit binds, case118 with 3 zones: four cuts in a row, each above);
+                # settle there, at this point (the copies are at its targets)
+                self.newton_base = (dict(self.targets), NewtonModel(self.shared_of, data), total)
+                return True
             self.damping = min(high, 10.0 * self.damping)
             self.radius, self.clipped = max(NEWTON_MAX_STEP, self.radius / 4.0), False
-            targets, base_data, value = base
-            step = newton_step(self.shared_of, base_data, self.damping, self.radius)
+            targets, base_model, value = base
+            # a quadratic line search along the rejected step first (its length from the base value,
+            # the model's slope and the value found); where the step is no descent of the model, the
+            # damped step from the base point
+            tried = {b: (self.targets[b][0] - v, self.targets[b][1] - a) for b, (v, a) in targets.items()}
+            frac = base_model.backtrack(tried, value, total)
+            step = ({b: (frac * dv, frac * da) for b, (dv, da) in tried.items()} if frac is not None
+                    else base_model.step(self.damping, self.radius))
+            if _DEBUG and self.zone.id == 0:
+                print(f"[zone agents] step {self.step} round {self.round} newton: rejected {total:.6f} above "
+                      f"{value:.6f}, back to {frac if frac is not None else 'a damped step'}", file=sys.stderr)
             self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
             return False
+        self.rejections = 0
         self.damping = start if base is None else max(low, self.damping / 3.0)
         if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
             self.radius = min(NEWTON_MAX_RADIUS, 2.0 * self.radius)
-        step = newton_step(self.shared_of, data, self.damping, self.radius)
+        model = NewtonModel(self.shared_of, data)
+        step = model.step(self.damping, self.radius)
         # the value the model expects at its own minimum, where that lies within the trust radius
         # (farther out the model is not trusted: a cold step's pass expected 6.3 and agreed at 2.14):
         # a candidate whose expected value is clearly above an agreed one is not agreed further
-        full = newton_step(self.shared_of, data, low, float("inf"))
+        full = model.step(low, float("inf"))
         near = max((max(abs(dv), abs(da)) for dv, da in full.values()), default=0.0) <= self.radius
-        self.expected = total - model_decrease(self.shared_of, data, full) if complete and near else float("-inf")
-        self.newton_base = (dict(self.targets), data, total if complete else float("inf"))
+        self.expected = total - model.decrease(full) if complete and near else float("-inf")
+        self.newton_base = (dict(self.targets), model, total if complete else float("inf"))
         self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
         biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
         self.clipped = biggest >= 0.999 * self.radius
@@ -692,7 +719,10 @@ class ZoneAgent:
             print(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
                   f"step {biggest:.2e}, damping {self.damping:.1e}, radius {self.radius:.2g}, "
                   f"expected {self.expected:.6f}", file=sys.stderr)
-        return complete and biggest <= self.settings.newton_tol
+        # settled: the step is tiny, or the model expects less than newton_decrease_tol from going on
+        tol = self.settings.relaxed_decrease_tol if self.frozen is None else self.settings.newton_decrease_tol
+        small = total - self.expected <= tol
+        return complete and (biggest <= self.settings.newton_tol or small)
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
@@ -781,11 +811,13 @@ class ZoneAgent:
                 for b, (v, a) in self.mine.items():
                     lam_vm[b] += NEWTON_RHO * (v - z[b][0])
                     lam_va[b] += NEWTON_RHO * (a - z[b][1])
-                self.newton_base, self.damping = None, NEWTON_DAMPING[0]
+                self.newton_base, self.damping, self.rejections = None, NEWTON_DAMPING[0], 0
             elif settled:
                 if self.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
                     self.fixed_candidates = self._fixed_candidates(got)
-                    self.relaxed_value = self.newton_base[2]
+                    # the bound of the passes: the model's expected minimum, where it has one
+                    value = self.newton_base[2]
+                    self.relaxed_value = min(value, self.expected) if np.isfinite(self.expected) else value
                 else:
                     self.passes.append((self.newton_base[2], self.decision, mismatch))
                     self.evaluated.append(self._configuration(got))
