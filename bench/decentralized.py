@@ -1,6 +1,7 @@
 """Decentralized ``exchange`` with 3 agent processes over Zenoh against centralized, on the same steps.
 
-Run: .venv/bin/python bench/decentralized.py [--profile heavy] [--steps 12] [--zones 3] [--own-trajectory]
+Run: .venv/bin/python bench/decentralized.py [--case south_norway16] [--profile heavy] [--steps 12] [--start 0]
+     [--zones 3] [--max-share 0.6] [--own-trajectory]
 Prints per-step wall time, rounds and messages, the objective (whole, at the plant) of both and
 their ratio, and the steps where exchange is within 1 % of centralized.  By default both decide
 every step from the same state (centralized's trajectory, ``side_by_side``); ``--own-trajectory``
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+from dataclasses import replace
 
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.orchestrator.compare import compare, controller_for, zoning_of
@@ -20,16 +22,21 @@ from voltzone.orchestrator.simulate import side_by_side
 
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--case", default="south_norway16", help="an embedded case (the IEEE ones with a generated day)")
     ap.add_argument("--profile", default="heavy")
     ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--start", type=int, default=0, help="first step of the profile (0-based)")
     ap.add_argument("--zones", type=int, default=3)
     ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
     ap.add_argument("--own-trajectory", action="store_true")
     ap.add_argument("--max-share", type=float, default=0.6,
                     help="largest zone as a share of the buses (the partitioner's cap)")
     args = ap.parse_args()
-    cfg = RunConfig(profile=args.profile, steps=args.steps, progress=False)
+    cfg = RunConfig(case=args.case, profile=args.profile, progress=False)
     prep = prepare(cfg)
+    prep = replace(prep, injections=prep.injections[args.start:args.start + args.steps])
+    if not prep.injections:
+        raise SystemExit(f"bench/decentralized.py: --start {args.start}: the profile has no step there")
     if args.own_trajectory:
         out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
         cen, exc = out["results"]["centralized"], out["results"]["exchange"]
