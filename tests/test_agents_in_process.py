@@ -223,15 +223,11 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
                                                                                           b.grid_objective)
 
 
-def test_newton_rounds_stop_where_the_model_expects_little_more() -> None:
-    """case118, 3 zones, 4 evening hours: the relaxed Newton rounds stop once their model expects less
-    than the centralized gap from going on, a pass's once it expects less than a tenth of it, and
-    a point cut back twice and still above settles.  Against the same run with those stops off
-    (only the step-size test): fewer rounds over the warm steps, none more on any, and no decision
-    dearer by more than the gap."""
+@pytest.fixture(scope="module")
+def case118_evening():
+    """case118 in 3 zones, 4 evening hours, and a runner of exchange in process with given settings."""
     from dataclasses import replace
 
-    from voltzone.agents.zone_agent import AgentSettings
     from voltzone.orchestrator.compare import zoning_of
 
     prep = prepare(RunConfig(case="case118", profile="heavy", progress=False))
@@ -246,8 +242,25 @@ def test_newton_rounds_stop_where_the_model_expects_little_more() -> None:
         finally:
             ctrl.close()
 
-    short = run(AgentSettings(method="exchange"))
-    long = run(AgentSettings(method="exchange", newton_decrease_tol=0.0, relaxed_decrease_tol=0.0))
+    from voltzone.agents.zone_agent import AgentSettings
+
+    return prep, run, run(AgentSettings(method="exchange"))
+
+
+@pytest.mark.parametrize("off", [
+    {"newton_decrease_tol": 0.0, "relaxed_decrease_tol": 0.0},  # only the step-size test settles
+    {"integer_envelope": False},  # the pass's Newton rounds start after the integer round
+])
+def test_the_round_savers_cost_no_more_than_the_gap(case118_evening, off: dict) -> None:
+    """The Newton rounds stop once their model expects less than the gap from going on (the relaxed
+    ones: the centralized gap; a pass's: a tenth) or after two cut-backs still above, and an
+    integer round sends the envelope at the agreed targets with its new steps (the pass's first
+    Newton round).  Against the same run with one of them off: fewer rounds over the warm steps,
+    none more on any, every step agreed, and no decision dearer by more than the gap."""
+    from voltzone.agents.zone_agent import AgentSettings
+
+    prep, run, short = case118_evening
+    long = run(AgentSettings(method="exchange", **off))
     for a, b in zip(short[1:], long[1:], strict=True):
         assert a.plant_ok and a.extra["mismatch"] <= 1e-4 + 1e-9
         assert a.extra["rounds"] <= b.extra["rounds"]

@@ -83,6 +83,11 @@ class AgentSettings:
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
     """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
+    integer_envelope: bool = True
+    """an integer round after agreed Newton rounds also solves the zone pulled to their agreed targets
+    with the steps it just decided and sends that envelope, so it is the first Newton round of the
+    pass (the Newton rounds start there instead of at the mean of the integer round's copies): one
+    round and one sync less a pass (``newton`` polish only)"""
     integer_passes: int = 3
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
@@ -452,6 +457,8 @@ class ZoneAgent:
         self.decision = None
         self.my_curvature: np.ndarray | None = None
         self.my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
+        # (targets, model, value) of the last accepted point of the Newton rounds
+        self.newton_base: tuple[dict, NewtonModel, float] | None = None
         self.passes: list[tuple[float, object, float]] = []  # (summed objective, decision, spread) per agreed candidate
         self.fixed_candidates: list[np.ndarray] = []
         self.relaxed_value = float("-inf")  # summed value of the agreed relaxed problem (Newton rounds only)
@@ -518,6 +525,14 @@ class ZoneAgent:
                     self.controller.options = self.options
             if self.decision.status in (Status.ERROR, Status.INFEASIBLE):
                 self.decision = None  # nothing safe: the previous steps are held
+            self.my_envelope = None
+            if self._merged_integer_round() and self.decision is not None:
+                # the pass's first Newton round: the agreed targets, the steps just decided
+                decided = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
+                frozen, self.frozen = self.frozen, decided
+                self.targets = dict(self.newton_base[0])
+                self._newton_solve(limit)
+                self.frozen = frozen
         else:
             r = solve(m, self.options, limit, fixed_steps=self.frozen)
             if r.has_solution:
@@ -542,7 +557,7 @@ class ZoneAgent:
         }
         if self.phase == "curvature" and self.my_curvature is not None:
             payload["curvature"] = [float(x) for x in self.my_curvature.ravel()]
-        if self.phase == "newton" and self.my_envelope is not None:
+        if (self.phase == "newton" or self._merged_integer_round()) and self.my_envelope is not None:
             e, g, value = self.my_envelope
             payload.update(curvature=[float(x) for x in e.ravel()], gradient=[float(x) for x in g],
                            value=float(value))
@@ -552,6 +567,13 @@ class ZoneAgent:
             self._boundary = ((self.step, self.round), payload)
             self._sent_at = time.monotonic()
             self.state = "wait"
+
+    def _merged_integer_round(self) -> bool:
+        """This integer round is also the first Newton round of its pass (:attr:`AgentSettings.integer_envelope`):
+        it follows agreed Newton rounds, whose targets it starts from.  The same in every zone."""
+        s = self.settings
+        return (self.phase == "integer" and s.integer_envelope and s.polish == "newton" and s.integer_rounds == 1
+                and self.newton_base is not None)
 
     def _curvature(self, limit: float) -> None:
         """This zone's value function in its shared V and theta near the agreed point (its own
@@ -575,16 +597,18 @@ class ZoneAgent:
         return np.asarray(flat, dtype=float).reshape(n, n)
 
     # ------------------------------------------------------------------ Newton rounds
-    def _start_newton(self, states: dict[int, dict[int, tuple[float, float]]]) -> None:
-        """Common targets to start from: per shared bus the mean of its holders' last values."""
-        by_bus: dict[int, list[tuple[float, float]]] = {}
-        for st in states.values():
-            for b, va in st.items():
-                by_bus.setdefault(b, []).append(va)
-        self.targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
-                        for b, x in by_bus.items()}
-        # (targets, model, value) of the last accepted point
-        self.newton_base: tuple[dict, NewtonModel, float] | None = None
+    def _start_newton(self, states: dict[int, dict[int, tuple[float, float]]],
+                      targets: dict[int, tuple[float, float]] | None = None) -> None:
+        """Common targets to start from: ``targets``, or per shared bus the mean of its holders' last values."""
+        if targets is None:
+            by_bus: dict[int, list[tuple[float, float]]] = {}
+            for st in states.values():
+                for b, va in st.items():
+                    by_bus.setdefault(b, []).append(va)
+            targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
+                       for b, x in by_bus.items()}
+        self.targets = dict(targets)
+        self.newton_base = None
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
         self.newton_lam = (dict(self.cons.lam_vm), dict(self.cons.lam_va))
         self.damping = NEWTON_DAMPING[0]
@@ -741,7 +765,7 @@ class ZoneAgent:
         # takes the same decisions (phase change, stop).  A gone zone's values are a spring in the
         # Newton rounds, not a copy to agree with: the live copies settle lambda / rho_N from them
         # (1.6e-4 pu at a marginal value of 160, where the stop asks 1e-4)
-        pv, pa = spread([v for z, v in states.items() if z not in self.gone])
+        pv, pa = self._spread_now = spread([v for z, v in states.items() if z not in self.gone])
         if self.phase != "newton":
             self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
         mismatch = max(pv, pa)
@@ -770,6 +794,8 @@ class ZoneAgent:
             self.integer_left -= 1
         elif self.phase == "integer":
             if self.phase_round >= s.integer_rounds:
+                merged = self._merged_integer_round()
+                start = dict(self.newton_base[0]) if merged else None
                 self.phase = "newton" if s.polish == "newton" else "polish"
                 self.phase_round = 0
                 self.frozen = self.last_steps
@@ -780,49 +806,14 @@ class ZoneAgent:
                     if self._next_candidate(got, states, mismatch):
                         return
                 else:
-                    self._start_newton(states)
+                    self._start_newton(states, start)
+                    if merged:  # this round was also the pass's first Newton round: on with its envelopes
+                        self.phase_round = 1
+                        if self._end_newton_round(got, states, mismatch):
+                            return
         elif self.phase == "newton":
-            config = self._configuration(got) if self.frozen is not None and self.phase_round == 1 else None
-            settled = self._newton_round(got, states)
-            repeated = config is not None and config in self.evaluated
-            # a candidate not agreed within its budget is dropped once another one has been agreed
-            # (they are the same rounds in every zone)
-            over = (self.frozen is not None and self.passes and not settled
-                    and self.phase_round >= s.candidate_rounds)
-            # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
-            # an integer pass of a step that started with ADMM: the next pass starts from its agreed
-            # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
-            hopeless = (self.frozen is not None and self.passes and not settled
-                        and (self.kind == "fixed" or not self.admm_step)
-                        and self.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
-            if repeated or over or hopeless:
-                # these steps (every zone's) were agreed already: a repeated integer pass means the
-                # passes have settled, a repeated fixed candidate adds nothing
-                if self.kind == "pass":
-                    self.integer_left = 0
-                if self._next_candidate(got, states, mismatch):
-                    return
-            elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
-                # the targets are optimal, the copies still apart: a multiplier update (method of
-                # multipliers) moves each zone's linear term to the gradient it reported, then Newton
-                # goes on with the new value functions
-                z = self.newton_base[0]
-                lam_vm, lam_va = self.newton_lam
-                for b, (v, a) in self.mine.items():
-                    lam_vm[b] += NEWTON_RHO * (v - z[b][0])
-                    lam_va[b] += NEWTON_RHO * (a - z[b][1])
-                self.newton_base, self.damping, self.rejections = None, NEWTON_DAMPING[0], 0
-            elif settled:
-                if self.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
-                    self.fixed_candidates = self._fixed_candidates(got)
-                    # the bound of the passes: the model's expected minimum, where it has one
-                    value = self.newton_base[2]
-                    self.relaxed_value = min(value, self.expected) if np.isfinite(self.expected) else value
-                else:
-                    self.passes.append((self.newton_base[2], self.decision, mismatch))
-                    self.evaluated.append(self._configuration(got))
-                if self._next_candidate(got, states, mismatch):
-                    return
+            if self._end_newton_round(got, states, mismatch):
+                return
         else:
             heard = [msg for z, msg in got.items() if z not in self.silent]
             everyone_done = len(heard) == len(self.zone_ids) - len(self.silent) and all(
@@ -838,6 +829,54 @@ class ZoneAgent:
         self.inbox.pop((self.step, self.round), None)
         self.round += 1
         self.state = "solve"
+
+    def _end_newton_round(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """The end of a Newton round: move the targets, and once settled the next candidate.  True if
+        the decision was published."""
+        s = self.settings
+        pv, pa = self._spread_now
+        config = self._configuration(got) if self.frozen is not None and self.phase_round == 1 else None
+        settled = self._newton_round(got, states)
+        repeated = config is not None and config in self.evaluated
+        # a candidate not agreed within its budget is dropped once another one has been agreed
+        # (they are the same rounds in every zone)
+        over = (self.frozen is not None and self.passes and not settled
+                and self.phase_round >= s.candidate_rounds)
+        # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
+        # an integer pass of a step that started with ADMM: the next pass starts from its agreed
+        # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
+        hopeless = (self.frozen is not None and self.passes and not settled
+                    and (self.kind == "fixed" or not self.admm_step)
+                    and self.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
+        if repeated or over or hopeless:
+            # these steps (every zone's) were agreed already: a repeated integer pass means the
+            # passes have settled, a repeated fixed candidate adds nothing
+            if self.kind == "pass":
+                self.integer_left = 0
+            if self._next_candidate(got, states, mismatch):
+                return True
+        elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
+            # the targets are optimal, the copies still apart: a multiplier update (method of
+            # multipliers) moves each zone's linear term to the gradient it reported, then Newton
+            # goes on with the new value functions
+            z = self.newton_base[0]
+            lam_vm, lam_va = self.newton_lam
+            for b, (v, a) in self.mine.items():
+                lam_vm[b] += NEWTON_RHO * (v - z[b][0])
+                lam_va[b] += NEWTON_RHO * (a - z[b][1])
+            self.newton_base, self.damping, self.rejections = None, NEWTON_DAMPING[0], 0
+        elif settled:
+            if self.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
+                self.fixed_candidates = self._fixed_candidates(got)
+                # the bound of the passes: the model's expected minimum, where it has one
+                value = self.newton_base[2]
+                self.relaxed_value = min(value, self.expected) if np.isfinite(self.expected) else value
+            else:
+                self.passes.append((self.newton_base[2], self.decision, mismatch))
+                self.evaluated.append(self._configuration(got))
+            if self._next_candidate(got, states, mismatch):
+                return True
+        return False
 
     def _configuration(self, got: dict[int, Message]) -> tuple | None:
         """Every zone's bank steps of this round (None if a zone's message is missing)."""
