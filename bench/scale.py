@@ -45,7 +45,7 @@ def _zoning(prep, k: int, max_share: float | None) -> Zoning:
 MAX_ROUNDS = 60
 """default round cap of the agents here (the agents' own default is 600): a step that reaches it
 settles on its cheapest agreed candidate.  case14 with 2 zones needs 64-67 rounds a step and so
-ends at the cap; case118 needs 5 a warm step and 31 the cold one"""
+ends at the cap; case118 needs 2-3 a warm step and 13-20 the cold one"""
 
 
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
