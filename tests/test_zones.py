@@ -142,25 +142,3 @@ def test_zone_file_round_trip(tmp_path: Path, capsys) -> None:
                        run_pf(case.network, *case.injections("light", 0)))
     assert again.to_json()["zones"] == raw["zones"]
     assert again.coupling_index == pytest.approx(raw["coupling_index"])
-
-
-def test_a_looser_cap_never_cuts_more_than_the_tighter_ones_tried() -> None:
-    """case118 in 3 zones: the agglomeration under a cap of 55 buses once ended at a cross-zone
-    weight above the one it reached under 53 (coupling index 0.0006 against 0.0004, 25 tie lines
-    against 14).  A cap only bounds, so the looser cap's zones must cut no more."""
-    from voltzone.zones.partition import _cut, _Problem, partition
-
-    case = load_case("case118")
-    net = case.network
-    devs = case_device_set(case)
-    coupling = sensitivity(net, run_pf(net, *case.injections("light" if "light" in case.profiles else None, 0)))
-    w = coupling.similarity(net)
-    device_buses = set(devs.bank_buses) | set(devs.svc_buses)
-    mask = np.zeros(net.n_bus, dtype=bool)
-    mask[[net.bus_index[b] for b in device_buses]] = True
-    cuts = {}
-    for share in (0.45, 1.4 / 3):
-        zones = partition(net, w, device_buses, 3, max_share=share)
-        assert max(len(z) for z in zones) <= int(share * net.n_bus + 1e-9)
-        cuts[share] = _cut(_Problem(branch_graph(net), w, mask, share), zones)
-    assert cuts[1.4 / 3] <= cuts[0.45] + 1e-12

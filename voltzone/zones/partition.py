@@ -254,10 +254,6 @@ def _louvain(p: _Problem, seed: int) -> list[set[int]]:
     return [set(c) for c in nx.community.louvain_communities(g, weight="weight", seed=seed)]
 
 
-TIGHTER_CAPS = (0.95, 0.9, 0.85, 0.8)
-"""shares of the size cap at which the greedy agglomeration is run again (see :func:`partition`)"""
-
-
 def partition(
     net: Network,
     w: np.ndarray,
@@ -299,18 +295,6 @@ def partition(
     else:
         zones = _greedy(p, int(k))
     best = _refine(p, zones)
-    if method == "greedy" and net.n_bus <= 400:
-        # the cap steers which merges the agglomeration makes, so a looser cap can end worse than a
-        # tighter one (case118, k=3: coupling index 0.0006 at 55 buses against 0.0004 at 53): the
-        # tighter caps are tried as well, and the lowest cross-zone weight kept
-        floor_size = -(-net.n_bus // int(k))
-        for share in TIGHTER_CAPS:
-            cap = int(np.floor(share * p.max_size))
-            if cap < floor_size:
-                break
-            cand = _refine(p, _greedy(p, int(k), cap=cap))
-            if len(cand) == len(best) and _cut(p, cand) < _cut(p, best) - 1e-12:
-                best = cand
     # a few seeded restarts from random connected partitions of the same sizes, refined the same way:
     # local search from one start can stall in a poor local optimum of the cross-zone weight
     rng_sizes = [len(z) for z in best]
