@@ -42,6 +42,8 @@ def main() -> None:
         cen, exc = out["results"]["centralized"], out["results"]["exchange"]
     else:
         zoning = zoning_of(prep, args.zones, args.max_share)
+        print(f"{args.case}, {args.profile}, steps {args.start + 1}-{args.start + len(prep.injections)}: zones of "
+              f"{'/'.join(str(len(z.buses)) for z in zoning.zones)} buses")
         with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS) as ctrl:
             c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
                                 [ctrl], prep.injections, progress=False)
