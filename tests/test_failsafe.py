@@ -17,7 +17,7 @@ from voltzone.control.devices import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
 from voltzone.orchestrator.cli import main
-from voltzone.orchestrator.decision_log import DecisionLog
+from voltzone.orchestrator.decision_log import HEADER, DecisionLog
 from voltzone.orchestrator.fault_campaign import campaign
 from voltzone.orchestrator.supervisor import SuperviseConfig, parse_fault
 
@@ -53,7 +53,7 @@ def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, s
     assert row["max_step_s"] <= 1.2 * DEADLINE_S
     assert row["every_zone_decided"]
     # the decision log has each step exactly once, in order, with a step for every bank of every zone
-    entries = DecisionLog(row["log"]).entries
+    entries = DecisionLog(out / row["log"]).entries
     assert [e["step"] for e in entries] == [0, 1, 2]
     n_banks = len(case_device_set(load_case("south_norway16")).banks)
     assert all(len(e["bank_steps"]) == n_banks and len(e["record"]["bank_steps"]) == n_banks for e in entries)
@@ -63,12 +63,12 @@ def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, s
 
 
 def test_faults_are_seen_where_they_should_be(fault_table):
-    _, result = fault_table
+    out, result = fault_table
     rows = {r["fault"]: r for r in result["rows"]}
     assert rows["none"]["fallbacks_used"] == 0
     assert rows["kill:1@2"]["fallbacks_used"] >= 1  # the dead zone was taken over at step 2
     # the survivors agree without it, and all three again once it has restarted with a cold model
-    kill = [e["record"]["extra"] for e in DecisionLog(rows["kill:1@2"]["log"]).entries]
+    kill = [e["record"]["extra"] for e in DecisionLog(out / rows["kill:1@2"]["log"]).entries]
     assert kill[1]["rounds"] < DEFAULT_MAX_ROUNDS and not kill[1]["unconverged"], kill[1]
     assert kill[2]["rounds"] < DEFAULT_MAX_ROUNDS and not kill[2]["unconverged"], kill[2]
     assert rows["hang:2@2"]["fallbacks_used"] >= 1
@@ -85,14 +85,22 @@ def test_decision_log_cuts_a_torn_line_and_refuses_gaps(tmp_path):
     with open(path, "a") as fh:
         fh.write('{"step": 2, "x"')  # the process died while writing step 2
     again = DecisionLog(path)
-    assert again.next_step == 2 and path.read_text().count("\n") == 2
+    assert again.next_step == 2 and path.read_text().count("\n") == 3  # the header and two steps
     again.append({"step": 2, "x": 3})
     assert [e["step"] for e in DecisionLog(path).entries] == [0, 1, 2]
     with pytest.raises(ValueError):
         again.append({"step": 2, "x": 4})  # never twice
-    path.write_text('{"step": 0}\n{"step": 2}\n')
-    with pytest.raises(InputError, match="line 2"):
+    path.write_text(HEADER + '\n{"step": 0}\n{"step": 2}\n')
+    with pytest.raises(InputError, match="line 3"):
         DecisionLog(path)
+
+
+def test_decision_log_refuses_a_file_it_did_not_write(tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes, no newline at the end")
+    with pytest.raises(InputError, match="not a voltzone decision log"):
+        DecisionLog(notes)
+    assert notes.read_text() == "my notes, no newline at the end"
 
 
 def test_guard_drops_and_counts_what_it_must():

@@ -9,20 +9,58 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings, ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
-from voltzone.bus.transport import ZenohSettings, ZenohTransport
+from voltzone.bus.transport import ENDPOINT, ZenohSettings, ZenohTransport, free_loopback_port
 from voltzone.control.devices import case_device_set, with_free_q
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
-from voltzone.grid.powerflow import run_pf
-from voltzone.zones.model import Zoning, load_zones, make_zones
+from voltzone.zones.model import zoning_for
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """Where an orchestrator meets its zone agents over Zenoh."""
+
+    run: str | None = None
+    """the run id shared with the agents (a random one where None)"""
+    listen: tuple[str, ...] = ()
+    """the orchestrator's Zenoh endpoints (a free port on 127.0.0.1 where empty)"""
+    external: bool = False
+    """the agents are started elsewhere (by hand, on other machines): wait for them, launch none"""
+    wait_s: float = 120.0
+    """how long to wait for every zone's agent (s)"""
+
+    def resolve(self) -> tuple[str, tuple[str, ...]]:
+        """The run id and the listen endpoints, chosen where not given; bad endpoints are refused."""
+        for e in self.listen:
+            if not ENDPOINT.match(e):
+                raise InputError("--listen", "listen", e, "not a Zenoh endpoint such as tcp/127.0.0.1:7447")
+        if self.run is not None and not RUN_ID.match(self.run):
+            raise InputError("--run", "run", self.run, "letters, digits, '-' and '_' only (it names Zenoh keys)")
+        if self.wait_s <= 0:
+            raise InputError("--wait", "wait", self.wait_s, "must be positive (s)")
+        return (self.run or uuid.uuid4().hex[:8],
+                self.listen or (f"tcp/127.0.0.1:{free_loopback_port()}",))
+
+    def announce(self, run: str, endpoints: tuple[str, ...], zones: str) -> None:
+        """Tell the operator how to start the agents this orchestrator waits for."""
+        if self.external:
+            ends = " ".join(f"--endpoint {e}" for e in endpoints)
+            print(f"waiting up to {self.wait_s:g} s for the agents of run {run}; start them with: "
+                  f"voltzone agents --run {run} --zones {zones} {ends}", file=sys.stderr, flush=True)
+
+
+RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
 @dataclass(frozen=True)
@@ -46,16 +84,8 @@ class AgentConfig:
     heartbeat_s: float = 0.5
     heartbeat_timeout_s: float = 10.0
     free_q: bool = False
-
-
-def zoning_for(case, devices, zones: str, max_share: float = 0.6) -> Zoning:
-    """The same zoning in every process: a zone file, or the deterministic partition for k zones
-    (no zone above ``max_share`` of the buses)."""
-    profile = "light" if "light" in case.profiles else (next(iter(case.profiles), None))
-    pf = run_pf(case.network, *case.injections(profile, 0)) if profile or not case.profiles else None
-    if zones.isdigit():
-        return make_zones(case.network, devices, int(zones), max_share=max_share, pf=pf)
-    return load_zones(zones, case.network, devices, pf)
+    connect_timeout_s: float = 30.0
+    """after this long without reaching any ``connect`` endpoint the agent says so (and keeps trying)"""
 
 
 def run_agent(cfg: AgentConfig) -> int:
@@ -68,9 +98,10 @@ def run_agent(cfg: AgentConfig) -> int:
     weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
     options = SolverOptions.from_case(case.data)
     zoning = zoning_for(case, devices, cfg.zones)
-    transport = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
+    zenoh = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
+    transport = zenoh
     if cfg.net_faults:
-        transport = FaultyTransport(transport, parse_fault_spec(cfg.net_faults, seed=cfg.zone))
+        transport = FaultyTransport(zenoh, parse_fault_spec(cfg.net_faults, seed=cfg.zone))
     cut = None
     if cfg.cut_dir:
         flag = Path(cfg.cut_dir) / f"cut-{cfg.zone}"
@@ -80,14 +111,35 @@ def run_agent(cfg: AgentConfig) -> int:
                                     heartbeat_timeout_s=cfg.heartbeat_timeout_s), cut=cut)
     agent.start()
     parent = os.getppid()
+    unreached = UnreachedWarning(cfg, zenoh)
     try:
         while not agent.stopped and os.getppid() == parent:
             if not agent.poll():
                 transport.wait(IDLE_WAIT_S)
+                unreached.check()
     finally:
         agent.stop()
         transport.close()
     return 0
+
+
+class UnreachedWarning:
+    """Says once, on stderr, which endpoints an agent could not reach within ``connect_timeout_s``
+    (it keeps trying: Zenoh connects as soon as the orchestrator or router is up)."""
+
+    def __init__(self, cfg: AgentConfig, transport: ZenohTransport) -> None:
+        self.cfg, self.transport = cfg, transport
+        self.since = time.monotonic()
+        self.said = not cfg.connect
+
+    def check(self) -> None:
+        if self.said or time.monotonic() - self.since < self.cfg.connect_timeout_s:
+            return
+        self.said = True
+        if self.transport.connected() == 0:
+            print(f"voltzone agent zone {self.cfg.zone}: cannot reach {', '.join(self.cfg.connect)} after "
+                  f"{self.cfg.connect_timeout_s:g} s (no Zenoh peer or router); still trying",
+                  file=sys.stderr, flush=True)
 
 
 IDLE_WAIT_S = 0.02

@@ -20,10 +20,22 @@ from __future__ import annotations
 
 import fnmatch
 import queue
+import re
+import socket
 import threading
 import time
 from dataclasses import dataclass
 from typing import Protocol
+
+ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+"""the form of a Zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``"""
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def key(run: str, *parts: object) -> str:
@@ -241,6 +253,11 @@ class ZenohTransport:
             if reply.ok is not None:
                 out.add(str(reply.ok.key_expr)[len(prefix):])
         return out
+
+    def connected(self) -> int:
+        """How many Zenoh peers and routers this session is connected to now."""
+        info = self.session.info
+        return len(list(info.peers_zid())) + len(list(info.routers_zid()))
 
     def watch_alive(self, run: str) -> AliveSet:
         """Liveliness changes of ``run`` as they happen (tokens already declared included)."""

@@ -29,6 +29,7 @@ import pyomo.environ as pyo
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
+from voltzone import interrupts
 from voltzone.control.options import SolverOptions
 from voltzone.errors import SolverError
 
@@ -664,6 +665,7 @@ def solve(
             fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in held}
             name = "ipopt"
         r = _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff, warm=warm)
+        interrupts.after_solver(r.message)  # a Ctrl-C comes back as a "user interrupt" status
         if r.step_gradient is not None and len(held) != len(model.K):
             # a bank outside the NL (it affects nothing): no information on its moves
             grad, curv = np.full(len(model.K), np.nan), np.full(len(model.K), np.nan)
@@ -676,8 +678,10 @@ def solve(
         if fixed_steps is not None:
             fix_steps(model, fixed_steps)
         try:
-            return _scip_solve(model, opts, time_limit_s)
+            r = _scip_solve(model, opts, time_limit_s)
         finally:
             if fixed_steps is not None:
                 fix_steps(model, None)
+        interrupts.after_solver(r.message)
+        return r
     raise SolverError(f"unknown solver backend {name!r}")

@@ -102,6 +102,8 @@ class SolverOptions:
     """further raw solver options, e.g. (("bonmin.variable_selection", "most-fractional"),)"""
 
     SOLVERS = ("bonmin", "scip", "ipopt")
+    MINLP_SOLVERS = ("bonmin", "scip")
+    """the backends that decide integer steps (Ipopt solves only the continuous relaxation)"""
 
     def validate(self, source: str = "--solver") -> SolverOptions:
         if self.solver not in self.SOLVERS:

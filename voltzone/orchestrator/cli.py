@@ -1,8 +1,9 @@
-"""The ``voltzone`` command line: thin argparse front ends over the library.
+"""The ``voltzone`` command line: one argparse subcommand per job, each turning its options into
+library calls.
 
-Every subcommand turns its arguments into library calls; any
-:class:`~voltzone.errors.VoltzoneError` becomes a one-line message on stderr
-and exit code 2.
+Output paths are checked before any work (:mod:`voltzone.outputs`); any
+:class:`~voltzone.errors.VoltzoneError` becomes a one-line message on stderr and exit code 2;
+Ctrl-C becomes "voltzone: interrupted" and exit code 130, with nothing written as if complete.
 """
 
 from __future__ import annotations
@@ -11,19 +12,23 @@ import argparse
 import csv
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from voltzone import interrupts
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.cases import case_listing, load_case
 from voltzone.grid.powerflow import run_pf
-from voltzone.orchestrator.atomic import atomic_file
-from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, prepare, write_run
-from voltzone.orchestrator.tables import format_table, kpi_rows
+from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, fill_run, prepare, write_run
+from voltzone.orchestrator.tables import bus_ranges, format_table, kpi_rows
+from voltzone.outputs import REPLACE_HELP, atomic_dir, atomic_file, claim_dir, claim_file, first_line
+
+BUS_CSV_HEADER = ["bus", "name", "vm_pu", "v_kv", "va_deg", "p_mw", "q_mvar"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,6 +54,8 @@ def _step_arg(value: int | None) -> int | None:
 
 
 def cmd_pf(args: argparse.Namespace) -> int:
+    if args.csv:
+        claim_file("--csv", args.csv, lambda p: first_line(p) == ",".join(BUS_CSV_HEADER), "a voltzone bus table")
     case = load_case(args.case)
     step = _step_arg(args.step)
     if args.profile is None and step not in (None, 0):
@@ -71,7 +78,7 @@ def cmd_pf(args: argparse.Namespace) -> int:
     ]
     title = f"{net.name}" + (f", profile {args.profile} step {step + 1}" if args.profile else "")
     print(f"AC power flow: {title}: converged in {res.iterations} iterations")
-    print(format_table(["bus", "name", "vm_pu", "v_kv", "va_deg", "p_mw", "q_mvar"], bus_rows))
+    print(format_table(BUS_CSV_HEADER, bus_rows))
     br_rows = [
         (
             br.id,
@@ -91,7 +98,7 @@ def cmd_pf(args: argparse.Namespace) -> int:
     if args.csv:
         with atomic_file(args.csv) as fh:
             w = csv.writer(fh)
-            w.writerow(["bus", "name", "vm_pu", "v_kv", "va_deg", "p_mw", "q_mvar"])
+            w.writerow(BUS_CSV_HEADER)
             for row in bus_rows:
                 w.writerow([row[0], row[1], *(f"{x:.8g}" for x in row[2:])])
         print(f"bus table written to {args.csv}")
@@ -133,6 +140,7 @@ def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
         progress=not args.quiet,
         stability_limit=args.stability_limit,
         free_q=args.free_q,
+        start=args.start,
     )
 
 
@@ -163,6 +171,8 @@ def summary_table(columns: dict[str, dict]) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.out:
+        claim_dir("--out", args.out, "run")
     cfg = _run_config(args, args.controller)
     prep = prepare(cfg)
     records, summary = execute(cfg, prep)
@@ -175,36 +185,40 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job: the heavy day with the centralized MINLP and with the rule controller, side by side."""
+    claim_dir("--out", args.out, "demo")
     columns = {}
-    for controller in ("centralized", "rule"):
-        cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller,
-                        out=str(Path(args.out) / controller))
-        prep = prepare(cfg)
-        records, summary = execute(cfg, prep)
-        write_run(cfg.out, cfg, prep, records, summary)
-        columns[controller] = summary
+    with atomic_dir(args.out, "demo") as tmp:
+        for controller in ("centralized", "rule"):
+            cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller)
+            prep = prepare(cfg)
+            records, summary = execute(cfg, prep)
+            fill_run(tmp / controller, cfg, prep, records, summary)
+            columns[controller] = summary
     print(f"\nsouth_norway16, heavy profile, 12 steps (results in {args.out}/):")
     print(summary_table(columns))
     return 0
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file (default south_norway16)")
-    p.add_argument("--profile", default="heavy", help="load profile of the case (default heavy)")
-    p.add_argument("--solver", default="bonmin", choices=SolverOptions.SOLVERS, help="MINLP backend (default bonmin)")
-    p.add_argument("--devices", help="device set of the case or a .json/.toml device file")
+    p.add_argument("--case", default="south_norway16", help="case name (see `voltzone cases`) or a .m/.json file")
+    p.add_argument("--profile", default="heavy",
+                   help="load profile of the case; a case without it falls back to its own main profile")
+    p.add_argument("--start", type=_positive(int, "--start"), default=1, help="profile step to begin at (1-based)")
+    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only N steps (default: to the profile's end)")
+    p.add_argument("--solver", default="bonmin", choices=SolverOptions.MINLP_SOLVERS, help="MINLP backend")
+    p.add_argument("--devices", help="device set of the case or a .json/.toml device file "
+                   "(default: the case's first set, or the default placement)")
     p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
     p.add_argument("--free-q", action="store_true",
                    help="generators become free-Q within their limits (their voltage set points are decided)")
-    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps")
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0,w_flat=0 (the study's objective)")
-    p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step (s)")
+    p.add_argument("--time-limit", type=_positive(float, "--time-limit"),
+                   help="solver time limit per step, s (default: the case's)")
     p.add_argument("--first-time-limit", type=_positive(float, "--first-time-limit"),
-                   help="solver time limit of the first step (s)")
-    p.add_argument("--out", help="write steps.csv, summary.json and figures into this folder")
+                   help="solver time limit of the first step, s (default: the case's)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--stability-limit", type=_limit, default=DEFAULT_STABILITY_LIMIT,
-                   help="voltage-stability constraint: largest dV/dQ response, pu/pu (default %(default)s; 'off')")
+                   help="voltage-stability constraint: largest dV/dQ response, pu/pu, or 'off'")
 
 
 def _k_arg(text: str) -> int | str:
@@ -216,64 +230,84 @@ def _k_arg(text: str) -> int | str:
         raise argparse.ArgumentTypeError(f"--k={text!r}: an integer or 'auto'") from None
 
 
+def _zones_arg(text: str) -> str:
+    if text.isdigit() or Path(text).suffix == ".json":
+        return text
+    raise argparse.ArgumentTypeError(f"--zones={text!r}: a number of zones or a zones.json file")
+
+
 def cmd_zones(args: argparse.Namespace) -> int:
     from voltzone.control.devices import case_device_set
-    from voltzone.grid.powerflow import run_pf
     from voltzone.zones.figure import zones_figure
-    from voltzone.zones.model import load_zones, make_zones, write_zones
+    from voltzone.zones.model import load_zones, make_zones, operating_point, write_zones
 
+    if args.out:
+        claim_dir("--out", args.out, "zones")
     case = load_case(args.case)
     devices = case_device_set(case, args.devices)
-    profile = args.profile if case.profiles else None
-    case.check_profile(profile)
-    pf = run_pf(case.network, *case.injections(profile, 0))
+    coupling, point = operating_point(case, args.profile)
     if args.zones:
-        zoning = load_zones(args.zones, case.network, devices, pf)
+        zoning = load_zones(args.zones, case.network, devices, coupling, point)
     else:
         zoning = make_zones(case.network, devices, args.k, method=args.method, max_share=args.max_share,
-                            seed=args.seed, pf=pf)
-    rows = [(z.id, len(z.buses), " ".join(map(str, z.buses)) if len(z.buses) <= 20 else f"{z.buses[0]}..",
-             len(z.banks), len(z.svcs), len(z.boundary_buses), " ".join(map(str, z.tie_lines)) or "-")
-            for z in zoning.zones]
+                            seed=args.seed, coupling=coupling)
+        zoning = replace(zoning, operating_point=point)
+    rows = [(z.id, len(z.buses), bus_ranges(z.buses), len(z.banks), len(z.svcs), len(z.boundary_buses),
+             " ".join(map(str, z.tie_lines)) or "-") for z in zoning.zones]
     print(f"{case.name}: {len(zoning.zones)} zones ({zoning.method}, seed {zoning.seed}), "
-          f"coupling index {zoning.coupling_index:.4f}")
+          f"coupling index {zoning.coupling_index:.4f}, sensitivities at {point}")
     print(format_table(["zone", "buses", "bus ids", "banks", "svcs", "boundary", "tie lines"], rows))
     if args.out:
-        from voltzone.orchestrator.atomic import atomic_dir
-
-        with atomic_dir(args.out) as tmp:
+        with atomic_dir(args.out, "zones") as tmp:
             write_zones(zoning, tmp / "zones.json")
             zones_figure(case.network, zoning, tmp / "zones.png", seed=args.seed)
         print(f"written {args.out}/zones.json and {args.out}/zones.png")
     return 0
 
 
+def _deployment(args: argparse.Namespace):
+    from voltzone.agents.process import Deployment
+
+    return Deployment(run=args.run, listen=tuple(args.listen or ()), external=args.agents == "external",
+                      wait_s=args.wait)
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from voltzone.orchestrator import compare as C
 
+    if args.out:
+        claim_dir("--out", args.out, "compare")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.transport == "inprocess" and (args.run or args.listen or args.agents == "external"):
+        raise InputError("--transport", "transport", "inprocess", "--run, --listen and --agents need --transport zenoh")
+    deployment = _deployment(args)
+    deployment.resolve()  # bad endpoints are refused before any work
     cfg = _run_config(args, "centralized")
     prep = prepare(cfg)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds)
-    print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {args.zones} zones:")
+    out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds, deployment)
+    zones = len(out["zoning"].zones) if out["zoning"] else args.zones
+    print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {zones} zones:")
     print(format_table(["KPI", *out["results"]], C.table(out)))
-    if cfg.out:
-        C.write(cfg.out, cfg, prep, out)
-        print(f"written {cfg.out}/compare.json and figures per method")
+    if args.out:
+        C.write(args.out, cfg, prep, out)
+        print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json and figures")
     return 0
 
 
 def cmd_agents(args: argparse.Namespace) -> int:
     """One agent process per zone, kept until they stop (the orchestrator's ``stop``) or Ctrl-C."""
-    from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
+    from voltzone.agents.process import AgentConfig, launch, terminate
     from voltzone.control.devices import case_device_set
+    from voltzone.zones.model import zoning_for
 
     case = load_case(args.case)
     zoning = zoning_for(case, case_device_set(case, args.devices), args.zones)
     cfg = AgentConfig(case=args.case, zones=args.zones, zone=-1, run=args.run, method=args.method,
-                      connect=tuple(args.endpoint or ()), max_rounds=args.max_rounds, devices=args.devices)
+                      connect=tuple(args.endpoint or ()), max_rounds=args.max_rounds, devices=args.devices,
+                      weights=args.weights, free_q=args.free_q)
     procs = launch(cfg, [z.id for z in zoning.zones])
-    print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}")
+    print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}",
+          flush=True)
     try:
         for p in procs:
             p.wait()
@@ -290,7 +324,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
                                  zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
                                  weights=args.weights, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
                                  heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout,
-                                 free_q=args.free_q))
+                                 free_q=args.free_q, connect_timeout_s=args.connect_timeout))
+
+
+def _is_device_file(path: Path) -> bool:
+    import json
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and "banks" in doc and "svcs" in doc
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
@@ -299,6 +343,10 @@ def cmd_devices(args: argparse.Namespace) -> int:
 
     from voltzone.control.devices import case_device_set, device_file_dict
 
+    if args.out:
+        if Path(args.out).suffix != ".json":
+            raise InputError("--out", "out", args.out, "device files are written as .json")
+        claim_file("--out", args.out, _is_device_file, "a voltzone device file")
     case = load_case(args.case)
     devs = case_device_set(case, args.devices)
     rows = [("bank", b.bus, f"{b.min_steps}..{b.max_steps} x {b.step_mvar:g} MVAr") for b in devs.banks]
@@ -306,8 +354,6 @@ def cmd_devices(args: argparse.Namespace) -> int:
     print(f"{case.name}: device set {devs.name}, {len(devs.banks)} banks, {len(devs.svcs)} SVCs")
     print(format_table(["device", "bus", "range"], rows))
     if args.out:
-        if Path(args.out).suffix != ".json":
-            raise InputError("--out", "out", args.out, "device files are written as .json")
         with atomic_file(args.out) as fh:
             json.dump(device_file_dict(devs), fh, indent=1)
         print(f"written {args.out} (edit it and load it back with --devices {args.out})")
@@ -319,16 +365,17 @@ def cmd_study(args: argparse.Namespace) -> int:
     from voltzone.orchestrator import report as R
     from voltzone.orchestrator import study as S
 
-    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    models = S.parse_models(args.models)
     cfg = S.StudyConfig(case=args.case, cases=args.cases, steps=args.steps, seed=args.seed, models=models,
                         zones=args.zones, jobs=args.jobs, out=args.out, time_limit_s=args.time_limit,
                         first_step_time_limit_s=args.first_time_limit, progress=not args.quiet)
+    S.check(cfg)
     if not args.report_only:
         done = S.run_study(cfg)
         print(f"ran {done['ran']} cases ({done['failed']} failed) in {done['seconds']:.1f} s on {done['jobs']} "
               f"workers; {cfg.out}/cases holds every finished case")
-    else:
-        S.check(cfg)
+    elif not (Path(cfg.out) / "study.json").exists():
+        raise InputError("--out", "out", cfg.out, "holds no study to report on")
     prep, _ = S.prepare_model(cfg, models[0])
     results = S.load_results(cfg.out, models, cfg.cases)
     if not results:
@@ -352,18 +399,22 @@ def _supervise_config(args: argparse.Namespace, log: str) -> object:
     return SuperviseConfig(case=args.case, profile=args.profile, zones=args.zones, steps=args.steps,
                            method=args.method, devices=args.devices, weights=args.weights, deadline_s=args.deadline,
                            heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout, log=log,
-                           progress=not args.quiet)
+                           progress=not args.quiet, deployment=_deployment(args))
 
 
 def cmd_supervise(args: argparse.Namespace) -> int:
     """Operate decentralized control step by step with the fail-safe; resumes from its decision log."""
-    from dataclasses import replace
-
-    from voltzone.agents.process import zoning_for
     from voltzone.control.devices import case_device_set
+    from voltzone.orchestrator.decision_log import claim_log
     from voltzone.orchestrator.supervisor import parse_faults, supervised_run
+    from voltzone.zones.model import zoning_for
 
+    claim_log("--log", args.log)
+    if args.pids_file:
+        claim_file("--pids-file", args.pids_file, lambda p: first_line(p).replace(" ", "").isdigit(),
+                   "a voltzone pids file")
     cfg = replace(_supervise_config(args, args.log), pids_file=args.pids_file)
+    cfg.deployment.resolve()
     case = load_case(cfg.case)
     zoning = zoning_for(case, case_device_set(case, cfg.devices), cfg.zones)
     steps = len(prepare(RunConfig(case=cfg.case, profile=cfg.profile, steps=cfg.steps, progress=False)).injections)
@@ -376,6 +427,7 @@ def cmd_supervise(args: argparse.Namespace) -> int:
 def cmd_faults(args: argparse.Namespace) -> int:
     from voltzone.orchestrator.fault_campaign import campaign, table_rows
 
+    claim_dir("--out", args.out, "faults")
     cfg = _supervise_config(args, "")
     specs = [s.strip() for s in (args.inject or "").split(",") if s.strip()]
     result = campaign(cfg, specs, args.out, progress=not args.quiet)
@@ -388,139 +440,190 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _add_supervise_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--case", default="south_norway16")
-    p.add_argument("--profile", default="heavy")
-    p.add_argument("--zones", default="3", help="number of zones or a zones.json")
-    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps")
-    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
-    p.add_argument("--devices")
-    p.add_argument("--weights")
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
+    p.add_argument("--profile", default="heavy", help="load profile of the case")
+    p.add_argument("--zones", type=_zones_arg, default="3", help="number of zones or a zones.json")
+    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps (default: all)")
+    p.add_argument("--method", default="exchange", choices=["independent", "exchange"], help="coordination")
+    p.add_argument("--devices", help="device set of the case or a device file")
+    p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
     p.add_argument("--inject", help="comma-separated fault specs: " + "kill:ZONE@STEP, hang:ZONE@STEP, drop:RATE, "
                    "delay:MS, duplicate:RATE, reorder:RATE, corrupt:RATE, partition:ZONE@STEP-STEP, "
                    "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based)")
-    p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then (s, default 60)")
-    p.add_argument("--heartbeat", type=float, default=0.25, help="agent heartbeat period (s)")
-    p.add_argument("--heartbeat-timeout", type=float, default=2.0, help="a zone silent this long is taken over (s)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
+    p.add_argument("--heartbeat", type=float, default=0.25, help="agent heartbeat period, s")
+    p.add_argument("--heartbeat-timeout", type=float, default=2.0, help="a zone silent this long is taken over, s")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    _add_deployment_options(p)
+
+
+def _add_deployment_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", help="run id shared with the agents (default: a random one)")
+    p.add_argument("--listen", action="append",
+                   help="Zenoh endpoint this orchestrator listens on, e.g. tcp/0.0.0.0:7447 "
+                        "(default: a free port on 127.0.0.1)")
+    p.add_argument("--agents", default="launch", choices=["launch", "external"],
+                   help="launch one agent process per zone here, or wait for agents started elsewhere "
+                        "(`voltzone agents --run RUN --endpoint ...`)")
+    p.add_argument("--wait", type=_positive(float, "--wait"), default=120.0,
+                   help="how long to wait for every zone's agent, s")
+
+
+def _agent_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
+    p.add_argument("--zones", type=_zones_arg, default="3",
+                   help="number of zones or a zones.json (the same as the orchestrator's)")
+    p.add_argument("--run", required=True, help="run id shared with the orchestrator")
+    p.add_argument("--method", default="exchange", choices=["independent", "exchange"], help="coordination")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS,
+                   help="coordination rounds per step at most")
+    p.add_argument("--devices", help="device set of the case or a device file")
+    p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
+    p.add_argument("--free-q", action="store_true", help="generators free-Q within their limits")
+
+
+class _Help(argparse.HelpFormatter):
+    """Shows every option's default where it has one (not for flags, nor where the help names it)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _sub(sub, name: str, help_text: str, func) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Help)
+    p.set_defaults(func=func)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="voltzone", description="Optimal voltage control of transmission grids.")
+    parser.add_argument("--version", action="version", version=f"voltzone {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    out_help = f"output folder ({REPLACE_HELP})"
 
-    p = sub.add_parser("cases", help="list built-in and bundled cases")
-    p.set_defaults(func=cmd_cases)
+    _sub(sub, "cases", "list built-in and bundled cases", cmd_cases)
 
-    p = sub.add_parser("pf", help="run an AC power flow and print bus voltages, flows and losses")
-    p.add_argument("--case", required=True, help="case name (see `voltzone cases`) or a .m/.json file")
-    p.add_argument("--profile", help="load profile of the case (e.g. light, heavy)")
+    p = _sub(sub, "pf", "run an AC power flow and print bus voltages, flows and losses", cmd_pf)
+    p.add_argument("--case", default="south_norway16", help="case name (see `voltzone cases`) or a .m/.json file")
+    p.add_argument("--profile", help="load profile of the case (e.g. light, heavy; default: the case's own "
+                   "injections)")
     p.add_argument("--step", type=int, help="profile step, 1-based (default 1)")
-    p.add_argument("--csv", help="also write the bus table to this CSV file")
-    p.set_defaults(func=cmd_pf)
+    p.add_argument("--csv", help="also write the bus table to this CSV file (an earlier voltzone bus table there "
+                   "is replaced; any other file is refused)")
 
-    p = sub.add_parser("run", help="simulate a controller over a load profile, verified by the plant flow")
+    p = _sub(sub, "run", "simulate a controller over a load profile, verified by the plant flow", cmd_run)
     _add_run_options(p)
-    p.add_argument("--controller", default="centralized", choices=CONTROLLERS)
-    p.set_defaults(func=cmd_run)
+    p.add_argument("--controller", default="centralized", choices=CONTROLLERS, help="what decides the steps")
+    p.add_argument("--out", help=f"write steps.csv, summary.json and figures into this folder ({REPLACE_HELP})")
 
-    p = sub.add_parser("zones", help="partition a grid into weakly coupled voltage-control zones")
-    p.add_argument("--case", default="south_norway16")
-    p.add_argument("--k", type=_k_arg, default=3, help="number of zones, or 'auto' (default 3)")
-    p.add_argument("--method", default="greedy", help="greedy (default), spectral or louvain")
-    p.add_argument("--max-share", type=float, default=0.6, help="largest zone as a share of the buses (0.6)")
-    p.add_argument("--seed", type=int, default=0)
+    p = _sub(sub, "zones", "partition a grid into weakly coupled voltage-control zones", cmd_zones)
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
+    p.add_argument("--k", type=_k_arg, default=3, help="number of zones, or 'auto' (Louvain chooses)")
+    p.add_argument("--method", default="greedy", help="greedy, spectral or louvain")
+    p.add_argument("--max-share", type=float, default=0.6, help="largest zone as a share of the buses")
+    p.add_argument("--seed", type=int, default=0, help="seed of the randomised methods")
     p.add_argument("--devices", help="device set of the case or a device file")
-    p.add_argument("--profile", default="light", help="operating point for the sensitivities (profile step 1)")
-    p.add_argument("--zones", help="load and check a zones.json instead of partitioning")
-    p.add_argument("--out", help="write zones.json and zones.png into this folder")
-    p.set_defaults(func=cmd_zones)
+    p.add_argument("--profile", help="operating point of the sensitivities: step 1 of this profile (default: "
+                   "'light' where the case has it, else its first profile; the base case or B'' where the "
+                   "power flow does not converge)")
+    p.add_argument("--zones", type=_zones_arg, help="load and check a zones.json instead of partitioning")
+    p.add_argument("--out", help=f"write zones.json and zones.png into this folder ({REPLACE_HELP})")
 
-    p = sub.add_parser("compare", help="run several methods on the same steps and compare them")
+    p = _sub(sub, "compare", "run several methods on the same steps and compare them", cmd_compare)
     _add_run_options(p)
-    p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="number of zones (default 3)")
+    p.add_argument("--zones", type=_zones_arg, default="3", help="number of zones or a zones.json")
     p.add_argument("--methods", default="centralized,independent,exchange,rule",
                    help="comma-separated: centralized, independent, exchange, rule, relax-round, none")
     p.add_argument("--transport", default="inprocess", choices=["inprocess", "zenoh"],
-                   help="zone agents in this process, or one process each over Zenoh on 127.0.0.1")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
-    p.set_defaults(func=cmd_compare)
+                   help="zone agents in this process, or one process each over Zenoh")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS,
+                   help="coordination rounds per step at most")
+    p.add_argument("--out", help="write compare.json and, per method, steps.csv, summary.json and figures into "
+                   f"this folder ({REPLACE_HELP})")
+    _add_deployment_options(p)
 
-    p = sub.add_parser("agents", help="launch one zone agent process per zone (each its own Zenoh peer)")
-    p.add_argument("--case", default="south_norway16")
-    p.add_argument("--zones", default="3", help="number of zones or a zones.json")
-    p.add_argument("--run", required=True, help="run id shared with the orchestrator")
-    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
-    p.add_argument("--endpoint", action="append", help="the orchestrator's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
-    p.add_argument("--devices")
-    p.set_defaults(func=cmd_agents)
+    p = _sub(sub, "agents", "launch one zone agent process per zone (each its own Zenoh peer)", cmd_agents)
+    _agent_options(p)
+    p.add_argument("--endpoint", action="append", help="the orchestrator's Zenoh endpoint, e.g. tcp/HOST:7447")
 
-    p = sub.add_parser("agent", help="run one zone agent over Zenoh (started by hand or by the orchestrator)")
-    p.add_argument("--case", default="south_norway16")
-    p.add_argument("--zones", default="3", help="number of zones or a zones.json (the same in every agent)")
+    p = _sub(sub, "agent", "run one zone agent over Zenoh (started by hand or by the orchestrator)", cmd_agent)
+    _agent_options(p)
     p.add_argument("--zone", type=int, required=True, help="this agent's zone id")
-    p.add_argument("--run", required=True, help="run id shared by the orchestrator and its agents")
-    p.add_argument("--method", default="exchange", choices=["independent", "exchange"])
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--zenoh-config", help="a full Zenoh JSON5 config (routers, TLS, authentication)")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS)
-    p.add_argument("--devices")
-    p.add_argument("--weights")
-    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period (s)")
-    p.add_argument("--heartbeat-timeout", type=float, default=10.0, help="a zone silent this long is skipped (s)")
+    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s")
+    p.add_argument("--heartbeat-timeout", type=float, default=10.0, help="a zone silent this long is skipped, s")
+    p.add_argument("--connect-timeout", type=_positive(float, "--connect-timeout"), default=30.0,
+                   help="say which endpoints cannot be reached after this long, s (the agent keeps trying)")
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
     p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
-    p.add_argument("--free-q", action="store_true", help="generators free-Q within their limits")
-    p.set_defaults(func=cmd_agent)
 
-    p = sub.add_parser("devices", help="a case's switchable banks and SVCs (default placement where it has none)")
-    p.add_argument("--case", required=True)
-    p.add_argument("--devices", help="a device set of the case or a device file (default: the case's first set, or "
-                   "the default placement)")
-    p.add_argument("--out", help="write the device set as a .json device file")
-    p.set_defaults(func=cmd_devices)
+    p = _sub(sub, "devices", "a case's switchable banks and SVCs (default placement where it has none)",
+             cmd_devices)
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
+    p.add_argument("--devices", help="a device set of the case or a device file (default: the case's first set, "
+                   "or the default placement)")
+    p.add_argument("--out", help="write the device set as a .json device file (an earlier voltzone device file "
+                   "there is replaced; any other file is refused)")
 
-    p = sub.add_parser("study", help="Monte Carlo study of several models (parallel, resumable) and its report")
-    p.add_argument("--case", default="south_norway16")
-    p.add_argument("--cases", type=_positive(int, "--cases"), default=100, help="random days per model (100)")
-    p.add_argument("--steps", type=_positive(int, "--steps"), default=12, help="steps per day (12)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--models", default="centralized,centralized-nosvc,variant,exchange,independent,rule",
-                   help="comma-separated: centralized, centralized-nosvc, variant, exchange, independent, "
-                        "relax-round, rule, none")
-    p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="zones of the decentralized models")
-    p.add_argument("--jobs", type=int, default=0, help="worker processes (default: one per core)")
-    p.add_argument("--out", default="out/study", help="study folder (a second run resumes it)")
-    p.add_argument("--time-limit", type=float, help="solver time limit per step (s)")
-    p.add_argument("--first-time-limit", type=float, help="solver time limit of the first step (s)")
-    p.add_argument("--report-only", action="store_true", help="only (re)write the report from the cases on disk")
-    p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.set_defaults(func=cmd_study)
+    _study_parser(_sub(sub, "study", "Monte Carlo study of several models (parallel, resumable) and its report",
+                       cmd_study))
 
-    p = sub.add_parser("supervise", help="operate decentralized control with the fail-safe (agent processes "
-                       "over Zenoh), resumable from its append-only decision log")
+    p = _sub(sub, "supervise", "operate decentralized control with the fail-safe (agent processes over Zenoh), "
+             "resumable from its append-only decision log", cmd_supervise)
     _add_supervise_options(p)
-    p.add_argument("--log", default="out/decisions.jsonl", help="decision log (JSON lines; resumed if present)")
+    p.add_argument("--log", default="out/decisions.jsonl",
+                   help="decision log, JSON lines (resumed if present; any other existing file is refused)")
     p.add_argument("--pids-file", help="write the agents' process ids here")
-    p.set_defaults(func=cmd_supervise)
 
-    p = sub.add_parser("faults", help="fault-injection campaign: the supervised run without and with each fault")
+    p = _sub(sub, "faults", "fault-injection campaign: the supervised run without and with each fault", cmd_faults)
     _add_supervise_options(p)
-    p.add_argument("--out", default="out/faults", help="output folder (faults.json, decision logs)")
-    p.set_defaults(func=cmd_faults)
+    p.add_argument("--out", default="out/faults", help=f"faults.json and one decision log per run: {out_help}")
 
-    p = sub.add_parser("demo", help="the main job: heavy day, centralized MINLP vs rule controller")
-    p.add_argument("--out", default="out/demo", help="output folder")
-    p.set_defaults(func=cmd_demo)
+    p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
+    p.add_argument("--out", default="out/demo", help=out_help)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    np.set_printoptions(suppress=True)
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _study_parser(p: argparse.ArgumentParser) -> None:
+    from voltzone.orchestrator.study import DEFAULT_MODELS, MODELS
+
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file (needs load profiles)")
+    p.add_argument("--cases", type=_positive(int, "--cases"), default=100, help="random days per model")
+    p.add_argument("--steps", type=_positive(int, "--steps"), default=12, help="steps per day")
+    p.add_argument("--seed", type=int, default=1, help="seed of the scenarios (case k of seed s is always the same)")
+    p.add_argument("--models", default=",".join(DEFAULT_MODELS),
+                   help=f"comma-separated, or 'all' ({', '.join(MODELS)})")
+    p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="zones of the decentralized models")
+    p.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    p.add_argument("--out", default="out/study", help="study folder (a second run resumes it; a folder that holds "
+                   "anything else is refused)")
+    p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step, s")
+    p.add_argument("--first-time-limit", type=_positive(float, "--first-time-limit"),
+                   help="solver time limit of the first step, s")
+    p.add_argument("--report-only", action="store_true", help="only (re)write the report from the cases on disk")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
+        return version("voltzone")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    interrupts.install()
+    try:
+        np.set_printoptions(suppress=True)
+        parser = build_parser()
+        args = parser.parse_args(argv)
         return int(args.func(args))
     except VoltzoneError as exc:
         print(f"voltzone: error: {exc}", file=sys.stderr)

@@ -3,48 +3,41 @@
 from __future__ import annotations
 
 import json
-import socket
 import statistics
 import tempfile
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
-from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
+from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
-from voltzone.orchestrator.atomic import atomic_dir
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
-from voltzone.orchestrator.figures import run_figures
-from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, meta
+from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, fill_run, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.orchestrator.tables import kpi_rows
-from voltzone.zones.model import Zoning, write_zones
+from voltzone.outputs import atomic_dir
+from voltzone.zones.model import Zoning, write_zones, zoning_for
 
 DECENTRALIZED = ("independent", "exchange")
 METHODS = CONTROLLERS + DECENTRALIZED
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zoning_of(prep: Prepared, k: int, max_share: float = 0.6) -> Zoning:
-    """The zoning every process computes the same way (see :func:`voltzone.agents.process.zoning_for`)."""
-    return zoning_for(prep.case, prep.devices, str(k), max_share)
+def zoning_of(prep: Prepared, zones: int | str, max_share: float = 0.6) -> Zoning:
+    """The zoning every process computes the same way (see :func:`voltzone.zones.model.zoning_for`)."""
+    return zoning_for(prep.case, prep.devices, str(zones), max_share)
 
 
 @contextmanager
 def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
-                   max_rounds: int) -> Iterator[Controller]:
+                   max_rounds: int, deployment: Deployment | None = None) -> Iterator[Controller]:
     """The controller of ``method``; decentralized ones with their agents (in process, or one
-    process each over Zenoh on loopback), stopped when the block ends."""
+    process each over Zenoh, launched here or, with ``deployment.external``, started elsewhere),
+    stopped when the block ends."""
     net = prep.case.network
     if method not in DECENTRALIZED:
         yield make_controller(method, prep)
@@ -57,20 +50,24 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         finally:
             ctrl.close()
         return
-    run = uuid.uuid4().hex[:8]
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    deployment = deployment or Deployment()
+    run, endpoints = deployment.resolve()
     # the agents read this zoning from a file, so they hold exactly the orchestrator's zones
     with tempfile.TemporaryDirectory(prefix="voltzone-zones-") as tmp:
         zones_file = Path(tmp) / "zones.json"
         write_zones(zoning, zones_file)
-        zt = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+        zt = ZenohTransport(ZenohSettings(listen=endpoints))
         ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
         ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
-        procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run, method=method,
-                                   connect=(endpoint,), max_rounds=max_rounds, devices=cfg.devices,
-                                   weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
+        procs = []
         try:
-            ctrl.wait_for_agents(120)
+            if deployment.external:
+                deployment.announce(run, endpoints, str(len(zoning.zones)))
+            else:
+                procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run, method=method,
+                                           connect=endpoints, max_rounds=max_rounds, devices=cfg.devices,
+                                           weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
+            ctrl.wait_for_agents(deployment.wait_s, endpoints)
             yield ctrl
         finally:
             ctrl.close()
@@ -79,23 +76,24 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
 
 
 def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
-               max_rounds: int) -> list[StepRecord]:
-    with controller_for(method, prep, zoning, transport, cfg, max_rounds) as ctrl:
+               max_rounds: int, deployment: Deployment | None = None) -> list[StepRecord]:
+    with controller_for(method, prep, zoning, transport, cfg, max_rounds, deployment) as ctrl:
         return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
 
 
-def compare(cfg: RunConfig, prep: Prepared, methods: list[str], k: int, transport: str = "inprocess",
-            max_rounds: int = DEFAULT_MAX_ROUNDS) -> dict:
+def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str, transport: str = "inprocess",
+            max_rounds: int = DEFAULT_MAX_ROUNDS, deployment: Deployment | None = None) -> dict:
+    """Every method on the same steps; ``zones``: a number of zones or a zones.json."""
     for m in methods:
         if m not in METHODS:
             raise InputError("--methods", "methods", m, f"known: {', '.join(METHODS)}")
     if transport not in ("inprocess", "zenoh"):
         raise InputError("--transport", "transport", transport, "inprocess or zenoh")
-    zoning = zoning_of(prep, k) if any(m in DECENTRALIZED for m in methods) else None
+    zoning = zoning_of(prep, zones) if any(m in DECENTRALIZED for m in methods) else None
     results = {}
     for m in methods:
         t0 = time.perf_counter()
-        records = run_method(m, prep, zoning, transport, cfg, max_rounds)
+        records = run_method(m, prep, zoning, transport, cfg, max_rounds, deployment)
         summary = summarize(prep.case.network, records)
         summary["wall_seconds_per_step"] = (time.perf_counter() - t0) / len(records)
         summary["rounds_per_step"] = statistics.mean(r.extra.get("rounds", 0) for r in records)
@@ -124,7 +122,8 @@ def table(out: dict) -> list[list[object]]:
 
 
 def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> None:
-    with atomic_dir(out_dir) as tmp:
+    """``compare.json`` and, per method, a run folder (steps.csv, summary.json, figures), atomically."""
+    with atomic_dir(out_dir, "compare") as tmp:
         doc = {**meta(cfg, prep), "zoning": out["zoning"].to_json() if out["zoning"] else None, "methods": {}}
         for m, res in out["results"].items():
             steps = []
@@ -133,8 +132,7 @@ def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> Non
                 d["rounds"] = r.extra.get("rounds", 0)
                 d["messages"] = r.extra.get("messages", 0)
                 steps.append(d)
-            summary = {k: v for k, v in res["summary"].items()}
-            doc["methods"][m] = {"steps": steps, "totals": summary}
-            (tmp / m).mkdir()
-            run_figures(tmp / m, prep, res["records"], title=f"{prep.case.name} {prep.profile or ''} {m}")
+            doc["methods"][m] = {"steps": steps, "totals": dict(res["summary"])}
+            fill_run(tmp / m, replace(cfg, controller=m), prep, res["records"], res["summary"],
+                     title=f"{prep.case.name} {prep.profile or ''} {m}")
         (tmp / "compare.json").write_text(json.dumps(doc, indent=1, default=float))

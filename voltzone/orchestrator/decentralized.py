@@ -305,11 +305,13 @@ class DecentralizedController:
                 best = (score, cur, sp, pf_, name)
         return best[1], best[2], best[3], best[4]
 
-    def wait_for_agents(self, timeout_s: float = 60.0) -> None:
+    def wait_for_agents(self, timeout_s: float = 60.0, endpoints: tuple[str, ...] = ()) -> None:
         """Block until every zone agent's liveliness token is visible (publications before are lost)."""
         missing = wait_alive(self.transport, self.run, {f"zone{z.id}" for z in self.zoning.zones}, timeout_s)
         if missing:
-            raise VoltzoneError(f"zone agents not reachable after {timeout_s:.0f} s: {sorted(missing)}")
+            where = f" on {', '.join(endpoints)}" if endpoints else ""
+            raise VoltzoneError(f"no agent of {', '.join(sorted(missing))} (run {self.run}) reached this "
+                                f"orchestrator{where} within {timeout_s:g} s")
 
     def close(self) -> None:
         """Tell the agents to stop, then release the subscriptions."""

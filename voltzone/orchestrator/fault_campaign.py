@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from voltzone.grid.network import Network
-from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.decision_log import DecisionLog
 from voltzone.orchestrator.supervisor import (
     SuperviseConfig,
@@ -30,6 +29,7 @@ from voltzone.orchestrator.supervisor import (
     parse_faults,
     supervised_run,
 )
+from voltzone.outputs import atomic_dir
 
 THRESHOLD_KV = 0.1
 
@@ -70,7 +70,7 @@ def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[d
     try:
         deadline = time.monotonic() + 600
         while child.poll() is None and time.monotonic() < deadline:
-            if log.exists() and log.read_bytes().count(b"\n") >= step:
+            if log.exists() and log.read_bytes().count(b"\n") >= step + 1:  # the header line, then one line a step
                 break
             time.sleep(0.05)
         if child.poll() is None:
@@ -138,53 +138,52 @@ def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, 
 
 
 def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: bool = True) -> dict:
-    """The fault-free run, then one run per SPEC; writes ``out/faults.json``; returns it."""
-    out = Path(out)
+    """The fault-free run, then one run per SPEC; writes the folder ``out`` (``faults.json`` and one decision
+    log per run, paths relative to it) atomically; returns the table."""
     prep = _prepare(cfg)
     net = prep.case.network
-    from voltzone.agents.process import zoning_for
+    from voltzone.zones.model import zoning_for
 
     zoning = zoning_for(prep.case, prep.devices, cfg.zones)
     zone_ids = [z.id for z in zoning.zones]
     n = len(prep.injections)
     parsed = [(s, parse_faults(s, net, zone_ids, n)) for s in specs]  # all specs checked before anything runs
-    out.mkdir(parents=True, exist_ok=True)
 
     def say(text: str) -> None:
         if progress:
             print(text, file=sys.stderr, flush=True)
 
-    def fresh_log(name: str) -> str:
-        path = out / name / "decisions.jsonl"
-        path.unlink(missing_ok=True)
-        return str(path)
+    with atomic_dir(out, "faults") as tmp:
+        def log_of(name: str) -> str:
+            (tmp / name).mkdir()
+            return str(tmp / name / "decisions.jsonl")
 
-    say("fault-free run ...")
-    base_cfg = replace(cfg, log=fresh_log("none"), progress=False)
-    baseline = supervised_run(base_cfg, [])
-    rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself", len(zone_ids))]
-    rows[0]["log"] = base_cfg.log
-    for k, (spec, faults) in enumerate(parsed, start=1):
-        say(f"[{k}/{len(parsed)}] {spec} ...")
-        run_cfg = replace(cfg, log=fresh_log(f"{k:02d}-{_slug(spec)}"), progress=False)
-        orch = [f for f in faults if f.kind == "kill-orchestrator"]
-        if orch:
-            records = _kill_orchestrator_run(run_cfg, spec, orch[0].step)
-        else:
-            records = supervised_run(run_cfg, faults)
-        outages = {f.line: f.step for f in faults if f.kind == "line-out"}
-        if outages:
-            reference = violating(net, centralized_with_outages(prep, outages))
-            name = "centralized with the same outage"
-        else:
-            reference = violating(net, baseline)
-            name = "fault-free run"
-        rows.append(row(spec, net, records, reference, cfg.deadline_s, name, len(zone_ids)))
-        rows[-1]["log"] = run_cfg.log
-    result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
-              "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
-    with atomic_file(out / "faults.json") as fh:
-        json.dump(result, fh, indent=1)
+        say("fault-free run ...")
+        base_cfg = replace(cfg, log=log_of("none"), progress=False)
+        baseline = supervised_run(base_cfg, [])
+        rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself", len(zone_ids))]
+        rows[0]["log"] = "none/decisions.jsonl"
+        for k, (spec, faults) in enumerate(parsed, start=1):
+            say(f"[{k}/{len(parsed)}] {spec} ...")
+            name = f"{k:02d}-{_slug(spec)}"
+            run_cfg = replace(cfg, log=log_of(name), progress=False)
+            orch = [f for f in faults if f.kind == "kill-orchestrator"]
+            if orch:
+                records = _kill_orchestrator_run(run_cfg, spec, orch[0].step)
+            else:
+                records = supervised_run(run_cfg, faults)
+            outages = {f.line: f.step for f in faults if f.kind == "line-out"}
+            if outages:
+                reference = violating(net, centralized_with_outages(prep, outages))
+                ref_name = "centralized with the same outage"
+            else:
+                reference = violating(net, baseline)
+                ref_name = "fault-free run"
+            rows.append(row(spec, net, records, reference, cfg.deadline_s, ref_name, len(zone_ids)))
+            rows[-1]["log"] = f"{name}/decisions.jsonl"
+        result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
+                  "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
+        (tmp / "faults.json").write_text(json.dumps(result, indent=1))
     return result
 
 

@@ -15,9 +15,9 @@ import numpy as np
 
 from voltzone.control.options import Weights
 from voltzone.grid.network import Network
-from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.simulate import VIOLATION_THRESHOLDS_KV
 from voltzone.orchestrator.tables import format_table
+from voltzone.outputs import atomic_file
 
 COST_LEVELS = ("no", "low", "medium", "high")
 STATUSES = ("optimal", "interrupted", "infeasible", "error", "not-optimised")

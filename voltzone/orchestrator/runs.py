@@ -26,8 +26,8 @@ from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
-from voltzone.orchestrator.atomic import atomic_dir
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
+from voltzone.outputs import atomic_dir
 
 CONTROLLERS = ("centralized", "rule", "relax-round", "none")
 
@@ -53,6 +53,8 @@ class RunConfig:
     """voltage-stability constraint of the formulation (pu/pu); None switches it off"""
     free_q: bool = False
     """generators become free-Q within their limits (voltzone.control.devices.with_free_q)"""
+    start: int = 1
+    """the profile step to begin at (1-based)"""
     extra: dict = field(default_factory=dict)
 
 
@@ -90,10 +92,13 @@ def prepare(cfg: RunConfig) -> Prepared:
         case.data, solver=cfg.solver, time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s
     )
     n = case.n_steps(profile)
-    steps = n if cfg.steps is None else cfg.steps
-    if not 1 <= steps <= n:
-        raise InputError("--steps", "steps", cfg.steps, f"must be between 1 and {n}")
-    injections = [case.injections(profile, k) for k in range(steps)]
+    if not 1 <= cfg.start <= n:
+        raise InputError("--start", "start", cfg.start, f"must be between 1 and {n} (the steps of the profile)")
+    left = n - cfg.start + 1
+    steps = left if cfg.steps is None else cfg.steps
+    if not 1 <= steps <= left:
+        raise InputError("--steps", "steps", cfg.steps, f"must be between 1 and {left} from step {cfg.start}")
+    injections = [case.injections(profile, k) for k in range(cfg.start - 1, cfg.start - 1 + steps)]
     if cfg.stability_limit is not None and not cfg.stability_limit > 0:
         raise InputError("--stability-limit", "stability_limit", cfg.stability_limit, "must be positive (or 'off')")
     return Prepared(case, devices, weights, options, injections, cfg.stability_limit, profile)
@@ -127,6 +132,7 @@ def meta(cfg: RunConfig, prep: Prepared) -> dict:
     return {
         "case": prep.case.name,
         "profile": prep.profile,
+        "start": cfg.start,
         "controller": cfg.controller,
         "solver": prep.options.solver,
         "devices": prep.devices.name,
@@ -163,15 +169,22 @@ def _fmt(x: float | None) -> str:
     return "" if x is None else f"{x:.6g}"
 
 
-def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict) -> Path:
-    """Write steps.csv, summary.json and the figures into ``out`` atomically."""
+def fill_run(folder: Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict,
+             title: str | None = None) -> None:
+    """Write steps.csv, summary.json and the figures of one run into the existing ``folder``."""
     from voltzone.orchestrator.figures import run_figures
 
-    with atomic_dir(out) as tmp:
-        write_steps_csv(tmp / "steps.csv", prep, records)
-        doc = {**meta(cfg, prep), "steps": [r.to_json() for r in records], "totals": _jsonable(summary)}
-        (tmp / "summary.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
-        run_figures(tmp, prep, records, title=f"{prep.case.name} {prep.profile or ''} {cfg.controller}")
+    folder.mkdir(parents=True, exist_ok=True)
+    write_steps_csv(folder / "steps.csv", prep, records)
+    doc = {**meta(cfg, prep), "steps": [r.to_json() for r in records], "totals": _jsonable(summary)}
+    (folder / "summary.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
+    run_figures(folder, prep, records, title=title or f"{prep.case.name} {prep.profile or ''} {cfg.controller}")
+
+
+def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict) -> Path:
+    """Write steps.csv, summary.json and the figures into ``out`` atomically (a ``run`` output folder)."""
+    with atomic_dir(out, "run") as tmp:
+        fill_run(tmp, cfg, prep, records, summary)
     return Path(out)
 
 

@@ -20,14 +20,15 @@ import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
-from multiprocessing import get_context
+from multiprocessing import active_children, get_context
 from pathlib import Path
 
+from voltzone import interrupts
 from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.scenarios import MonteCarloRules, scenario
-from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
+from voltzone.outputs import atomic_file, claim_dir, mark_dir
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,15 @@ MODELS: dict[str, ModelSpec] = {
     "none": ModelSpec("none"),
 }
 DEFAULT_MODELS = ("centralized", "centralized-nosvc", "variant", "exchange", "independent", "rule")
+
+
+def parse_models(text: str) -> tuple[str, ...]:
+    """``--models``: comma-separated model names, or ``all`` (every model of :data:`MODELS`)."""
+    if text.strip() == "all":
+        return tuple(MODELS)
+    return tuple(m.strip() for m in text.split(",") if m.strip())
+
+
 FAMILY_FACTORS = {"centralized": (1.0, 1.0), "variant": (2.0, 1.5)}
 
 
@@ -89,6 +99,7 @@ def check(cfg: StudyConfig) -> None:
         raise InputError("--jobs", "jobs", cfg.jobs, "must be 0 (all cores) or more")
     if cfg.zones < 2:
         raise InputError("--zones", "zones", cfg.zones, "must be at least 2")
+    claim_dir("--out", cfg.out, "study")
 
 
 def prepare_model(cfg: StudyConfig, name: str) -> tuple[Prepared, MonteCarloRules]:
@@ -138,6 +149,7 @@ def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
 
 def _worker_init() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    interrupts.install()  # a Ctrl-C stops the case unwritten, never recorded as finished
 
 
 def pending(cfg: StudyConfig) -> list[tuple[str, int]]:
@@ -147,7 +159,7 @@ def pending(cfg: StudyConfig) -> list[tuple[str, int]]:
 
 def open_study(cfg: StudyConfig) -> None:
     """Create the study folder or check that an existing one holds the same study."""
-    out = Path(cfg.out)
+    out = claim_dir("--out", cfg.out, "study")
     meta = out / "study.json"
     if meta.exists():
         try:
@@ -158,6 +170,7 @@ def open_study(cfg: StudyConfig) -> None:
             if old.get(k) != v:
                 raise InputError(str(meta), k, old.get(k), f"this folder holds another study (requested {k}={v}); "
                                  "use another --out")
+    mark_dir(out, "study")
     with atomic_file(meta) as fh:
         json.dump({**cfg.identity(), "cases": cfg.cases, "models": list(cfg.models)}, fh, indent=1)
 
@@ -204,8 +217,8 @@ def run_study(cfg: StudyConfig) -> dict:
                 failed += last["error"] is not None
                 bar.update(last)
         else:
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"),
-                                     initializer=_worker_init) as pool:
+            pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init)
+            try:
                 futures = {pool.submit(run_case, cfg, m, i) for m, i in todo}
                 while futures:
                     done, futures = wait(futures, return_when=FIRST_COMPLETED)
@@ -213,6 +226,12 @@ def run_study(cfg: StudyConfig) -> dict:
                         last = f.result()
                         failed += last["error"] is not None
                         bar.update(last)
+            except BaseException:  # Ctrl-C: cases under way are dropped unwritten, resume re-runs them
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in active_children():
+                    child.terminate()
+                raise
+            pool.shutdown()
     return {"ran": len(todo), "failed": failed, "seconds": time.perf_counter() - t0, "jobs": jobs,
             "config": asdict(cfg)}
 
@@ -241,4 +260,4 @@ def load_results(out: str | Path, models: tuple[str, ...] | None = None,
     return found
 
 
-__all__ = ["StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case", "load_results", "pending"]
+__all__ = ["parse_models", "StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case", "load_results", "pending"]

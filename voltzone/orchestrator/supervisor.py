@@ -16,22 +16,22 @@ import signal
 import subprocess
 import tempfile
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from voltzone.agents.process import AgentConfig, launch, terminate, zoning_for
+from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
 from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
 from voltzone.control.controllers import Decision, OptimalController, StepInput
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
-from voltzone.orchestrator.atomic import atomic_file
 from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
 from voltzone.orchestrator.decision_log import DecisionLog
 from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
 from voltzone.orchestrator.simulate import plant_voltmeter, record_step
+from voltzone.outputs import atomic_file
+from voltzone.zones.model import zoning_for
 
 NET_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt")
 ZONE_FAULTS = ("kill", "hang", "solver-timeout")
@@ -130,6 +130,8 @@ class SuperviseConfig:
     pids_file: str | None = None
     """where the agents' process ids are written (for whoever must clean up after a killed orchestrator)"""
     progress: bool = True
+    deployment: Deployment = field(default_factory=Deployment)
+    """run id, listen endpoints, and whether the agents are launched here or started elsewhere"""
 
 
 @dataclass
@@ -174,24 +176,27 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
     if log.next_step >= n:
         return [e["record"] for e in log.entries]
     net_spec = {f.kind: f.value for f in faults if f.kind in NET_FAULTS}
-    run = uuid.uuid4().hex[:8]
+    external = cfg.deployment.external
+    if external and (faults or cfg.pids_file):
+        raise InputError("--agents", "agents", "external", "faults and --pids-file need the agents launched here")
+    run, endpoints = cfg.deployment.resolve()
     with tempfile.TemporaryDirectory(prefix="voltzone-cuts-") as cuts:
-        from voltzone.orchestrator.compare import _free_port
-
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        transport = ZenohTransport(ZenohSettings(listen=(endpoint,)))
+        transport = ZenohTransport(ZenohSettings(listen=endpoints))
         agents = _Agents(AgentConfig(
-            case=cfg.case, zones=cfg.zones, zone=-1, run=run, method=cfg.method, connect=(endpoint,),
+            case=cfg.case, zones=cfg.zones, zone=-1, run=run, method=cfg.method, connect=endpoints,
             devices=cfg.devices, weights=cfg.weights, net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()),
             cut_dir=cuts, heartbeat_s=cfg.heartbeat_s, heartbeat_timeout_s=cfg.heartbeat_timeout_s))
         ctrl = None
         try:
-            for z in zone_ids:
-                agents.start(z)
-            agents.write_pids(cfg.pids_file)
+            if external:
+                cfg.deployment.announce(run, endpoints, cfg.zones)
+            else:
+                for z in zone_ids:
+                    agents.start(z)
+                agents.write_pids(cfg.pids_file)
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, cfg.method,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
-            ctrl.wait_for_agents(120.0)
+            ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints)
             prev, prev_svc, prev_set, outages = _state(log, prep)
             ctrl.set_outages(outages)
             for k in range(log.next_step, n):

@@ -31,3 +31,19 @@ def kpi_rows(spec: Sequence[tuple[str, str, str]], columns: Sequence[dict]) -> l
             row.append("-" if v is None else str(int(v)) if fmt == "d" else format(v, fmt))
         rows.append(row)
     return rows
+
+
+def bus_ranges(ids: Sequence[int]) -> str:
+    """Bus ids as runs, every id shown: ``1-8 12 15-20``."""
+    out: list[str] = []
+    run: list[int] = []
+    for b in sorted(ids):
+        if run and b == run[-1] + 1:
+            run.append(b)
+            continue
+        if run:
+            out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+        run = [b]
+    if run:
+        out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+    return " ".join(out)

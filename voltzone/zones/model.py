@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -12,9 +12,11 @@ import networkx as nx
 import numpy as np
 
 from voltzone.control.devices import DeviceSet
-from voltzone.errors import InputError
+from voltzone.errors import InputError, PowerFlowError
+from voltzone.grid.cases import Case
 from voltzone.grid.network import Network
-from voltzone.grid.powerflow import PowerFlowResult
+from voltzone.grid.powerflow import PowerFlowResult, run_pf
+from voltzone.outputs import atomic_file
 from voltzone.zones.coupling import Coupling, coupling_index, sensitivity
 from voltzone.zones.partition import partition
 
@@ -46,6 +48,10 @@ class Zoning:
     coupling_index: float
     method: str
     seed: int
+    case: str | None = None
+    """the case the zoning was made for (recorded in zones.json and checked on loading)"""
+    operating_point: str | None = None
+    """where the sensitivities were taken, e.g. "profile light, step 1", "base case" or "B''" """
 
     def zone_of(self, bus: int) -> int:
         for z in self.zones:
@@ -59,6 +65,8 @@ class Zoning:
             "coupling_index": self.coupling_index,
             "method": self.method,
             "seed": self.seed,
+            "case": self.case,
+            "operating_point": self.operating_point,
         }
 
 
@@ -96,26 +104,68 @@ def make_zones(
     max_share: float = 0.6,
     seed: int = 0,
     pf: PowerFlowResult | None = None,
+    coupling: Coupling | None = None,
 ) -> Zoning:
-    """Partition ``net`` into zones (see :mod:`voltzone.zones.partition`)."""
+    """Partition ``net`` into zones (see :mod:`voltzone.zones.partition`); the coupling is ``coupling``,
+    else the Jacobian's at ``pf`` (flat start where None)."""
     if k == "auto":
         method = "louvain"  # the number of zones is Louvain's choice
-    coupling = sensitivity(net, pf)
+    coupling = coupling or sensitivity(net, pf)
     device_buses = set(devices.bank_buses) | set(devices.svc_buses)
     w = coupling.similarity(net)
     groups = partition(net, w, device_buses, k, method=method, max_share=max_share, seed=seed)
     ids = net.bus_ids
-    return describe(net, devices, [{int(ids[i]) for i in g} for g in groups], coupling, method, seed)
+    zoning = describe(net, devices, [{int(ids[i]) for i in g} for g in groups], coupling, method, seed)
+    return replace(zoning, case=net.name)
+
+
+def operating_point(case: Case, profile: str | None = None) -> tuple[Coupling, str]:
+    """The coupling every process derives the same way, and where it was taken.
+
+    The first converging power flow of: step 1 of ``profile`` (default: ``light`` where the case has
+    it, else its first profile), the case's own base injections; where neither converges, the
+    fast-decoupled B'' matrix, which needs no operating point.
+    """
+    if profile is None and case.profiles:
+        profile = "light" if "light" in case.profiles else next(iter(case.profiles))
+    case.check_profile(profile)
+    tries = ([(f"profile {profile}, step 1", profile)] if profile else []) + [("base case", None)]
+    for label, prof in tries:
+        try:
+            return sensitivity(case.network, run_pf(case.network, *case.injections(prof, 0))), label
+        except PowerFlowError:
+            continue
+    return sensitivity(case.network, None, "bpp"), "B'' (no power flow of the case converged)"
+
+
+def zoning_for(case: Case, devices: DeviceSet, zones: str | int, max_share: float = 0.6,
+               option: str = "--zones") -> Zoning:
+    """The same zoning in every process of a decentralized run: a zone file, or the deterministic
+    partition into ``zones`` zones (at least 2, none above ``max_share`` of the buses).  Errors name
+    ``option``, the one the user typed."""
+    coupling, point = operating_point(case)
+    text = str(zones)
+    if not text.isdigit():
+        return load_zones(text, case.network, devices, coupling, point)
+    k = int(text)
+    if k < 2:
+        raise InputError(option, "zones", k, "decentralized control needs at least 2 zones")
+    try:
+        zoning = make_zones(case.network, devices, k, max_share=max_share, coupling=coupling)
+    except InputError as exc:
+        if exc.source not in ("--k", "--max-share"):
+            raise
+        raise InputError(option, "zones", k, exc.reason) from None
+    return replace(zoning, operating_point=point)
 
 
 def write_zones(zoning: Zoning, path: str | Path) -> None:
-    from voltzone.orchestrator.atomic import atomic_file
-
     with atomic_file(path) as fh:
         json.dump(zoning.to_json(), fh, indent=1)
 
 
-def load_zones(path: str | Path, net: Network, devices: DeviceSet, pf: PowerFlowResult | None = None) -> Zoning:
+def load_zones(path: str | Path, net: Network, devices: DeviceSet, coupling: Coupling | None = None,
+               point: str | None = None) -> Zoning:
     """Read a zones.json; the bus assignment is validated and everything else recomputed from the network."""
     src = str(path)
     try:
@@ -143,6 +193,8 @@ def load_zones(path: str | Path, net: Network, devices: DeviceSet, pf: PowerFlow
     missing = sorted(known - set(seen))
     if missing:
         raise InputError(src, "zones", missing[:5], f"{len(missing)} bus(es) assigned to no zone")
+    if raw.get("case") not in (None, net.name):
+        raise InputError(src, "case", raw.get("case"), f"a zoning of another case, not of {net.name}")
     graph = nx.Graph()
     graph.add_nodes_from(known)
     graph.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
@@ -154,4 +206,5 @@ def load_zones(path: str | Path, net: Network, devices: DeviceSet, pf: PowerFlow
             raise InputError(src, f"zones[{z}].buses", sorted(grp)[:5], "zone holds no controllable device")
     method = str(raw.get("method", "file"))
     seed = int(raw.get("seed", 0)) if isinstance(raw.get("seed", 0), int) else 0
-    return describe(net, devices, groups, sensitivity(net, pf), method, seed)
+    zoning = describe(net, devices, groups, coupling or sensitivity(net, None, "bpp"), method, seed)
+    return replace(zoning, case=net.name, operating_point=point)
