@@ -33,7 +33,7 @@ def test_matches_pypower(name: str) -> None:
 
 def test_matpower_file_matches_pypower(case3_m) -> None:
     """The .m parser feeds the same numbers to both solvers (tap ratio, shunt, PV bus)."""
-    ppc = parse_matpower(case3_m.read_text(), str(case3_m))
+    ppc, _ = parse_matpower(case3_m.read_text(), str(case3_m))
     ppc = {k: np.array(v) if isinstance(v, list) else v for k, v in ppc.items()}
     vm, va, loss = _pypower(ppc)
     res = run_pf(load_matpower(case3_m))

@@ -29,15 +29,31 @@ def _mutate_m(tmp_path: Path, old: str, new: str) -> Path:
 
 
 M_CASES = [
-    # (old text, new text, expected fragment of the message)
-    ("\t2\t3\t0.02\t0.10", "\t2\t9\t0.02\t0.10", "branch[2].to_bus=9: unknown bus"),
-    ("\t2\t1\t150\t40", "\t1\t1\t150\t40", "bus[1].id=1: duplicate bus id"),
-    ("0.02\t0.10\t0.05", "0\t0\t0.05", "branch[2].x_pu=0.0: zero impedance"),
-    ("0.02\t0.10\t0.05", "-0.02\t0.10\t0.05", "branch[2].r_pu=-0.02: negative resistance"),
-    ("0.02\t0.10\t0.05", "NaN\t0.10\t0.05", "branch[2][3]=nan: must be a finite number"),
-    ("0.02\t0.10\t0.05", "Inf\t0.10\t0.05", "branch[2][3]=inf: must be a finite number"),
+    # (old text, new text, expected fragment of the message: the file's line, the row as MATPOWER counts it)
+    ("\t2\t3\t0.02\t0.10", "\t2\t9\t0.02\t0.10", ":22: mpc.branch(2,2)=9: unknown bus"),
+    ("\t2\t1\t150\t40", "\t1\t1\t150\t40", ":9: mpc.bus(2,1)=1: duplicate bus id"),
+    ("0.02\t0.10\t0.05", "0\t0\t0.05", ":22: mpc.branch(2,4)=0.0: zero impedance"),
+    ("0.02\t0.10\t0.05", "-0.02\t0.10\t0.05", ":22: mpc.branch(2,3)=-0.02: negative resistance"),
+    ("0.02\t0.10\t0.05", "NaN\t0.10\t0.05", ":22: mpc.branch(2,3)=nan: must be a finite number"),
+    ("0.02\t0.10\t0.05", "Inf\t0.10\t0.05", ":22: mpc.branch(2,3)=inf: must be a finite number"),
     ("\t1\t3\t0\t0\t0\t0\t1\t1.02", "\t1\t1\t0\t0\t0\t0\t1\t1.02", "no reference bus"),
+    ("\t2\t1\t150\t40", "\t2\t1\t1x50\t40", ":9: mpc.bus(2,:)="),  # a typo in bus row 2
+    ("\t1\t2\t0.01\t0.08", "\t1\t9\t0.01\t0.08", ":21: mpc.branch(1,2)=9: unknown bus"),
+    ("\t3\t80\t0\t100", "\t3\t80\tNaN\t100", ":16: mpc.gen(2,3)=nan"),  # gen rows count from 1
+    ("\t3\t2\t50\t10", "\t3\t7\t50\t10", ":10: mpc.bus(3,2)=7: supported bus types"),
+    ("\t50\t10\t0\t20", "\t50\t-inf\t0\t20", ":10: mpc.bus(3,4)=-inf"),  # a load: its bus's row
 ]
+
+
+def test_rows_split_over_lines_and_semicolons_count_as_matpower_does(tmp_path: Path, capsys) -> None:
+    """Two rows on one line, and a row whose ';' is on its own line: rows are counted, not pieces."""
+    text = GOOD_M.replace("0.95;\n\t2\t1\t150\t40", "0.95; 2\t1\t150\t40").replace(
+        "\t1\t3\t0.01\t0.09\t0.08\t0\t0\t0\t0.98\t0\t1\t-360\t360;",
+        "\t1\t3\t0.01\t-0.09\t0.08\t0\t0\t0\t0.98\t0\t-1\t-360\t360\n;")
+    path = tmp_path / "odd.m"
+    path.write_text(text.replace("\t3\t2\t50\t10", "\t3\t7\t50\t10"))
+    code, err = _run_cli(capsys, "pf", "--case", str(path))
+    assert code == 2 and ":9: mpc.bus(3,2)=7" in err, err
 
 
 @pytest.mark.parametrize(("old", "new", "fragment"), M_CASES)
@@ -55,7 +71,7 @@ def test_bus_without_path_to_reference(tmp_path: Path, capsys) -> None:
     path = tmp_path / "island.m"
     path.write_text(text)
     code, err = _run_cli(capsys, "pf", "--case", str(path))
-    assert code == 2 and "bus[3]" in err and "no path to the reference bus" in err
+    assert code == 2 and ":10: mpc.bus(3,1)=[3]" in err and "no path to the reference bus" in err
 
 
 def _study_json(tmp_path: Path, mutate) -> Path:

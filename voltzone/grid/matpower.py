@@ -8,6 +8,7 @@ function (``mpc.baseMVA``, ``mpc.bus``, ``mpc.gen``, ``mpc.branch``).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,19 +36,64 @@ _USED = {  # columns voltzone reads; the others (ratings, costs, areas) may hold
 }
 
 
-def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
+@dataclass(frozen=True)
+class RowLocator:
+    """Where a value of a MATPOWER case sits, as a MATPOWER user counts it: the file's line and
+    ``mpc.bus(ROW,COL)`` with 1-based rows of the matrix and 1-based columns (``:`` for a whole row)."""
+
+    source: str
+    lines: dict[str, list[int]] = field(default_factory=dict)
+    """per matrix, the file line of each row (empty for a PYPOWER dict)"""
+
+    def at(self, matrix: str, row: int | None = None, col: int | None = None) -> tuple[str, str]:
+        """(source, field) of 0-based ``row`` and 0-based column ``col`` of ``matrix``."""
+        lines = self.lines.get(matrix, [])
+        src = f"{self.source}:{lines[row]}" if row is not None and row < len(lines) else self.source
+        if row is None:
+            return src, f"mpc.{matrix}"
+        return src, f"mpc.{matrix}({row + 1},{':' if col is None else col + 1})"
+
+    def error(self, matrix: str, row: int | None, col: int | None, value: Any, reason: str) -> InputError:
+        src, where = self.at(matrix, row, col)
+        return InputError(src, where, value, reason)
+
+    def for_network(self, net: Network):
+        """A locator for :func:`validate_network`: (kind, position, attribute) -> (source, field)."""
+        bus_row = {b.id: i for i, b in enumerate(net.buses)}
+        derived = {"load": net.loads, "shunt": net.shunts}
+
+        def locate(kind: str, pos: int, attr: str) -> tuple[str, str]:
+            if kind in derived:  # loads and shunts are columns of their bus's row
+                return self.at("bus", bus_row.get(derived[kind][pos].bus), _COLUMN[kind].get(attr))
+            return self.at(kind, pos, _COLUMN[kind].get(attr))
+
+        return locate
+
+
+_COLUMN = {  # voltzone attribute -> MATPOWER column (0-based)
+    "bus": {"id": BUS_I, "type": BUS_TYPE, "vm_pu": VM, "va_deg": VA, "base_kv": BASE_KV, "vmax_pu": VMAX,
+            "vmin_pu": VMIN},
+    "branch": {"from_bus": F_BUS, "to_bus": T_BUS, "r_pu": BR_R, "x_pu": BR_X, "b_pu": BR_B, "tap": TAP,
+               "shift_deg": SHIFT},
+    "gen": {"bus": GEN_BUS, "p_mw": PG, "q_mvar": QG, "qmax_mvar": QMAX, "qmin_mvar": QMIN, "vm_pu": VG},
+    "load": {"bus": BUS_I, "p_mw": PD, "q_mvar": QD},
+    "shunt": {"bus": BUS_I, "g_mw": GS, "b_mvar": BS},
+}
+
+
+def _matrix(ppc: dict[str, Any], key: str, loc: RowLocator) -> np.ndarray:
     if key not in ppc:
-        raise InputError(source, key, None, "missing matrix")
+        raise loc.error(key, None, None, None, "missing matrix")
     try:
         arr = np.atleast_2d(np.asarray(ppc[key], dtype=float))
     except (TypeError, ValueError):
-        raise InputError(source, key, str(ppc[key])[:40], "not a numeric matrix") from None
+        raise loc.error(key, None, None, str(ppc[key])[:40], "not a numeric matrix") from None
     if arr.size == 0:
         if key == "gen":
             return np.zeros((0, _MIN_COLS[key]))
-        raise InputError(source, key, "[]", "empty matrix")
+        raise loc.error(key, None, None, "[]", "empty matrix")
     if arr.shape[1] < _MIN_COLS[key]:
-        raise InputError(source, f"{key}.columns", arr.shape[1], f"need at least {_MIN_COLS[key]} columns")
+        raise loc.error(key, 0, None, arr.shape[1], f"{arr.shape[1]} columns, need at least {_MIN_COLS[key]}")
     used = arr[:, _USED[key]]
     limits = [k for k, col in enumerate(_USED[key]) if key == "gen" and col in (QMAX, QMIN)]
     finite = np.isfinite(used)
@@ -56,19 +102,22 @@ def _matrix(ppc: dict[str, Any], key: str, source: str) -> np.ndarray:
     if bad.size:
         r, c = bad[0]
         col = _USED[key][c]
-        raise InputError(source, f"{key}[{r + 1}][{col + 1}]", float(arr[r, col]), "must be a finite number")
+        raise loc.error(key, int(r), col, float(arr[r, col]), "must be a finite number")
     return arr
 
 
-def network_from_ppc(ppc: dict[str, Any], name: str, source: str) -> Network:
-    """Build and validate a network from a PYPOWER/MATPOWER case dict (version 2)."""
+def network_from_ppc(ppc: dict[str, Any], name: str, source: str,
+                     lines: dict[str, list[int]] | None = None) -> Network:
+    """Build and validate a network from a PYPOWER/MATPOWER case dict (version 2); ``lines`` (from
+    :func:`parse_matpower`) give each matrix row's line in the file, for the error messages."""
+    loc = RowLocator(source, lines or {})
     try:
         base_mva = float(ppc["baseMVA"])
     except (KeyError, TypeError, ValueError):
-        raise InputError(source, "baseMVA", ppc.get("baseMVA"), "missing or not a number") from None
-    bus = _matrix(ppc, "bus", source)
-    gen = _matrix(ppc, "gen", source) if len(ppc.get("gen", [])) else np.zeros((0, 21))
-    branch = _matrix(ppc, "branch", source)
+        raise InputError(source, "mpc.baseMVA", ppc.get("baseMVA"), "missing or not a number") from None
+    bus = _matrix(ppc, "bus", loc)
+    gen = _matrix(ppc, "gen", loc) if len(ppc.get("gen", [])) else np.zeros((0, 21))
+    branch = _matrix(ppc, "branch", loc)
 
     gens = tuple(
         Generator(
@@ -87,11 +136,11 @@ def network_from_ppc(ppc: dict[str, Any], name: str, source: str) -> Network:
         if g.in_service:
             gen_v.setdefault(g.bus, g.vm_pu)
     buses = []
-    for row in bus:
+    for r, row in enumerate(bus):
         bid = int(row[BUS_I])
         code = int(row[BUS_TYPE])
         if code not in (1, 2, 3):
-            raise InputError(source, f"bus[{bid}].type", code, "supported bus types are 1 (PQ), 2 (PV), 3 (REF)")
+            raise loc.error("bus", r, BUS_TYPE, code, "supported bus types are 1 (PQ), 2 (PV), 3 (REF)")
         btype = BusType(code)
         if btype == BusType.PV and bid not in gen_v:
             btype = BusType.PQ  # as MATPOWER: a PV bus without an in-service generator is PQ
@@ -140,7 +189,7 @@ def network_from_ppc(ppc: dict[str, Any], name: str, source: str) -> Network:
         frequency_hz=float(ppc.get("frequency_hz", 50.0) or 50.0),
         source=source,
     )
-    return validate_network(net, source)
+    return validate_network(net, source, loc.for_network(net))
 
 
 _ASSIGN = re.compile(r"mpc\.(\w+)\s*=\s*", re.MULTILINE)
@@ -150,43 +199,59 @@ def _strip_comments(text: str) -> str:
     return "\n".join(line.split("%", 1)[0] for line in text.splitlines())
 
 
-def parse_matpower(text: str, source: str) -> dict[str, Any]:
-    """Read ``mpc.baseMVA`` and the ``bus``/``gen``/``branch`` matrices of a MATPOWER case file."""
+def _rows(body: str, start: int, key: str, loc: RowLocator) -> tuple[list[list[float]], list[int]]:
+    """The rows of the matrix whose ``[`` is at ``start`` in ``body``, and the file line of each.
+    Rows end at ``;`` or at a line end, as in MATPOWER; empty pieces are no rows."""
+    end = body.find("]", start)
+    first_line = body.count("\n", 0, start) + 1
+    if end < 0:
+        raise InputError(f"{loc.source}:{first_line}", f"mpc.{key}", body[start:start + 20].strip(),
+                         "matrix is not closed with ']'")
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for offset, text in enumerate(body[start + 1:end].split("\n")):
+        for raw in text.split(";"):
+            raw = raw.strip().replace(",", " ")
+            if not raw:
+                continue
+            lines.append(first_line + offset)
+            try:
+                rows.append([float(tok) for tok in raw.split()])
+            except ValueError:
+                raise InputError(f"{loc.source}:{lines[-1]}", f"mpc.{key}({len(lines)},:)", raw[:40],
+                                 "not a row of numbers") from None
+            if len(rows[-1]) != len(rows[0]):
+                raise InputError(f"{loc.source}:{lines[-1]}", f"mpc.{key}({len(lines)},:)", len(rows[-1]),
+                                 f"values in this row, {len(rows[0])} in the first")
+    return rows, lines
+
+
+def parse_matpower(text: str, source: str) -> tuple[dict[str, Any], dict[str, list[int]]]:
+    """Read ``mpc.baseMVA`` and the ``bus``/``gen``/``branch`` matrices of a MATPOWER case file;
+    returns them with the file line of every matrix row."""
     body = _strip_comments(text)
+    loc = RowLocator(source)
     ppc: dict[str, Any] = {}
+    lines: dict[str, list[int]] = {}
     for m in _ASSIGN.finditer(body):
         key = m.group(1)
         rest = body[m.end() :]
         if rest.startswith("["):
-            end = rest.find("]")
-            if end < 0:
-                raise InputError(source, f"mpc.{key}", rest[:20].strip(), "matrix is not closed with ']'")
-            rows = []
-            for n, raw in enumerate(re.split(r"[;\n]", rest[1:end])):
-                raw = raw.strip().replace(",", " ")
-                if not raw:
-                    continue
-                try:
-                    rows.append([float(tok) for tok in raw.split()])
-                except ValueError:
-                    raise InputError(source, f"mpc.{key}[{n + 1}]", raw[:40], "not a row of numbers") from None
-            widths = {len(r) for r in rows}
-            if len(widths) > 1:
-                raise InputError(source, f"mpc.{key}", sorted(widths), "rows have different lengths")
-            ppc[key] = rows
+            ppc[key], lines[key] = _rows(body, m.end(), key, loc)
         else:
             value = rest.split(";", 1)[0].strip()
             if key == "baseMVA":
                 try:
                     ppc[key] = float(value)
                 except ValueError:
-                    raise InputError(source, "mpc.baseMVA", value, "not a number") from None
+                    where = f"{source}:{body.count(chr(10), 0, m.start()) + 1}"
+                    raise InputError(where, "mpc.baseMVA", value, "not a number") from None
             else:
                 ppc[key] = value.strip("'\"")
     for key in ("baseMVA", "bus", "branch"):
         if key not in ppc:
             raise InputError(source, f"mpc.{key}", None, "missing")
-    return ppc
+    return ppc, lines
 
 
 def load_matpower(path: str | Path) -> Network:
@@ -196,9 +261,8 @@ def load_matpower(path: str | Path) -> Network:
         text = p.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:
         raise InputError(str(p), "file", str(p), exc.strerror or "cannot be read") from None
-    ppc = parse_matpower(text, str(p))
-    name = p.stem
-    return network_from_ppc(ppc, name=name, source=str(p))
+    ppc, lines = parse_matpower(text, str(p))
+    return network_from_ppc(ppc, name=p.stem, source=str(p), lines=lines)
 
 
 def pypower_case(name: str) -> dict[str, Any]:

@@ -245,7 +245,7 @@ def cmd_zones(args: argparse.Namespace) -> int:
         claim_dir("--out", args.out, "zones")
     case = load_case(args.case)
     devices = case_device_set(case, args.devices)
-    coupling, point = operating_point(case, args.profile)
+    coupling, point = operating_point(case, devices, args.profile)
     if args.zones:
         zoning = load_zones(args.zones, case.network, devices, coupling, point)
     else:

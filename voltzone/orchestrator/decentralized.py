@@ -22,9 +22,9 @@ from voltzone.control.backends import Status
 from voltzone.control.controllers import Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.plant import plant_flow
 from voltzone.errors import PowerFlowError, VoltzoneError
 from voltzone.grid.network import Network
-from voltzone.orchestrator.plant import plant_flow
 from voltzone.zones.model import Zoning
 
 _STATUS_ORDER = ["error", "infeasible", "interrupted", "optimal"]

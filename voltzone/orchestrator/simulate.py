@@ -14,9 +14,9 @@ from voltzone.control.controllers import Controller, Decision, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.formulation import study_objective
 from voltzone.control.options import Weights
+from voltzone.control.plant import plant_flow, verify
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
-from voltzone.orchestrator.plant import plant_flow, verify
 
 VIOLATION_THRESHOLDS_KV = (0.1, 0.05, 0.01)
 

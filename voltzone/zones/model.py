@@ -12,10 +12,11 @@ import networkx as nx
 import numpy as np
 
 from voltzone.control.devices import DeviceSet
+from voltzone.control.plant import plant_flow
 from voltzone.errors import InputError, PowerFlowError
 from voltzone.grid.cases import Case
 from voltzone.grid.network import Network
-from voltzone.grid.powerflow import PowerFlowResult, run_pf
+from voltzone.grid.powerflow import PowerFlowResult
 from voltzone.outputs import atomic_file
 from voltzone.zones.coupling import Coupling, coupling_index, sensitivity
 from voltzone.zones.partition import partition
@@ -119,22 +120,26 @@ def make_zones(
     return replace(zoning, case=net.name)
 
 
-def operating_point(case: Case, profile: str | None = None) -> tuple[Coupling, str]:
+def operating_point(case: Case, devices: DeviceSet, profile: str | None = None) -> tuple[Coupling, str]:
     """The coupling every process derives the same way, and where it was taken.
 
-    The first converging power flow of: step 1 of ``profile`` (default: ``light`` where the case has
-    it, else its first profile), the case's own base injections; where neither converges, the
-    fast-decoupled B'' matrix, which needs no operating point.
+    The first converging plant flow, the devices in their initial state (banks at their initial steps,
+    SVCs holding their initial set points), of: step 1 of ``profile`` (default: ``light`` where the
+    case has it, else its first profile), the case's own base injections; where neither converges,
+    the fast-decoupled B'' matrix, which needs no operating point.
     """
     if profile is None and case.profiles:
         profile = "light" if "light" in case.profiles else next(iter(case.profiles))
     case.check_profile(profile)
     tries = ([(f"profile {profile}, step 1", profile)] if profile else []) + [("base case", None)]
+    idle = np.zeros(len(devices.svcs))
     for label, prof in tries:
         try:
-            return sensitivity(case.network, run_pf(case.network, *case.injections(prof, 0))), label
+            plant = plant_flow(case.network, *case.injections(prof, 0), devices, devices.initial_steps(), idle,
+                               None, devices.initial_setpoints())
         except PowerFlowError:
             continue
+        return sensitivity(case.network, plant.pf), label
     return sensitivity(case.network, None, "bpp"), "B'' (no power flow of the case converged)"
 
 
@@ -143,7 +148,7 @@ def zoning_for(case: Case, devices: DeviceSet, zones: str | int, max_share: floa
     """The same zoning in every process of a decentralized run: a zone file, or the deterministic
     partition into ``zones`` zones (at least 2, none above ``max_share`` of the buses).  Errors name
     ``option``, the one the user typed."""
-    coupling, point = operating_point(case)
+    coupling, point = operating_point(case, devices)
     text = str(zones)
     if not text.isdigit():
         return load_zones(text, case.network, devices, coupling, point)
