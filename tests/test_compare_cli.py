@@ -14,7 +14,7 @@ def test_compare_writes_records_per_method(tmp_path: Path, capsys) -> None:
                  "--quiet", "--out", str(out)])
     assert code == 0
     text = capsys.readouterr().out
-    assert "objective (whole, at plant)" in text and "messages per step" in text
+    assert "objective at the plant (sum)" in text and "messages per step" in text
     doc = json.loads((out / "compare.json").read_text())
     assert set(doc["methods"]) == {"centralized", "independent", "rule"}
     step = doc["methods"]["independent"]["steps"][0]

@@ -148,8 +148,7 @@ def test_zenoh_tls_loopback(tmp_path):
     CA and signs the server's certificate with it.)"""
     import time
 
-    from voltzone.bus.transport import ZenohSettings, ZenohTransport
-    from voltzone.orchestrator.compare import _free_port
+    from voltzone.bus.transport import ZenohSettings, ZenohTransport, free_loopback_port
 
     def ssl(*args: str) -> None:
         subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
@@ -161,7 +160,7 @@ def test_zenoh_tls_loopback(tmp_path):
     (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
     ssl("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
         "cert.pem", "-days", "1", "-extfile", "ext.cnf")
-    port = _free_port()
+    port = free_loopback_port()
     tls = {"root_ca_certificate": str(tmp_path / "ca.pem"), "listen_private_key": str(tmp_path / "key.pem"),
            "listen_certificate": str(tmp_path / "cert.pem")}
 

@@ -16,7 +16,7 @@ from voltzone.grid.network import Branch, Bus, BusType, Load, Network
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.cli import main
 from voltzone.zones.coupling import coupling_index, sensitivity
-from voltzone.zones.model import load_zones, make_zones
+from voltzone.zones.model import load_zones, make_zones, operating_point
 from voltzone.zones.partition import branch_graph, random_connected_partition
 
 
@@ -135,10 +135,10 @@ def test_zone_file_round_trip(tmp_path: Path, capsys) -> None:
     assert main(["zones", "--k", "3", "--out", str(out)]) == 0
     assert (out / "zones.png").stat().st_size > 10_000
     raw = json.loads((out / "zones.json").read_text())
-    assert set(raw) == {"zones", "coupling_index", "method", "seed"}
+    assert set(raw) == {"zones", "coupling_index", "method", "seed", "case", "operating_point"}
     assert set(raw["zones"][0]) == {"id", "buses", "boundary_buses", "tie_lines", "devices"}
     case = load_case("south_norway16")
     again = load_zones(out / "zones.json", case.network, case_device_set(case),
-                       run_pf(case.network, *case.injections("light", 0)))
+                       operating_point(case, case_device_set(case))[0])
     assert again.to_json()["zones"] == raw["zones"]
     assert again.coupling_index == pytest.approx(raw["coupling_index"])

@@ -403,25 +403,41 @@ class RuleController:
         svc = np.zeros(len(self.devices.svcs))
         setpoints = np.array([self.settings.svc_setpoint_pu if s.initial_setpoint_pu is None else s.initial_setpoint_pu
                               for s in self.devices.svcs]) if self.devices.svcs else None
-        rounds = 0
-        while rounds < self.settings.max_rounds:
-            rounds += 1
-            try:
-                vm = inp.measure(steps, setpoints)
-            except PowerFlowError:
-                vm = None
-            new = self.react(steps, vm)
-            if np.array_equal(new, steps):
-                break
-            steps = new
+        steps, rounds, note = self._switch(inp, steps, setpoints)
         return Decision(
             bank_steps=steps,
             svc_mvar=svc,
             status=Status.NOT_OPTIMISED,
             seconds=time.perf_counter() - t0,
-            message=f"{rounds} switching rounds",
+            message=f"{rounds} switching rounds" + (f"; {note}" if note else ""),
             svc_setpoint_pu=setpoints,
+            extra={"rule_note": note} if note else None,
         )
+
+    def _switch(self, inp: StepInput, steps: np.ndarray, setpoints: np.ndarray | None
+                ) -> tuple[np.ndarray, int, str]:
+        """Switching rounds on the plant's measurements until nothing changes.  A round never leads
+        into steps whose plant flow has no solution: it goes back to the last measured ones; where no
+        steps tried have a solution, the previous steps are held (more capacitors on a grid without a
+        solution is no decision).  Returns the steps, the rounds and a note where either happened."""
+        rounds, last_ok = 0, None
+        while rounds < self.settings.max_rounds:
+            rounds += 1
+            try:
+                vm = inp.measure(steps, setpoints)
+            except PowerFlowError:
+                if last_ok is not None:
+                    return last_ok, rounds, "the next switching round left the plant without a solution: undone"
+                vm = None
+            else:
+                last_ok = steps
+            new = self.react(steps, vm)
+            if np.array_equal(new, steps):
+                break
+            steps = new
+        if last_ok is None:
+            return inp.prev_steps.copy(), rounds, "no plant solution at any steps tried: previous steps held"
+        return steps, rounds, ""
 
 
 class NoneController:

@@ -281,12 +281,20 @@ def with_day(case: Case, seed: int = 0) -> Case:
 
 
 def case_listing() -> list[tuple[str, str, int, int, str]]:
-    """(name, kind, buses, branches, description) for every built-in and bundled case."""
+    """(name, kind, buses, branches, description) for every built-in, bundled and optional case."""
+    from voltzone.grid import pegase
+
     rows = []
     for name in BUILTIN + BUNDLED_PYPOWER:
         c = load_case(name)
         kind = "built-in" if name in BUILTIN else "bundled (pypower)"
         rows.append((name, kind, c.network.n_bus, len(c.network.branches), c.description))
+    there = pegase.available()
+    for name in pegase.PANDAPOWER_CASES:
+        buses, branches = pegase.SIZES[name]
+        kind = "pandapower" if there else "pandapower, not installed"
+        note = "" if there else f" (needs the pegase extra: {pegase.EXTRA_HINT})"
+        rows.append((name, kind, buses, branches, f"PEGASE European grid from the pandapower package{note}"))
     return rows
 
 

@@ -7,6 +7,9 @@ from voltzone.grid.cases import Case
 from voltzone.grid.matpower import network_from_ppc
 
 PANDAPOWER_CASES = ("case1354pegase", "case2869pegase", "case9241pegase")
+SIZES = {"case1354pegase": (1354, 1991), "case2869pegase": (2869, 4582), "case9241pegase": (9241, 16049)}
+"""buses and branches of each grid, for the case listing (loading the largest takes a while)"""
+EXTRA_HINT = "pip install 'voltzone[pegase]'"
 
 
 def available() -> bool:
@@ -20,7 +23,7 @@ def available() -> bool:
 def load_pandapower_case(name: str) -> Case:
     """Convert a pandapower network function's grid to a voltzone case (through its PYPOWER form)."""
     if not available():
-        hint = "needs the optional pandapower package: pip install 'voltzone[pegase]'"
+        hint = f"needs the optional pandapower package: {EXTRA_HINT}"
         raise InputError("--case", "case", name, hint)
     import pandapower.networks as pn
     from pandapower.converter.pypower.to_ppc import to_ppc

@@ -24,6 +24,7 @@ from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.cases import case_listing, load_case
 from voltzone.grid.powerflow import run_pf
+from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, fill_run, prepare, write_run
 from voltzone.orchestrator.tables import bus_ranges, format_table, kpi_rows
 from voltzone.outputs import REPLACE_HELP, atomic_dir, atomic_file, claim_dir, claim_file, first_line
@@ -145,16 +146,17 @@ def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
 
 
 SUMMARY_ROWS = [
-    ("objective (sum)", "objective", ".4f"),
-    ("study objective (sum)", "study_objective", ".4f"),
-    ("violations > 0.1 kV (bus-steps)", "violations_above_0.1_kv", "d"),
-    ("violations > 0.05 kV", "violations_above_0.05_kv", "d"),
-    ("violations > 0.01 kV", "violations_above_0.01_kv", "d"),
+    ("objective of the decisions (sum)", "objective", ".4f"),
+    (T.GRID_OBJECTIVE, "grid_objective", ".4f"),
+    ("study objective at the plant (sum)", "study_objective", ".4f"),
+    (T.VIOLATIONS.format(t=0.1), "violations_above_0.1_kv", "d"),
+    (T.VIOLATIONS.format(t=0.05), "violations_above_0.05_kv", "d"),
+    (T.VIOLATIONS.format(t=0.01), "violations_above_0.01_kv", "d"),
     ("largest violation (kV)", "max_violation_kv", ".3f"),
-    ("switchings", "switches", "d"),
-    ("SVC use (sum |MVAr|)", "svc_mvar_abs", ".1f"),
-    ("losses (sum MW)", "losses_mw", ".1f"),
-    ("plant failures (steps)", "plant_failures", "d"),
+    (T.SWITCHINGS, "switches", "d"),
+    (T.SVC_USE, "svc_mvar_abs", ".1f"),
+    (T.LOSSES, "losses_mw", ".1f"),
+    (T.PLANT_FAILURES, "plant_failures", "d"),
     ("optimiser-plant |dV| max (pu)", "max_opt_plant_dv_pu", ".2g"),
     ("optimiser-plant |dQsvc| max (MVAr)", "max_svc_dev_mvar", ".2g"),
     ("time total (s)", "seconds_total", ".2f"),
@@ -167,7 +169,7 @@ def summary_table(columns: dict[str, dict]) -> str:
     rows = kpi_rows(SUMMARY_ROWS, list(columns.values()))
     statuses = [", ".join(f"{k} {v}" for k, v in s["statuses"].items()) for s in columns.values()]
     rows.append(["statuses", *statuses])
-    return format_table(["KPI", *columns], rows)
+    return format_table(["KPI", *columns], rows) + T.failure_note(columns.values())
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -189,7 +191,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     columns = {}
     with atomic_dir(args.out, "demo") as tmp:
         for controller in ("centralized", "rule"):
-            cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller)
+            cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller, progress=not args.quiet)
             prep = prepare(cfg)
             records, summary = execute(cfg, prep)
             fill_run(tmp / controller, cfg, prep, records, summary)
@@ -287,7 +289,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds, deployment)
     zones = len(out["zoning"].zones) if out["zoning"] else args.zones
     print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {zones} zones:")
-    print(format_table(["KPI", *out["results"]], C.table(out)))
+    print(format_table(["KPI", *out["results"]], C.table(out))
+          + T.failure_note(res["summary"] for res in out["results"].values()))
     if args.out:
         C.write(args.out, cfg, prep, out)
         print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json and figures")
@@ -365,17 +368,19 @@ def cmd_study(args: argparse.Namespace) -> int:
     from voltzone.orchestrator import report as R
     from voltzone.orchestrator import study as S
 
-    models = S.parse_models(args.models)
-    cfg = S.StudyConfig(case=args.case, cases=args.cases, steps=args.steps, seed=args.seed, models=models,
-                        zones=args.zones, jobs=args.jobs, out=args.out, time_limit_s=args.time_limit,
-                        first_step_time_limit_s=args.first_time_limit, progress=not args.quiet)
-    S.check(cfg)
-    if not args.report_only:
+    if args.report_only:  # the study's own configuration, whatever else the command line says
+        cfg = S.stored_config(args.out, progress=not args.quiet)
+        models = cfg.models
+        S.check(cfg)
+    else:
+        models = S.parse_models(args.models)
+        cfg = S.StudyConfig(case=args.case, cases=args.cases, steps=args.steps, seed=args.seed, models=models,
+                            zones=args.zones, jobs=args.jobs, out=args.out, time_limit_s=args.time_limit,
+                            first_step_time_limit_s=args.first_time_limit, progress=not args.quiet)
+        S.check(cfg)
         done = S.run_study(cfg)
         print(f"ran {done['ran']} cases ({done['failed']} failed) in {done['seconds']:.1f} s on {done['jobs']} "
               f"workers; {cfg.out}/cases holds every finished case")
-    elif not (Path(cfg.out) / "study.json").exists():
-        raise InputError("--out", "out", cfg.out, "holds no study to report on")
     prep, _ = S.prepare_model(cfg, models[0])
     results = S.load_results(cfg.out, models, cfg.cases)
     if not results:
@@ -586,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
     p.add_argument("--out", default="out/demo", help=out_help)
+    p.add_argument("--quiet", action="store_true", help="no progress display")
     return parser
 
 
@@ -605,7 +611,8 @@ def _study_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step, s")
     p.add_argument("--first-time-limit", type=_positive(float, "--first-time-limit"),
                    help="solver time limit of the first step, s")
-    p.add_argument("--report-only", action="store_true", help="only (re)write the report from the cases on disk")
+    p.add_argument("--report-only", action="store_true",
+                   help="only (re)write the report from the cases on disk (the study's own settings are used)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
 
 

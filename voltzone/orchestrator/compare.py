@@ -16,6 +16,7 @@ from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
+from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
 from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, fill_run, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
@@ -103,14 +104,14 @@ def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str
 
 
 ROWS = [
-    ("objective (whole, at plant)", "grid_objective", ".4f"),
-    ("violations > 0.1 kV", "violations_above_0.1_kv", "d"),
-    ("violations > 0.05 kV", "violations_above_0.05_kv", "d"),
-    ("violations > 0.01 kV", "violations_above_0.01_kv", "d"),
-    ("switchings", "switches", "d"),
-    ("SVC MVAr used (sum |Q|)", "svc_mvar_abs", ".1f"),
-    ("losses MW (sum)", "losses_mw", ".1f"),
-    ("plant failures", "plant_failures", "d"),
+    (T.GRID_OBJECTIVE, "grid_objective", ".4f"),
+    (T.VIOLATIONS.format(t=0.1), "violations_above_0.1_kv", "d"),
+    (T.VIOLATIONS.format(t=0.05), "violations_above_0.05_kv", "d"),
+    (T.VIOLATIONS.format(t=0.01), "violations_above_0.01_kv", "d"),
+    (T.SWITCHINGS, "switches", "d"),
+    (T.SVC_USE, "svc_mvar_abs", ".1f"),
+    (T.LOSSES, "losses_mw", ".1f"),
+    (T.PLANT_FAILURES, "plant_failures", "d"),
     ("wall s per step", "wall_seconds_per_step", ".2f"),
     ("rounds per step", "rounds_per_step", ".1f"),
     ("messages per step", "messages_per_step", ".1f"),

@@ -187,8 +187,10 @@ class DecentralizedController:
         vm: dict[int, float] = {}
         statuses, rounds, mismatch, degraded = [], 0, 0.0, False
         silent: set[int] = set()
+        objectives = []
         for m in got.values():
             p = m.payload
+            objectives.append(float(p["objective"]))
             for b, n in p["bank_steps"].items():
                 steps[bank_pos[b]] = n
             for b, q in p["svc_mvar"].items():
@@ -216,8 +218,11 @@ class DecentralizedController:
         if degraded or unconverged:
             steps, setp, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free)
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
+        # the zones' own objectives summed: the decision's value as the agents see it (None where a zone
+        # was taken over or has none); the plant's whole objective is in the step record's grid_objective
+        summed = sum(objectives) if objectives and not missing and np.all(np.isfinite(objectives)) else None
         return Decision(
-            bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None,
+            bank_steps=steps, svc_mvar=svc, status=Status(worst), p_free_mw=p_free or None, objective=summed,
             predicted_vm=vm if len(vm) == self.net.n_bus else None,
             svc_setpoint_pu=setp if self.devices.svcs else None, seconds=wall,
             message=f"{len(got)} zones, {rounds} rounds, mismatch {mismatch:.2g}"

@@ -15,12 +15,13 @@ import numpy as np
 
 from voltzone.control.options import Weights
 from voltzone.grid.network import Network
-from voltzone.orchestrator.simulate import VIOLATION_THRESHOLDS_KV
+from voltzone.orchestrator import tables as T
+from voltzone.orchestrator.simulate import PLANT_FAILED, VIOLATION_THRESHOLDS_KV
 from voltzone.orchestrator.tables import format_table
 from voltzone.outputs import atomic_file
 
 COST_LEVELS = ("no", "low", "medium", "high")
-STATUSES = ("optimal", "interrupted", "infeasible", "error", "not-optimised")
+STATUSES = ("optimal", "interrupted", "infeasible", "error", "not-optimised", PLANT_FAILED)
 
 
 def cost_level(cost: float | None, weights: Weights) -> str:
@@ -46,14 +47,14 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
     costs = dict.fromkeys(COST_LEVELS, 0)
     max_cap = max_reac = both = optimizations = plant_failures = 0
     per_sim: dict[str, list[float]] = {k: [] for k in (
-        "switchings", "svc_generation_mvar", "svc_consumption_mvar", "losses_mwh", "seconds", "mean_voltage_kv",
-        "capacitors", "reactors", "grid_objective")}
+        "switchings", "svc_use_mvar", "svc_generation_mvar", "svc_consumption_mvar", "losses_mw", "seconds",
+        "mean_voltage_kv", "capacitors", "reactors", "grid_objective")}
     voltages: list[float] = []
     largest_cap_bus: dict[int, int] = {}
     largest_reac_bus: dict[int, int] = {}
     for c in ok_cases:
         sw = gen = cons = loss = secs = obj = 0.0
-        vsum, vcount, caps, reacs = 0.0, 0, 0, 0
+        vsum, vcount, caps, reacs, collapsed = 0.0, 0, 0, 0, False
         for r in c["records"]:
             optimizations += 1
             statuses[r["status"]] = statuses.get(r["status"], 0) + 1
@@ -72,6 +73,7 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
             secs += r["seconds"] + r["overhead_seconds"]
             if not r["plant_ok"]:
                 plant_failures += 1
+                collapsed = True
                 for t in viol:
                     viol[t] += net.n_bus
                 costs["high"] += 1
@@ -89,9 +91,11 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
             loss += r["losses_mw"] or 0.0
             obj += r["grid_objective"] or 0.0
             costs[cost_level(r["study_objective"], weights)] += 1
-        for k, v in (("switchings", sw), ("svc_generation_mvar", gen), ("svc_consumption_mvar", cons),
-                     ("losses_mwh", loss), ("seconds", secs), ("capacitors", caps), ("reactors", reacs),
-                     ("grid_objective", obj)):
+        nan = float("nan")  # a plant sum without a collapsed step would look cheapest: not given
+        for k, v in (("switchings", sw), ("svc_use_mvar", nan if collapsed else gen + cons),
+                     ("svc_generation_mvar", gen), ("svc_consumption_mvar", cons),
+                     ("losses_mw", nan if collapsed else loss), ("seconds", secs), ("capacitors", caps),
+                     ("reactors", reacs), ("grid_objective", nan if collapsed else obj)):
             per_sim[k].append(v)
         per_sim["mean_voltage_kv"].append(vsum / vcount if vcount else float("nan"))
     levels = optimizations * net.n_bus
@@ -117,7 +121,7 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
         out[f"violations_above_{t}_kv"] = viol[t]
         out[f"violation_rate_above_{t}_kv"] = viol[t] / levels if levels else 0.0
     for k, series in per_sim.items():
-        out[f"mean_{k}"] = float(np.mean(series)) if series else None
+        out[f"mean_{k}"] = float(np.mean(series)) if series and not np.isnan(series).any() else None
     return out
 
 
@@ -143,14 +147,15 @@ KEY_ROWS = (
 )
 
 COMPARE_ROWS = (
-    ("violations > 0.1 kV", "violations_above_0.1_kv", "d", "low"),
-    ("violations > 0.01 kV", "violations_above_0.01_kv", "d", "low"),
-    ("plant failures", "plant_failures", "d", "low"),
-    ("switchings per simulation", "mean_switchings", ".1f", "low"),
-    ("SVC generation MVAr per simulation", "mean_svc_generation_mvar", ".0f", "low"),
-    ("SVC consumption MVAr per simulation", "mean_svc_consumption_mvar", ".0f", "low"),
-    ("losses MWh per simulation", "mean_losses_mwh", ".1f", "low"),
-    ("objective per simulation (at plant)", "mean_grid_objective", ".3f", "low"),
+    (T.VIOLATIONS.format(t=0.1), "violations_above_0.1_kv", "d", "low"),
+    (T.VIOLATIONS.format(t=0.01), "violations_above_0.01_kv", "d", "low"),
+    (T.PLANT_FAILURES, "plant_failures", "d", "low"),
+    (f"{T.SWITCHINGS} per simulation", "mean_switchings", ".1f", "low"),
+    (f"{T.SVC_USE} per simulation", "mean_svc_use_mvar", ".0f", "low"),
+    ("SVC generation (sum over steps, MVAr) per simulation", "mean_svc_generation_mvar", ".0f", "low"),
+    ("SVC consumption (sum over steps, MVAr) per simulation", "mean_svc_consumption_mvar", ".0f", "low"),
+    (f"{T.LOSSES} per simulation", "mean_losses_mw", ".1f", "low"),
+    (f"{T.GRID_OBJECTIVE} per simulation", "mean_grid_objective", ".3f", "low"),
     ("seconds per simulation", "mean_seconds", ".1f", "low"),
     ("reactors+capacitors coupled at once", "both_coupled", "d", "low"),
     ("failed cases", "cases_failed", "d", "low"),

@@ -19,6 +19,9 @@ from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
 
 VIOLATION_THRESHOLDS_KV = (0.1, 0.05, 0.01)
+PLANT_FAILED = "plant-failed"
+"""the status of a step whose decision the plant flow could not solve (the grid collapsed); the
+controller's own status is kept in ``extra["controller_status"]``"""
 
 
 @dataclass
@@ -109,15 +112,16 @@ def record_step(
     try:
         plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision)
     except PowerFlowError as exc:
+        extra = {**(decision.extra or {}), "controller_status": str(decision.status)}
         return StepRecord(
-            step=inp.step, status=str(decision.status), objective=decision.objective, study_objective=None,
+            step=inp.step, status=PLANT_FAILED, objective=decision.objective, study_objective=None,
             seconds=decision.seconds, overhead_seconds=decision.overhead_seconds, nodes=decision.nodes,
             bound=decision.bound, switches=switches,
             bank_steps=dict(zip(banks, decision.bank_steps.tolist(), strict=True)),
             svc_mvar=dict(zip(svcs, decision.svc_mvar.tolist(), strict=True)),
             plant_v_kv={}, max_violation_kv=float("inf"), losses_mw=None, max_opt_plant_dv_pu=None,
             max_svc_dev_mvar=None, plant_ok=False, message=f"{decision.message}; plant: {exc}".strip("; "),
-            extra=dict(decision.extra or {}),
+            extra=extra,
         )
     pf = plant.pf
     dv = None
@@ -217,21 +221,25 @@ def side_by_side(
 
 
 def totals(records: Sequence[StepRecord]) -> dict:
-    """Totals over a run (violation counts need the network: see :func:`summarize`)."""
+    """Totals over a run (violation counts need the network: see :func:`summarize`).  Sums of plant
+    quantities (objectives, losses, SVC use) are None where a step's plant flow failed: leaving the
+    collapsed step out would make a collapsing run look cheapest."""
     ok = [r for r in records if r.plant_ok]
     statuses: dict[str, int] = {}
     for r in records:
         statuses[r.status] = statuses.get(r.status, 0) + 1
     seconds = [r.seconds + r.overhead_seconds for r in records]
+    whole = len(ok) == len(records)  # a sum over the plant's steps means nothing once one has collapsed
+    objs = [r.objective for r in records]
     out = {
         "steps": len(records),
         "plant_failures": len(records) - len(ok),
-        "objective": float(sum(objs)) if (objs := [r.objective for r in records if r.objective is not None]) else None,
-        "study_objective": float(sum(r.study_objective for r in ok if r.study_objective is not None)),
-        "grid_objective": float(sum(r.grid_objective for r in ok if r.grid_objective is not None)),
+        "objective": float(sum(objs)) if objs and None not in objs else None,
+        "study_objective": float(sum(r.study_objective for r in ok)) if whole else None,
+        "grid_objective": float(sum(r.grid_objective for r in ok)) if whole else None,
         "switches": int(sum(r.switches for r in records)),
-        "svc_mvar_abs": float(sum(sum(abs(v) for v in r.svc_mvar.values()) for r in ok)),
-        "losses_mw": float(sum(r.losses_mw for r in ok)),
+        "svc_mvar_abs": float(sum(sum(abs(v) for v in r.svc_mvar.values()) for r in ok)) if whole else None,
+        "losses_mw": float(sum(r.losses_mw for r in ok)) if whole else None,
         "max_violation_kv": float(max((r.max_violation_kv for r in records), default=0.0)),
         "max_opt_plant_dv_pu": max((r.max_opt_plant_dv_pu for r in ok if r.max_opt_plant_dv_pu is not None),
                                    default=None),

@@ -175,6 +175,21 @@ def open_study(cfg: StudyConfig) -> None:
         json.dump({**cfg.identity(), "cases": cfg.cases, "models": list(cfg.models)}, fh, indent=1)
 
 
+def stored_config(out: str, progress: bool = True) -> StudyConfig:
+    """The configuration of the study in folder ``out``, as its ``study.json`` records it."""
+    meta = Path(out) / "study.json"
+    try:
+        doc = json.loads(meta.read_text(encoding="utf-8"))
+        return StudyConfig(case=doc["case"], cases=int(doc["cases"]), steps=int(doc["steps"]), seed=int(doc["seed"]),
+                           models=tuple(doc["models"]), zones=int(doc["zones"]), out=str(out),
+                           time_limit_s=doc.get("time_limit_s"),
+                           first_step_time_limit_s=doc.get("first_step_time_limit_s"), progress=progress)
+    except FileNotFoundError:
+        raise InputError("--out", "out", str(out), "holds no study (no study.json) to report on") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(str(meta), "study.json", None, f"unreadable ({exc})") from None
+
+
 class StudyProgress:
     """Cases done / total, failures, elapsed and ETA on stderr."""
 
@@ -260,4 +275,5 @@ def load_results(out: str | Path, models: tuple[str, ...] | None = None,
     return found
 
 
-__all__ = ["parse_models", "StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case", "load_results", "pending"]
+__all__ = ["parse_models", "stored_config", "StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case",
+           "load_results", "pending"]

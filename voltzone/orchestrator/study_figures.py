@@ -109,7 +109,8 @@ def study_figures(out: Path, net: Network, kpis: dict[str, dict]) -> list[str]:
                           ("svc_consumption_mvar", "consumption", "tab:gray"), "MVAr",
                           "SVC generation and consumption per simulation (sum over steps)", "svc_use.png"))
 
-    names.append(_per_sim(out, kpis, "losses_mwh", "MWh", "Real-power loss per simulation", "losses.png"))
+    names.append(_per_sim(out, kpis, "losses_mw", "MW", "Real-power loss per simulation (sum over steps)",
+                          "losses.png"))
     names.append(_per_sim(out, kpis, "seconds", "s", "Time per simulation", "time.png"))
 
     for key, title, fname in (("statuses", "Status of the optimizations", "statuses.png"),

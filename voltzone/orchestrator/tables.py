@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+# one name per KPI in every table (run, compare, study); a sum is over the steps of a run
+LOSSES = "losses (sum over steps, MW)"
+SVC_USE = "SVC use (sum over steps of |Q|, MVAr)"
+SWITCHINGS = "switchings"
+PLANT_FAILURES = "plant failures (steps)"
+GRID_OBJECTIVE = "objective at the plant (sum)"
+VIOLATIONS = "violations > {t} kV (bus-steps)"
+
 
 def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]], floatfmt: str = ".4f") -> str:
     """Right-aligned columns; floats formatted with ``floatfmt``."""
@@ -47,3 +55,12 @@ def bus_ranges(ids: Sequence[int]) -> str:
     if run:
         out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
     return " ".join(out)
+
+
+def failure_note(summaries) -> str:
+    """A line under a KPI table where a run's plant flow failed: its sums are not given ("-")."""
+    failed = [s.get("plant_failures", 0) for s in summaries]
+    if not any(failed):
+        return ""
+    return ("\n- : not given where a step's plant flow failed (the grid collapsed): a sum without that "
+            "step would look cheaper than it is")

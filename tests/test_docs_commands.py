@@ -1,0 +1,103 @@
+"""Every ``voltzone ...`` line in the shell blocks of README.md and docs/*.md runs as written.
+
+The lines of one file run in order in one fresh folder (later examples read what earlier ones
+wrote), through the console entry point.  Long runs are capped: at most 2 steps, 2 study cases
+and the first two fault specs; a line ending in ``&`` runs in the
+background and must end by itself once the lines after it are done.  The single placeholder,
+``path/to/case.m``, stands for a small MATPOWER file of the test data.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PLACEHOLDERS = {"path/to/case.m": str(ROOT / "tests" / "data" / "matpower" / "case3.m")}
+STEPPED = {"run", "compare", "supervise", "faults"}
+
+
+def shell_lines(path: Path) -> list[str]:
+    """The ``voltzone`` lines of the ```sh blocks, continuations joined, comments dropped."""
+    out, block, pending = [], False, ""
+    for raw in path.read_text(encoding="utf-8").splitlines():
+        if raw.startswith("```"):
+            block = raw.strip() == "```sh"
+            continue
+        if not block:
+            continue
+        line = pending + raw.strip()
+        if line.endswith("\\"):
+            pending = line[:-1] + " "
+            continue
+        pending = ""
+        line = re.sub(r"\s+#.*$", "", line)
+        if line.startswith("voltzone "):
+            out.append(line)
+    return out
+
+
+def _set(argv: list[str], option: str, cap) -> None:
+    if option in argv:
+        i = argv.index(option) + 1
+        argv[i] = cap(argv[i])
+    else:
+        argv += [option, cap(None)]
+
+
+def capped(line: str) -> tuple[list[str], bool]:
+    """The argv to run for a documented line, and whether it runs in the background."""
+    background = line.endswith("&")
+    argv = shlex.split(line.rstrip("&"))[1:]
+    argv = [PLACEHOLDERS.get(a, a) for a in argv]
+    command = argv[0]
+    if command in STEPPED:
+        _set(argv, "--steps", lambda v: str(min(int(v or 2), 2)))
+    if command == "faults" and "--inject" in argv:
+        _set(argv, "--inject", lambda v: ",".join(v.split(",")[:2]))
+    if command == "study" and "--report-only" not in argv:
+        _set(argv, "--cases", lambda v: str(min(int(v or 2), 2)))
+        _set(argv, "--steps", lambda v: str(min(int(v or 2), 2)))
+    if command in STEPPED | {"study", "demo"} and "--quiet" not in argv and command not in ("faults",):
+        argv.append("--quiet")
+    return argv, background
+
+
+def test_every_documented_file_has_commands():
+    assert all(shell_lines(p) for p in DOCS if p.name in ("README.md", "failsafe.md", "decentralized.md"))
+
+
+def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "voltzone.orchestrator.entry", *argv], cwd=cwd,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_documented_commands_run_as_written(doc: Path, tmp_path: Path):
+    background: list[tuple[str, subprocess.Popen]] = []
+    try:
+        for line in shell_lines(doc):
+            argv, in_background = capped(line)
+            proc = _start(argv, tmp_path)
+            if in_background:
+                background.append((line, proc))
+                continue
+            out, err = proc.communicate(timeout=600)
+            assert proc.returncode == 0, f"{doc.name}: `{line}` -> exit {proc.returncode}\n{err[-3000:]}"
+            assert "Traceback" not in err and "Warning" not in err, f"{doc.name}: `{line}`\n{err[-3000:]}"
+        for line, proc in background:
+            out, err = proc.communicate(timeout=300)
+            assert proc.returncode == 0, f"{doc.name}: `{line}` -> exit {proc.returncode}\n{err[-3000:]}"
+    finally:
+        for _, proc in background:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(30)
