@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
@@ -209,8 +210,6 @@ def test_figures_say_what_is_empty_mark_failures_and_keep_legends_clear(monkeypa
     svc = figs["svc.png"].axes[0]
     assert "|Q|" in svc.get_ylabel()
     for fig in figs.values():
-        import matplotlib.pyplot as plt
-
         plt.close(fig)
 
 

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -116,13 +117,12 @@ def _voltzone(argv: list[str], cwd: Path) -> subprocess.Popen:
 
 
 def _interrupt_after(proc: subprocess.Popen, marker: str, delay_s: float = 0.3) -> tuple[str, str]:
+    """SIGINT ``delay_s`` after ``marker`` appears on stderr ('' : after start); returns stdout, stderr."""
     seen = ""
     try:
         while marker not in seen and proc.poll() is None:
             seen += proc.stderr.read(1)
         assert proc.poll() is None, f"finished before {marker!r}: {seen}"
-        import time
-
         time.sleep(delay_s)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=120)
@@ -147,16 +147,7 @@ def test_ctrl_c_during_a_solve_exits_130_and_writes_nothing(argv, tmp_path):
 @pytest.mark.timeout(120)
 def test_ctrl_c_while_starting_up_prints_no_traceback(tmp_path):
     proc = _voltzone(["run", "--out", "D"], tmp_path)
-    try:
-        import time
-
-        time.sleep(0.4)  # the heavy imports take seconds
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    _, err = _interrupt_after(proc, "", delay_s=0.4)  # the heavy imports take seconds
     assert proc.returncode == 130, err
     assert err.strip() == "voltzone: interrupted"
 

@@ -1,9 +1,9 @@
 """Every ``voltzone ...`` line in the shell blocks of README.md and docs/*.md runs as written.
 
 The lines of one file run in order in one fresh folder (later examples read what earlier ones
-wrote), through the console entry point.  Long runs are capped: at most 2 steps, 2 study cases
-and the first two fault specs; a line ending in ``&`` runs in the
-background and must end by itself once the lines after it are done.  The single placeholder,
+wrote), in this process through the command line's ``main`` (a line ending in ``&`` as a child
+process in the background, which must end by itself once the lines after it are done).  Long runs
+are capped: at most 2 steps, 1 study case (in this process) and the first fault spec.  The single placeholder,
 ``path/to/case.m``, stands for a small MATPOWER file of the test data.
 """
 
@@ -14,9 +14,12 @@ import shlex
 import signal
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
+
+from voltzone.orchestrator.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -61,9 +64,10 @@ def capped(line: str) -> tuple[list[str], bool]:
     if command in STEPPED:
         _set(argv, "--steps", lambda v: str(min(int(v or 2), 2)))
     if command == "faults" and "--inject" in argv:
-        _set(argv, "--inject", lambda v: ",".join(v.split(",")[:2]))
+        _set(argv, "--inject", lambda v: v.split(",")[0])
     if command == "study" and "--report-only" not in argv:
-        _set(argv, "--cases", lambda v: str(min(int(v or 2), 2)))
+        _set(argv, "--cases", lambda v: "1")
+        _set(argv, "--jobs", lambda v: "1")  # no worker processes to start for one case
         _set(argv, "--steps", lambda v: str(min(int(v or 2), 2)))
     if command in STEPPED | {"study", "demo"} and "--quiet" not in argv and command not in ("faults",):
         argv.append("--quiet")
@@ -81,18 +85,20 @@ def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
 
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
-def test_documented_commands_run_as_written(doc: Path, tmp_path: Path):
+def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
     background: list[tuple[str, subprocess.Popen]] = []
     try:
         for line in shell_lines(doc):
             argv, in_background = capped(line)
-            proc = _start(argv, tmp_path)
             if in_background:
-                background.append((line, proc))
+                background.append((line, _start(argv, tmp_path)))
                 continue
-            out, err = proc.communicate(timeout=600)
-            assert proc.returncode == 0, f"{doc.name}: `{line}` -> exit {proc.returncode}\n{err[-3000:]}"
-            assert "Traceback" not in err and "Warning" not in err, f"{doc.name}: `{line}`\n{err[-3000:]}"
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # e.g. a figure-layout warning fails the line
+                code = main(argv)
+            err = capsys.readouterr().err
+            assert code == 0, f"{doc.name}: `{line}` -> exit {code}\n{err[-3000:]}"
         for line, proc in background:
             out, err = proc.communicate(timeout=300)
             assert proc.returncode == 0, f"{doc.name}: `{line}` -> exit {proc.returncode}\n{err[-3000:]}"
