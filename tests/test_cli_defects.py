@@ -257,3 +257,9 @@ def test_the_zones_table_shows_every_bus(capsys):
     from voltzone.orchestrator.tables import bus_ranges
 
     assert bus_ranges([5, 1, 2, 3, 8, 9, 12]) == "1-3 5 8-9 12"
+
+
+def test_too_few_rounds_is_one_line_before_any_agent_starts(capsys):
+    assert main(["compare", "--steps", "1", "--methods", "exchange", "--transport", "zenoh", "--max-rounds", "3",
+                 "--quiet"]) == 2
+    assert _err(capsys).startswith("voltzone: error: --max-rounds: max_rounds=3: needs at least 5")

@@ -61,6 +61,7 @@ from voltzone.control.backends import Status, envelope, prepare_solvers, solve, 
 from voltzone.control.controllers import OptimalController, StepInput, local_search
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.zones.model import Zoning
 
@@ -177,7 +178,7 @@ class AgentSettings:
         if self.integer_coupling not in COUPLINGS:
             raise ValueError(f"unknown integer_coupling {self.integer_coupling!r}; known: {', '.join(COUPLINGS)}")
         if self.max_rounds < self.integer_rounds + 4:
-            raise ValueError(f"max_rounds={self.max_rounds}: needs at least {self.integer_rounds + 4} "
+            raise InputError("--max-rounds", "max_rounds", self.max_rounds, f"needs at least {self.integer_rounds + 4} "
                              "(a relaxed, the curvature, the integer and two polishing rounds)")
 
     @property

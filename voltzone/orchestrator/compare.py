@@ -51,6 +51,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         finally:
             ctrl.close()
         return
+    AgentSettings(method=method, max_rounds=max_rounds)  # what the agents will refuse, refused here first
     deployment = deployment or Deployment()
     run, endpoints = deployment.resolve()
     # the agents read this zoning from a file, so they hold exactly the orchestrator's zones
