@@ -159,7 +159,7 @@ def pending(cfg: StudyConfig) -> list[tuple[str, int]]:
 
 def open_study(cfg: StudyConfig) -> None:
     """Create the study folder or check that an existing one holds the same study."""
-    out = claim_dir("--out", cfg.out, "study")
+    out = Path(cfg.out)  # claimed by check(), which run_study calls first
     meta = out / "study.json"
     if meta.exists():
         try:
