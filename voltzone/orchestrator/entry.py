@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 
@@ -12,9 +13,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     interrupts.install()
     try:
         from voltzone.orchestrator.cli import main as cli_main
-    except KeyboardInterrupt:
-        print("voltzone: interrupted", file=sys.stderr)
-        return 130
+    except BaseException:
+        if not interrupts.requested():
+            raise
+        # A Ctrl-C inside an extension's import may surface as another error (numpy's ImportError),
+        # and one raised through the interpreter's own code runner marks the process for a
+        # self-kill by SIGINT at exit even when caught: leave at once, nothing was written yet.
+        print("voltzone: interrupted", file=sys.stderr, flush=True)
+        os._exit(130)
     return cli_main(argv)
 
 
