@@ -18,22 +18,23 @@ from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
 from voltzone.orchestrator.cli import main
 from voltzone.orchestrator.decision_log import HEADER, DecisionLog
-from voltzone.orchestrator.fault_campaign import campaign
-from voltzone.orchestrator.supervisor import SuperviseConfig, parse_fault
+from voltzone.orchestrator.fault_campaign import campaign, run_fault
+from voltzone.orchestrator.supervisor import (
+    SuperviseConfig,
+    parse_fault,
+    parse_faults,
+    prepare_supervised,
+    supervised_run,
+)
+from voltzone.zones.model import zoning_for
 
 SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
          "partition:0@2-3", "solver-timeout:1@3", "line-out:5@3", "line-out:2@3", "kill-orchestrator@3"]
+"""the campaign (3 steps, `make study`); the default suite runs each on 2 steps, the fault at step 2"""
+FAST = {s: s.replace("@3", "@2").replace("0@2-3", "0@1-2") for s in SPECS}
 DEADLINE_S = 30.0
-
-
-@pytest.fixture(scope="module")
-def fault_table(tmp_path_factory):
-    out = tmp_path_factory.mktemp("faults")
-    # three steps: every fault of SPECS acts at step 2 or 3 (1-based)
-    cfg = SuperviseConfig(profile="heavy", zones="3", steps=3, deadline_s=DEADLINE_S, heartbeat_s=0.25,
-                          heartbeat_timeout_s=2.0, progress=False)
-    return out, campaign(cfg, SPECS, out, progress=False)
-
+SETTINGS = {"profile": "heavy", "zones": "3", "deadline_s": DEADLINE_S, "heartbeat_s": 0.25,
+            "heartbeat_timeout_s": 2.0, "progress": False}
 
 KNOWN_SHORT = {
     # line 1-16 carries bus 1's 1460 MW load: without it the heavy day is near voltage collapse for
@@ -44,24 +45,69 @@ KNOWN_SHORT = {
 }
 
 
-@pytest.mark.timeout(1800)  # the first one runs the whole campaign (several minutes on 2 cores)
-@pytest.mark.parametrize("spec", ["none", *SPECS])
-def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, spec, request):
-    out, result = fault_table
-    row = next(r for r in result["rows"] if r["fault"] == spec)
-    assert row["steps_completed"] == 3
+def _check_row(row: dict, log: Path, steps: int) -> None:
+    """What every fault must leave: each step on time, decided for every zone, logged once in order."""
+    assert row["steps_completed"] == steps
     assert row["max_step_s"] <= 1.2 * DEADLINE_S
     assert row["every_zone_decided"]
-    # the decision log has each step exactly once, in order, with a step for every bank of every zone
-    entries = DecisionLog(out / row["log"]).entries
-    assert [e["step"] for e in entries] == [0, 1, 2]
+    entries = DecisionLog(log).entries
+    assert [e["step"] for e in entries] == list(range(steps))
     n_banks = len(case_device_set(load_case("south_norway16")).banks)
     assert all(len(e["bank_steps"]) == n_banks and len(e["record"]["bank_steps"]) == n_banks for e in entries)
-    if spec in KNOWN_SHORT:  # measured shortfalls of the exchange method, reported rather than hidden
-        request.applymarker(pytest.mark.xfail(reason=KNOWN_SHORT[spec], strict=False))
-    assert row["new_violations_0.1kv"] == 0, row
 
 
+@pytest.fixture(scope="module")
+def two_step_baseline(tmp_path_factory):
+    cfg = SuperviseConfig(**SETTINGS, steps=2, log=str(tmp_path_factory.mktemp("base") / "d.jsonl"))
+    return prepare_supervised(cfg), supervised_run(cfg, [])
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("spec", SPECS)
+def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, spec, tmp_path):
+    prep, baseline = two_step_baseline
+    fast = FAST[spec]
+    cfg = SuperviseConfig(**SETTINGS, steps=2, log=str(tmp_path / "d.jsonl"))
+    zone_ids = [z.id for z in zoning_for(prep.case, prep.devices, "3").zones]
+    faults = parse_faults(fast, prep.case.network, zone_ids, 2)
+    row = run_fault(cfg, prep, fast, faults, baseline, len(zone_ids))
+    _check_row(row, tmp_path / "d.jsonl", 2)
+    kind = spec.split(":")[0].split("@")[0]
+    if kind in ("kill", "hang"):
+        assert row["fallbacks_used"] >= 1  # the zone was taken over at step 2
+    if kind == "partition":
+        assert row["steps_degraded"] == 2
+    if kind == "corrupt":
+        assert row["rejected"] > 0  # corrupted messages were rejected, not acted on
+    if kind == "line-out":
+        assert row["reference"] == "centralized with the same outage"
+    if spec in KNOWN_SHORT:  # the measured shortfall holds on 2 steps too (7 bus-steps): it must keep holding
+        assert row["new_violations_0.1kv"] > 0, f"fixed? {KNOWN_SHORT[spec]}: update KNOWN_SHORT ({row})"
+    else:
+        assert row["new_violations_0.1kv"] == 0, row
+
+
+@pytest.fixture(scope="module")
+def fault_table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults")
+    # three steps: every fault of SPECS acts at step 2 or 3 (1-based)
+    return out, campaign(SuperviseConfig(**SETTINGS, steps=3), SPECS, out, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # the first one runs the whole campaign (several minutes on 2 cores)
+@pytest.mark.parametrize("spec", ["none", *SPECS])
+def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, spec):
+    out, result = fault_table
+    row = next(r for r in result["rows"] if r["fault"] == spec)
+    _check_row(row, out / row["log"], 3)
+    if spec in KNOWN_SHORT:  # a measured shortfall of the exchange method: holds today, so must keep holding
+        assert row["new_violations_0.1kv"] > 0, f"fixed? {KNOWN_SHORT[spec]}: update KNOWN_SHORT ({row})"
+    else:
+        assert row["new_violations_0.1kv"] == 0, row
+
+
+@pytest.mark.slow
 def test_faults_are_seen_where_they_should_be(fault_table):
     out, result = fault_table
     rows = {r["fault"]: r for r in result["rows"]}

@@ -22,11 +22,13 @@ import numpy as np
 
 from voltzone.grid.network import Network
 from voltzone.orchestrator.decision_log import DecisionLog
+from voltzone.orchestrator.runs import Prepared
 from voltzone.orchestrator.supervisor import (
+    Fault,
     SuperviseConfig,
-    _prepare,
     centralized_with_outages,
     parse_faults,
+    prepare_supervised,
     supervised_run,
 )
 from voltzone.outputs import atomic_dir
@@ -140,7 +142,7 @@ def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, 
 def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: bool = True) -> dict:
     """The fault-free run, then one run per SPEC; writes the folder ``out`` (``faults.json`` and one decision
     log per run, paths relative to it) atomically; returns the table."""
-    prep = _prepare(cfg)
+    prep = prepare_supervised(cfg)
     net = prep.case.network
     from voltzone.zones.model import zoning_for
 
@@ -166,25 +168,26 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
         for k, (spec, faults) in enumerate(parsed, start=1):
             say(f"[{k}/{len(parsed)}] {spec} ...")
             name = f"{k:02d}-{_slug(spec)}"
-            run_cfg = replace(cfg, log=log_of(name), progress=False)
-            orch = [f for f in faults if f.kind == "kill-orchestrator"]
-            if orch:
-                records = _kill_orchestrator_run(run_cfg, spec, orch[0].step)
-            else:
-                records = supervised_run(run_cfg, faults)
-            outages = {f.line: f.step for f in faults if f.kind == "line-out"}
-            if outages:
-                reference = violating(net, centralized_with_outages(prep, outages))
-                ref_name = "centralized with the same outage"
-            else:
-                reference = violating(net, baseline)
-                ref_name = "fault-free run"
-            rows.append(row(spec, net, records, reference, cfg.deadline_s, ref_name, len(zone_ids)))
+            rows.append(run_fault(replace(cfg, log=log_of(name), progress=False), prep, spec, faults, baseline,
+                                  len(zone_ids)))
             rows[-1]["log"] = f"{name}/decisions.jsonl"
         result = {"case": prep.case.name, "profile": cfg.profile, "zones": cfg.zones, "steps": n,
                   "method": cfg.method, "deadline_s": cfg.deadline_s, "rows": rows}
         (tmp / "faults.json").write_text(json.dumps(result, indent=1))
     return result
+
+
+def run_fault(cfg: SuperviseConfig, prep: Prepared, spec: str, faults: list[Fault], baseline: list[dict],
+              n_zones: int) -> dict:
+    """One supervised run with ``faults`` (logged to ``cfg.log``) and its row against ``baseline``, the
+    fault-free run's records (for a line-out: against centralized control facing the same outage)."""
+    net = prep.case.network
+    orch = [f for f in faults if f.kind == "kill-orchestrator"]
+    records = _kill_orchestrator_run(cfg, spec, orch[0].step) if orch else supervised_run(cfg, faults)
+    outages = {f.line: f.step for f in faults if f.kind == "line-out"}
+    ref_name = "centralized with the same outage" if outages else "fault-free run"
+    reference = violating(net, centralized_with_outages(prep, outages) if outages else baseline)
+    return row(spec, net, records, reference, cfg.deadline_s, ref_name, n_zones)
 
 
 COLUMNS = (("fault", "fault"), ("steps", "steps_completed"), ("degraded", "steps_degraded"),
@@ -197,4 +200,4 @@ def table_rows(result: dict) -> tuple[list[str], list[list[object]]]:
     return [c for c, _ in COLUMNS], [[r[k] for _, k in COLUMNS] for r in result["rows"]]
 
 
-__all__ = ["campaign", "violating", "table_rows"]
+__all__ = ["campaign", "run_fault", "violating", "table_rows"]

@@ -150,7 +150,7 @@ class _Agents:
                 fh.write(" ".join(str(p.pid) for p in self.procs.values()))
 
 
-def _prepare(cfg: SuperviseConfig) -> Prepared:
+def prepare_supervised(cfg: SuperviseConfig) -> Prepared:
     return prepare(RunConfig(case=cfg.case, profile=cfg.profile, steps=cfg.steps, devices=cfg.devices,
                              weights=cfg.weights, progress=False))
 
@@ -167,7 +167,7 @@ def _state(log: DecisionLog, prep: Prepared) -> tuple[np.ndarray, np.ndarray, np
 
 def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
     """Run (or resume) the supervised run; returns every logged step (JSON records)."""
-    prep = _prepare(cfg)
+    prep = prepare_supervised(cfg)
     case, devices, weights = prep.case, prep.devices, prep.weights
     zoning = zoning_for(case, devices, cfg.zones)
     zone_ids = [z.id for z in zoning.zones]
