@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/voltzone demo --out out/demo
 
+# both cores: one worker per test file at a time (a file's fixtures are shared by its tests)
 test: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench

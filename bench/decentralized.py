@@ -14,8 +14,8 @@ import argparse
 import statistics
 from dataclasses import replace
 
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
-from voltzone.orchestrator.compare import compare, controller_for, zoning_of
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
+from voltzone.orchestrator.compare import MethodResult, compare, controller_for, zoning_of
 from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
 from voltzone.orchestrator.simulate import side_by_side
 
@@ -39,7 +39,7 @@ def main() -> None:
         raise SystemExit(f"bench/decentralized.py: --start {args.start}: the profile has no step there")
     if args.own_trajectory:
         out = compare(cfg, prep, ["centralized", "exchange"], args.zones, transport=args.transport)
-        cen, exc = out["results"]["centralized"], out["results"]["exchange"]
+        cen, exc = out.results["centralized"], out.results["exchange"]
     else:
         zoning = zoning_of(prep, args.zones, args.max_share)
         print(f"{args.case}, {args.profile}, steps {args.start + 1}-{args.start + len(prep.injections)}: zones of "
@@ -47,11 +47,11 @@ def main() -> None:
         with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS) as ctrl:
             c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
                                 [ctrl], prep.injections, progress=False)
-        cen, exc = {"records": c}, {"records": e}
+        cen, exc = MethodResult(c, {}), MethodResult(e, {})
     print(f"{'step':>4} {'cen obj':>10} {'exc obj':>10} {'gap %':>7} {'cen s':>6} {'exc s':>6} {'rounds':>6} "
           f"{'msgs':>5} {'plant':>6}")
     within = 0
-    for rc, re in zip(cen["records"], exc["records"], strict=True):
+    for rc, re in zip(cen.records, exc.records, strict=True):
         gap = None
         if rc.grid_objective and re.grid_objective is not None:
             gap = 100 * (re.grid_objective - rc.grid_objective) / abs(rc.grid_objective)
@@ -61,15 +61,15 @@ def main() -> None:
               f"{gap if gap is not None else float('nan'):7.2f} {rc.seconds + rc.overhead_seconds:6.2f} "
               f"{re.seconds:6.2f} {re.extra['rounds']:6d} {re.extra['messages']:5d} "
               f"{'ok' if re.plant_ok else 'FAIL':>6}")
-    ct = statistics.median(r.seconds + r.overhead_seconds for r in cen["records"])
-    et = statistics.median(r.seconds for r in exc["records"])
+    ct = statistics.median(r.seconds + r.overhead_seconds for r in cen.records)
+    et = statistics.median(r.seconds for r in exc.records)
     print(f"median s per step: centralized {ct:.2f}, exchange {et:.2f}, ratio exchange/centralized {et / ct:.2f}")
-    ct_day = sum(r.seconds + r.overhead_seconds for r in cen["records"])
-    et_day = sum(r.seconds for r in exc["records"])
+    ct_day = sum(r.seconds + r.overhead_seconds for r in cen.records)
+    et_day = sum(r.seconds for r in exc.records)
     print(f"s over all steps: centralized {ct_day:.2f}, exchange {et_day:.2f}, ratio {et_day / ct_day:.2f}")
-    day_c = sum(r.grid_objective or 0.0 for r in cen["records"])
-    day_e = sum(r.grid_objective or 0.0 for r in exc["records"])
-    print(f"steps with exchange within 1 % of centralized: {within} of {len(cen['records'])}; "
+    day_c = sum(r.grid_objective or 0.0 for r in cen.records)
+    day_e = sum(r.grid_objective or 0.0 for r in exc.records)
+    print(f"steps with exchange within 1 % of centralized: {within} of {len(cen.records)}; "
           f"day {day_e:.4f} against {day_c:.4f} ({100 * (day_e - day_c) / day_c:+.2f} %)")
 
 

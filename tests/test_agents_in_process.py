@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import pytest
 
+from voltzone.agents.settings import AgentSettings
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.decentralized import in_process
 from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.orchestrator.simulate import simulate, summarize
 from voltzone.zones.model import make_zones
+
+
+def decentralized(prep, zoning, failsafe=None, **agent):
+    """Exchange (or ``method=...``) in process with these agent settings; a context manager."""
+    return in_process(prep.case.network, prep.devices, zoning, prep.settings(AgentSettings(**agent)), failsafe)
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +29,8 @@ def setup():
 def test_every_zone_decides_and_the_plant_verifies(setup, method: str) -> None:
     prep, zoning = setup
     net = prep.case.network
-    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, method)
-    records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    with decentralized(prep, zoning, method=method) as ctrl:
+        records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     summary = summarize(net, records)
     assert summary["plant_failures"] == 0
     for r in records:
@@ -45,15 +51,12 @@ def test_minlp_passes_decide_as_well_as_the_descent(setup) -> None:
     """The zonal MINLP in every integer pass (``warm_passes`` and ``cold_passes`` "minlp", BONMIN in
     each zone) instead of the descent: every zone decides, the copies agree, the plant keeps the band,
     and the day costs no more than the descent's by more than 1 %."""
-    from voltzone.agents.zone_agent import AgentSettings
-
     prep, zoning = setup
     net = prep.case.network
     totals = []
     for passes in ("minlp", "local"):
-        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
-                          AgentSettings(warm_passes=passes, cold_passes=passes))
-        records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        with decentralized(prep, zoning, warm_passes=passes, cold_passes=passes) as ctrl:
+            records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
         for r in records:
             assert r.plant_ok and r.extra["missing_zones"] == [] and r.extra["mismatch"] <= 1e-4 + 1e-9
             assert r.max_violation_kv <= 0.1
@@ -84,7 +87,7 @@ def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
 
 def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
     """With one ring of overlap a zone models its neighbours' devices, but decides only its own."""
-    from voltzone.agents.zone_agent import AgentSettings, region, shared_buses
+    from voltzone.agents.zone_agent import region, shared_buses
 
     prep, zoning = setup
     net = prep.case.network
@@ -94,12 +97,8 @@ def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
     assert shared_buses(zoning, net, 0) == {z.id: sorted({b for br in net.in_service_branches if br.id in z.tie_lines
                                                           for b in (br.from_bus, br.to_bus)} | set(z.boundary_buses))
                                             for z in zoning.zones}
-    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
-                      AgentSettings(overlap=1))
-    try:
+    with decentralized(prep, zoning, overlap=1) as ctrl:
         records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections[:1], progress=False)
-    finally:
-        ctrl.close()
     assert records[0].plant_ok and records[0].extra["missing_zones"] == []
     assert records[0].extra["mismatch"] <= 1e-4
 
@@ -118,12 +117,9 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
 
     prep = prepare(RunConfig(profile="heavy", steps=12, progress=False))
     net = prep.case.network
-    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning_of(prep, 3), "exchange")
-    try:
+    with decentralized(prep, zoning_of(prep, 3)) as ctrl:
         cen, exc = side_by_side(net, prep.devices, prep.weights, make_controller("centralized", prep), [ctrl],
                                 prep.injections, progress=False)
-    finally:
-        ctrl.close()
     gaps = []
     for rc, re in zip(cen, exc, strict=True):
         assert re.plant_ok and re.extra["mismatch"] <= 1e-4 + 1e-9, (re.step, re.extra["mismatch"])
@@ -142,9 +138,8 @@ def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
     prep, zoning = setup
     net = prep.case.network
     assert prep.options.time_limit_s > 0.8 * 200.0  # the deadline below cuts into the limit
-    ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange",
-                      failsafe=FailSafe(step_deadline_s=200.0))
-    records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    with decentralized(prep, zoning, failsafe=FailSafe(step_deadline_s=200.0)) as ctrl:
+        records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert all(r.extra["missing_zones"] == [] for r in records)
     for a in ctrl.agents:
         limits = {k[1] for sess in a.model.__dict__["_nl_sessions"].values() for k in sess.solvers
@@ -167,8 +162,8 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
     net = prep.case.network
 
     def run():
-        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange")
-        return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        with decentralized(prep, zoning) as ctrl:
+            return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
 
     skipping = run()
     monkeypatch.setattr(ZoneAgent, "_agreed_before", lambda self, config: False)
@@ -204,11 +199,8 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
         return out
 
     def run():
-        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange")
-        try:
+        with decentralized(prep, zoning) as ctrl:
             return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
-        finally:
-            ctrl.close()
 
     monkeypatch.setattr(ZoneAgent, "_within_gap", spy)
     short = run()
@@ -235,16 +227,11 @@ def case118_evening():
     net = prep.case.network
     zoning = zoning_of(prep, 3, 0.6)
 
-    def run(settings):
-        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, "exchange", settings)
-        try:
+    def run(**agent):
+        with decentralized(prep, zoning, **agent) as ctrl:
             return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
-        finally:
-            ctrl.close()
 
-    from voltzone.agents.zone_agent import AgentSettings
-
-    return prep, run, run(AgentSettings(method="exchange"))
+    return prep, run, run()
 
 
 @pytest.mark.parametrize("off", [
@@ -257,10 +244,8 @@ def test_the_round_savers_cost_no_more_than_the_gap(case118_evening, off: dict) 
     integer round sends the envelope at the agreed targets with its new steps (the pass's first
     Newton round).  Against the same run with one of them off: fewer rounds over the warm steps,
     none more on any, every step agreed, and no decision dearer by more than the gap."""
-    from voltzone.agents.zone_agent import AgentSettings
-
     prep, run, short = case118_evening
-    long = run(AgentSettings(method="exchange", **off))
+    long = run(**off)
     for a, b in zip(short[1:], long[1:], strict=True):
         assert a.plant_ok and a.extra["mismatch"] <= 1e-4 + 1e-9
         assert a.extra["rounds"] <= b.extra["rounds"]

@@ -10,18 +10,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from voltzone.bus.codec import REJECTED, DecodeError, Message, decode, encode, seal
+from voltzone.bus.codec import REJECTED, VERSION, DecodeError, Message, decode, encode, seal
 from voltzone.bus.faults import FaultSpec, FaultyTransport
 from voltzone.bus.transport import InProcessHub, InProcessTransport, ZenohSettings, ZenohTransport, key, wait_alive
 
 EXAMPLES = {
     "step": {"p_mw": [1.0, -2.5], "q_mvar": [0.0, 0.0], "prev_steps": [1, -2], "prev_svc_mvar": [0.0],
              "boundary_vm": {3: 1.01}, "boundary_va": {3: -0.1}, "deadline_s": 60.0,
-             "out_branches": [], "solver_time_limit_s": {}},
+             "out_branches": [], "solver_time_limit_s": {}, "settings": "{}"},
     "boundary": {"vm": {3: 1.0}, "va": {3: 0.0}, "steps": {3: 2}, "residual": 1e-3, "stable": 1},
     "decision": {"bank_steps": {3: 1}, "svc_mvar": {5: 10.0}, "svc_setpoint_pu": {5: 1.0}, "p_free_mw": {},
                  "vm": {3: 1.0}, "status": "optimal", "objective": 1.5, "rounds": 4, "mismatch": 1e-5,
-                 "seconds": 0.3, "degraded": 0, "silent": {}},
+                 "seconds": 0.3, "degraded": 0, "silent": {}, "settings": "0123456789abcdef", "stop": "converged"},
     "heartbeat": {},
     "stop": {},
 }
@@ -39,7 +39,7 @@ def test_round_trip_with_the_optional_curvature() -> None:
 
 
 def _raw(**changes) -> bytes:
-    base = {"v": 1, "kind": "boundary", "run": "r", "step": 0, "round": 1, "sender": 0, "seq": 1,
+    base = {"v": VERSION, "kind": "boundary", "run": "r", "step": 0, "round": 1, "sender": 0, "seq": 1,
             "payload": EXAMPLES["boundary"]}
     base.update(changes)
     for k in [k for k, v in changes.items() if v is None]:
@@ -48,7 +48,7 @@ def _raw(**changes) -> bytes:
 
 
 @pytest.mark.parametrize(("data", "reason"), [
-    (_raw(v=2), "version 2"),
+    (_raw(v=VERSION + 1), f"version {VERSION + 1}"),
     (_raw(kind="gossip"), "kind 'gossip'"),
     (_raw(seq=None), "missing seq"),
     (_raw(step="3"), "type of step"),

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from voltzone.control import formulation as F
-from voltzone.control.backends import Status, solve
+from voltzone.control.backends import solve
 from voltzone.control.devices import Bank, DeviceSet
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.status import Status
 from voltzone.grid.network import Branch, Bus, BusType, Load, Network
 
 P_LOAD, Q_LOAD = 1.0, 0.5  # pu on 100 MVA

@@ -152,9 +152,9 @@ def test_exchange_records_carry_the_summed_zone_objective():
 
     cfg = RunConfig(steps=2, progress=False)
     out = compare(cfg, prepare(cfg), ["exchange"], 3)
-    records = out["results"]["exchange"]["records"]
+    records = out.results["exchange"].records
     assert all(r.objective is not None and np.isfinite(r.objective) for r in records)
-    assert out["results"]["exchange"]["summary"]["objective"] == pytest.approx(sum(r.objective for r in records))
+    assert out.results["exchange"].summary["objective"] == pytest.approx(sum(r.objective for r in records))
 
 
 def test_one_name_per_kpi_in_every_table():

@@ -3,14 +3,15 @@ curvature of a zone, and how a zone adds up its neighbours' curvature."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pyomo.environ as pyo
 import pytest
 
 from voltzone.agents.coordination import (
-    CURVATURE_FLOOR,
-    RHO_MAX,
     ConsensusState,
+    Coordination,
     add_consensus_terms,
     combined_curvature,
     coordination_variables,
@@ -92,19 +93,16 @@ def _zone_model(prep, zoning, zone_id: int):
 
 
 @pytest.mark.parametrize("kkt", ["dense", "sparse"])
-def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt, monkeypatch) -> None:
+def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt) -> None:
     """value_curvature's KKT solution against finite differences of re-solved NLPs, with the KKT
     system solved dense (a small zone's default) and by sparse LU (a large zone's)."""
-    from voltzone.control import backends
-
-    monkeypatch.setattr(backends, "DENSE_KKT_MAX", 10**9 if kkt == "dense" else 0)
     prep, zoning = heavy
+    prep = dataclasses.replace(prep, options=dataclasses.replace(
+        prep.options, dense_kkt_max=10**9 if kkt == "dense" else 0))
     rho = 1e4
     m, state = _zone_model(prep, zoning, 0)
     for k in m.K:  # bank steps held where they are, as the agent holds its relaxed steps
         F.hold(m.n[k], float(m.n[k].value))
-    import dataclasses
-
     load_consensus(m, dataclasses.replace(state, rho=rho))
     assert solve(m, prep.options, 60.0, "ipopt").has_solution
     held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
@@ -177,10 +175,11 @@ def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:
                      [0.0, 0.0, 1e3, 0.0],
                      [0.0, 5.0, 0.0, 30.0]])
     assert np.allclose(q, want)
-    # an indefinite sum is clipped to [CURVATURE_FLOOR, RHO_MAX]
+    # an indefinite sum is clipped to [curvature_floor, rho_max]
     bad = np.diag([-5.0, 1e9, 0.0, 2.0])
     w = np.linalg.eigvalsh(combined_curvature(shared, {4: shared, 5: shared}, {5: bad}, rho=1.0))
-    assert w.min() == pytest.approx(CURVATURE_FLOOR) and w.max() == pytest.approx(RHO_MAX)
+    c = Coordination()
+    assert w.min() == pytest.approx(c.curvature_floor) and w.max() == pytest.approx(c.rho_max)
 
 
 def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
@@ -211,7 +210,9 @@ def test_a_rejected_newton_step_is_cut_back_to_the_minimum_along_it() -> None:
     much as the model says: f(t) = f0 + s t + 2 t^2 d'Kd.  The cut-back fraction is that
     quadratic's minimiser -s / (4 d'Kd) (by hand 0.25), clipped to [0.1, 0.5]; no fraction for a
     step that is no descent of the model."""
-    from voltzone.agents.coordination import BACKTRACK, NewtonModel
+    from voltzone.agents.coordination import NewtonModel
+
+    BACKTRACK = Coordination.backtrack
 
     shared_of = {0: [7], 1: [7]}
     data = {0: (np.diag([2.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}

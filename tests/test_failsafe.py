@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.control.devices import case_device_set

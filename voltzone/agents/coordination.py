@@ -9,10 +9,11 @@ zones it borders.  Each zone adds to its objective, for x in {V_b, theta_b},
 where z_x is the mean of the holders' values from the last round and lambda_x the zone's
 multiplier; after each round lambda_x += rho (x^ - z_x) (ADMM), with the over-relaxed value
 x^ = alpha x + (1 - alpha) z_prev.  rho adapts by an increasing rule suited to non-convex
-problems: doubled (up to RHO_MAX) whenever the primal residual max|x - z| has not shrunk by 10 %
-over the last STALL_ROUNDS rounds.  Residual balancing (Boyd et al., 2011, 3.4.1) was tried
-first: with angles and voltages in pu its dual residual rho max|z - z_prev| dominates early and
-drives rho down until the primal residual stalls near 4e-3.
+problems: doubled (up to ``rho_max``) whenever the primal residual max|x - z| has not shrunk by 10 %
+over the last ``stall_rounds`` rounds (:class:`Coordination` holds these constants).  Residual
+balancing (Boyd et al., 2011, 3.4.1) does not suit these units: with angles and voltages in pu
+its dual residual rho max|z - z_prev| dominates early and drives rho down until the primal
+residual stalls.
 """
 
 from __future__ import annotations
@@ -24,14 +25,57 @@ import pyomo.environ as pyo
 
 from voltzone.control.formulation import V_BOUNDS_PU, hold
 
-RHO0 = 1e3
-"""initial penalty (objective units per pu^2 or rad^2).  Measured on south_norway16 heavy, 3 zones:
-with 1e5-1e6 the copies agree within a few rounds, but at a point far from the optimum (the
-multipliers have not converged: with central's bank steps given, the SVCs ended 150 % dearer);
-1e3 converges to within 1 % of the centralized continuous optimum in about 200 rounds."""
-RHO_MAX = 1e6
-STALL_ROUNDS = 20
-"""rounds over which the primal residual must shrink by 10 %, or rho doubles"""
+
+@dataclass(frozen=True)
+class Coordination:
+    """The constants of the coordination maths (objective units per pu^2 or rad^2 for penalties)."""
+
+    rho0: float = 1e3
+    """initial ADMM penalty: a large one (1e5-1e6) makes the copies agree at once but far from the
+    optimum (the multipliers have not converged); this one converges close to it"""
+    rho_max: float = 1e6
+    """largest ADMM penalty, and the largest eigenvalue kept in the integer round's curvature"""
+    stall_rounds: int = 20
+    """rounds over which the primal residual must shrink by 10 %, or rho doubles"""
+    curvature_rho: float = 1e6
+    """penalty of the solves that measure a zone's curvature (voltzone.control.backends.value_curvature)"""
+    curvature_floor: float = 1.0
+    """smallest eigenvalue kept in the integer round's penalty"""
+    newton_rho: float = 1e6
+    """penalty pulling a zone's copies to the common targets in the Newton rounds: the copies end
+    within |gradient| / newton_rho of the targets"""
+    newton_max_step: float = 0.01
+    """largest change of a target in the first Newton round of a candidate (pu or rad): the trust
+    radius, doubled after each accepted step that went the whole radius, cut fourfold after a rejected one"""
+    newton_max_radius: float = 0.08
+    """largest trust radius of the Newton rounds (pu or rad)"""
+    newton_damping: tuple[float, float, float] = (1.0, 1e-3, 1e9)
+    """Levenberg-Marquardt damping: start, smallest, largest"""
+    backtrack: tuple[float, float] = (0.1, 0.5)
+    """bounds of :meth:`NewtonModel.backtrack` (the usual safeguards of a quadratic line search)"""
+
+    def check(self, source: str = "settings") -> None:
+        """Refuse constants that cannot work, naming the field (InputError)."""
+        from voltzone.errors import InputError
+
+        for name in ("rho0", "rho_max", "curvature_rho", "curvature_floor", "newton_rho", "newton_max_step",
+                     "newton_max_radius"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
+                raise InputError(source, f"coordination.{name}", v, "must be a positive number")
+        if self.rho0 > self.rho_max:
+            raise InputError(source, "coordination.rho0", self.rho0, f"exceeds rho_max={self.rho_max:g}")
+        if self.newton_max_step > self.newton_max_radius:
+            raise InputError(source, "coordination.newton_max_step", self.newton_max_step, "exceeds newton_max_radius")
+        if isinstance(self.stall_rounds, bool) or not isinstance(self.stall_rounds, int) or self.stall_rounds < 1:
+            raise InputError(source, "coordination.stall_rounds", self.stall_rounds, "must be a whole number >= 1")
+        start, low, high = self.newton_damping
+        if not 0 < low <= start <= high:
+            raise InputError(source, "coordination.newton_damping", self.newton_damping,
+                             "needs 0 < smallest <= start <= largest")
+        lo, hi = self.backtrack
+        if not 0 < lo <= hi < 1:
+            raise InputError(source, "coordination.backtrack", self.backtrack, "needs 0 < low <= high < 1")
 
 
 @dataclass
@@ -41,12 +85,13 @@ class ConsensusState:
     z_va: dict[int, float]
     lam_vm: dict[int, float]
     lam_va: dict[int, float]
-    rho: float = RHO0
+    rho: float = Coordination.rho0
     history: list[float] = field(default_factory=list)
     """primal residuals since rho last changed"""
 
 
-def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curvature: bool = False) -> None:
+def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curvature: bool = False,
+                        rho0: float = Coordination.rho0) -> None:
     """Declare the consensus targets, multipliers and penalty (held variables) and the objective term.
 
     The penalty is 1/2 d' Q d over the deviations d = x - z of the shared copies, ordered
@@ -57,13 +102,13 @@ def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curva
     m.SH = pyo.Set(initialize=shared_positions, ordered=True)
     for name in ("z_vm", "z_va", "l_vm", "l_va"):
         setattr(m, name, pyo.Var(m.SH, initialize=0.0, bounds=(0.0, 0.0)))
-    m.rho = pyo.Var(initialize=RHO0, bounds=(RHO0, RHO0))
+    m.rho = pyo.Var(initialize=rho0, bounds=(rho0, rho0))
     dev = [m.vm[i] - m.z_vm[i] for i in m.SH] + [m.va[i] - m.z_va[i] for i in m.SH]
     linear = sum(m.l_vm[i] * (m.vm[i] - m.z_vm[i]) + m.l_va[i] * (m.va[i] - m.z_va[i]) for i in m.SH)
     if curvature:
         n = len(dev)
         m.QP = pyo.Set(initialize=[(a, b) for a in range(n) for b in range(a + 1, n)], dimen=2, ordered=True)
-        m.q_diag = pyo.Var(range(n), initialize=RHO0, bounds=(RHO0, RHO0))
+        m.q_diag = pyo.Var(range(n), initialize=rho0, bounds=(rho0, rho0))
         m.q_off = pyo.Var(m.QP, initialize=0.0, bounds=(0.0, 0.0))
         quad = sum(0.5 * m.q_diag[a] * dev[a] ** 2 for a in range(n)) + sum(
             m.q_off[a, b] * dev[a] * dev[b] for a, b in m.QP)
@@ -150,13 +195,12 @@ def spread(states: list[dict[int, tuple[float, float]]]) -> tuple[float, float]:
 
 def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
            others: list[dict[int, tuple[float, float]]], global_spread: float | None = None,
-           alpha: float = 1.0) -> tuple[float, float]:
+           alpha: float = 1.0, c: Coordination = Coordination()) -> tuple[float, float]:
     """One ADMM update from this zone's values and the holders' values; returns (primal, dual) residuals.
 
     The penalty rule is driven by the zone's own residual, or by ``global_spread`` (the same number
     in every zone, see :func:`spread`), which keeps rho equal in all zones as the plain-mean z-update
-    assumes.  Measured on south_norway16 heavy (3 zones, 12 steps) the zone's own residual ends
-    closer to the centralized objective on 9 of the 11 warm steps, so the agents use that.
+    assumes; the agents use their own residual (it ended closer to the centralized objective).
     """
     z_prev_vm, z_prev_va = dict(state.z_vm), dict(state.z_va)
     primal = dual = 0.0
@@ -174,26 +218,20 @@ def update(state: ConsensusState, mine: dict[int, tuple[float, float]],
         dual = max(dual, state.rho * abs(zv - z_prev_vm[b]), state.rho * abs(za - z_prev_va[b]))
     driver = primal if global_spread is None else global_spread
     state.history.append(driver)
-    if len(state.history) > STALL_ROUNDS and driver > 0.9 * state.history[-STALL_ROUNDS - 1]:
-        state.rho = min(2.0 * state.rho, RHO_MAX)
+    if len(state.history) > c.stall_rounds and driver > 0.9 * state.history[-c.stall_rounds - 1]:
+        state.rho = min(2.0 * state.rho, c.rho_max)
         state.history.clear()
     return primal, dual
 
 
-CURVATURE_RHO = 1e6
-"""penalty of the solves that measure a zone's curvature (see voltzone.control.backends.value_curvature)"""
-CURVATURE_FLOOR = 1.0
-"""smallest eigenvalue kept in the integer round's penalty (objective units per pu^2 or rad^2)"""
-
-
 def combined_curvature(shared: list[int], shared_of: dict[int, list[int]], theirs: dict[int, np.ndarray | None],
-                       rho: float) -> np.ndarray:
+                       rho: float, c: Coordination = Coordination()) -> np.ndarray:
     """The integer round's penalty matrix of a zone: the sum of its neighbours' value-function
     Hessians, each restricted to the shared buses the zone models too.
 
     ``theirs``: zone -> its Hessian over its own shared copies (order of :func:`add_consensus_terms`
     with ``shared_of[zone]``), or None (not received: rho on those copies).  Made positive definite
-    by clipping its eigenvalues to [CURVATURE_FLOOR, RHO_MAX], so the zonal MINLP stays bounded.
+    by clipping its eigenvalues to [``c.curvature_floor``, ``c.rho_max``], so the zonal MINLP stays bounded.
     """
     n = len(shared)
     pos = {b: a for a, b in enumerate(shared)}
@@ -209,19 +247,7 @@ def combined_curvature(shared: list[int], shared_of: dict[int, list[int]], their
         idx = [tpos[b] for b in common] + [len(their) + tpos[b] for b in common]
         q[np.ix_(mine, mine)] += h[np.ix_(idx, idx)]
     w, v = np.linalg.eigh(0.5 * (q + q.T))
-    return (v * np.clip(w, CURVATURE_FLOOR, RHO_MAX)) @ v.T
-
-
-NEWTON_RHO = 1e6
-"""penalty pulling a zone's copies to the common targets in the Newton rounds (objective units per
-pu^2 or rad^2): the copies end within |gradient| / NEWTON_RHO of the targets"""
-NEWTON_MAX_STEP = 0.01
-"""largest change of a target in the first Newton round of a candidate (pu or rad): the trust radius,
-doubled after each accepted step that went the whole radius, cut fourfold after a rejected one"""
-NEWTON_MAX_RADIUS = 0.08
-"""largest trust radius of the Newton rounds (pu or rad)"""
-NEWTON_DAMPING = (1.0, 1e-3, 1e9)
-"""Levenberg-Marquardt damping (objective units per pu^2 or rad^2): start, smallest, largest"""
+    return (v * np.clip(w, c.curvature_floor, c.rho_max)) @ v.T
 
 
 class NewtonModel:
@@ -256,7 +282,8 @@ class NewtonModel:
                 dz[self.pos[b]], dz[n + self.pos[b]] = dv, da
         return dz
 
-    def step(self, damping: float = 0.0, max_step: float = NEWTON_MAX_STEP) -> dict[int, tuple[float, float]]:
+    def step(self, damping: float = 0.0,
+             max_step: float = Coordination.newton_max_step) -> dict[int, tuple[float, float]]:
         """The damped Newton step: (K+ + damping I) dz = -g, K+ being K made positive semidefinite (its
         negative eigenvalues, from non-convex zones, set to 0; Levenberg-Marquardt), scaled so no
         component exceeds ``max_step``.  K is decomposed once per model.  Returns bus -> (dV, dtheta)."""
@@ -277,23 +304,20 @@ class NewtonModel:
         dz = self.vector(step)
         return float(-(self.grad @ dz + 0.5 * dz @ self.k_mat @ dz))
 
-    def backtrack(self, step: dict[int, tuple[float, float]], base_value: float, value: float) -> float | None:
+    def backtrack(self, step: dict[int, tuple[float, float]], base_value: float, value: float,
+                  bounds: tuple[float, float] = Coordination.backtrack) -> float | None:
         """The fraction of a rejected ``step`` at which the quadratic through the base value, the model's
-        slope g'd there and the ``value`` found at the full step is lowest, clipped to :data:`BACKTRACK`;
+        slope g'd there and the ``value`` found at the full step is lowest, clipped to ``bounds``;
         None if d is no descent direction of the model (then only the damping rises)."""
         slope = float(self.grad @ self.vector(step))
         rise = value - base_value - slope
         if slope >= 0.0 or rise <= 0.0:
             return None
-        return float(np.clip(-slope / (2.0 * rise), *BACKTRACK))
-
-
-BACKTRACK = (0.1, 0.5)
-"""bounds of :meth:`NewtonModel.backtrack` (the usual safeguards of a quadratic line search)"""
+        return float(np.clip(-slope / (2.0 * rise), *bounds))
 
 
 def newton_step(shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
-                damping: float = 0.0, max_step: float = NEWTON_MAX_STEP) -> dict[int, tuple[float, float]]:
+                damping: float = 0.0, max_step: float = Coordination.newton_max_step) -> dict[int, tuple[float, float]]:
     """The damped Newton step on the common targets from every zone's envelope (:meth:`NewtonModel.step`)."""
     return NewtonModel(shared_of, data).step(damping, max_step)
 

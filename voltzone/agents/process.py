@@ -17,13 +17,15 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings, ZoneAgent
+from voltzone.agents.settings import AgentSettings
+from voltzone.agents.zone_agent import ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ENDPOINT, ZenohSettings, ZenohTransport, free_loopback_port
 from voltzone.control.devices import case_device_set, with_free_q
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.errors import InputError
-from voltzone.grid.cases import load_case
+from voltzone.grid.cases import Case, load_case
+from voltzone.settings import Settings
 from voltzone.zones.model import zoning_for
 
 
@@ -65,38 +67,56 @@ RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 @dataclass(frozen=True)
 class AgentConfig:
+    """Where an agent process finds its problem and its peers; how it solves comes with ``settings``."""
+
     case: str
     zones: str
     """a number of zones (partitioned here, deterministically) or a zones.json"""
     zone: int
     run: str
-    method: str = "exchange"
+    settings: str | None = None
+    """a settings JSON file (:class:`voltzone.settings.Settings`) as the orchestrator wrote it; without
+    one: the case's weights and solver options and the agent settings below (the step message brings
+    the orchestrator's settings either way, and the agent adopts them)"""
+    method: str = AgentSettings.method
+    max_rounds: int = AgentSettings.max_rounds
+    heartbeat_s: float = AgentSettings.heartbeat_s
+    heartbeat_timeout_s: float = AgentSettings.heartbeat_timeout_s
+    weights: str | None = None
+    """weight overrides (without ``settings`` only)"""
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
-    max_rounds: int = DEFAULT_MAX_ROUNDS
     devices: str | None = None
-    weights: str | None = None
+    no_svc: bool = False
+    free_q: bool = False
     net_faults: str = ""
     """fault injection on this agent's publications, e.g. "drop=0.2,delay=50" (see voltzone.bus.faults)"""
     cut_dir: str | None = None
     """fault injection: while the file ``cut-<zone>`` exists in this folder the agent is cut off the bus"""
-    heartbeat_s: float = 0.5
-    heartbeat_timeout_s: float = 10.0
-    free_q: bool = False
     connect_timeout_s: float = 30.0
     """after this long without reaching any ``connect`` endpoint the agent says so (and keeps trying)"""
+
+    def solve_settings(self, case: Case) -> Settings:
+        """The settings file's, or those built from the case and the fields above."""
+        if self.settings:
+            return Settings.load(self.settings)
+        weights = Weights.from_case(case.data, case.name).with_overrides(self.weights)
+        agent = AgentSettings(method=self.method, max_rounds=self.max_rounds, heartbeat_s=self.heartbeat_s,
+                              heartbeat_timeout_s=self.heartbeat_timeout_s)
+        return Settings(weights, SolverOptions.from_case(case.data), agent)
 
 
 def run_agent(cfg: AgentConfig) -> int:
     case = load_case(cfg.case)
     devices = case_device_set(case, cfg.devices)
+    if cfg.no_svc:
+        devices = devices.without_svcs()
     net = case.network
     if cfg.free_q:  # the same transformation as the orchestrator's, before the zoning
         net, devices = with_free_q(net, devices)
         case = dataclasses.replace(case, network=net)
-    weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
-    options = SolverOptions.from_case(case.data)
+    settings = cfg.solve_settings(case)
     zoning = zoning_for(case, devices, cfg.zones)
     zenoh = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
     transport = zenoh
@@ -106,9 +126,7 @@ def run_agent(cfg: AgentConfig) -> int:
     if cfg.cut_dir:
         flag = Path(cfg.cut_dir) / f"cut-{cfg.zone}"
         cut = flag.exists
-    agent = ZoneAgent(net, devices, weights, options, zoning, cfg.zone, transport, cfg.run,
-                      AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds, heartbeat_s=cfg.heartbeat_s,
-                                    heartbeat_timeout_s=cfg.heartbeat_timeout_s), cut=cut)
+    agent = ZoneAgent(net, devices, settings, zoning, cfg.zone, transport, cfg.run, cut=cut)
     agent.start()
     parent = os.getppid()
     unreached = UnreachedWarning(cfg, zenoh)
@@ -161,22 +179,25 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
     procs = []
     for z in zone_ids:
         argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "agent", "--case", cfg.case, "--zones", cfg.zones,
-                "--zone", str(z), "--run", cfg.run, "--method", cfg.method, "--max-rounds", str(cfg.max_rounds)]
+                "--zone", str(z), "--run", cfg.run]
+        if cfg.settings:
+            argv += ["--settings", cfg.settings]
+        else:
+            argv += ["--method", cfg.method, "--max-rounds", str(cfg.max_rounds), "--heartbeat", str(cfg.heartbeat_s),
+                     "--heartbeat-timeout", str(cfg.heartbeat_timeout_s)]
+            if cfg.weights:
+                argv += ["--weights", cfg.weights]
         for e in cfg.connect:
             argv += ["--connect", e]
         if cfg.zenoh_config:
             argv += ["--zenoh-config", cfg.zenoh_config]
         if cfg.devices:
             argv += ["--devices", cfg.devices]
-        if cfg.weights:
-            argv += ["--weights", cfg.weights]
         if cfg.net_faults:
             argv += ["--net-faults", cfg.net_faults]
         if cfg.cut_dir:
             argv += ["--cut-dir", cfg.cut_dir]
-        argv += ["--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s)]
-        if cfg.free_q:
-            argv.append("--free-q")
+        argv += ["--no-svc"] * cfg.no_svc + ["--free-q"] * cfg.free_q
         procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=env))
     return procs
 

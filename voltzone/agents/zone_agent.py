@@ -23,23 +23,15 @@ phase and stop at the same round.
 from __future__ import annotations
 
 import dataclasses
-import os
-import sys
+import json
+import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
-import pyomo.environ as pyo
 
 from voltzone.agents.coordination import (
-    CURVATURE_RHO,
-    NEWTON_DAMPING,
-    NEWTON_MAX_RADIUS,
-    NEWTON_MAX_STEP,
-    NEWTON_RHO,
-    RHO0,
     ConsensusState,
     NewtonModel,
     add_consensus_terms,
@@ -57,135 +49,16 @@ from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 from voltzone.control import formulation as F
-from voltzone.control.backends import Status, envelope, prepare_solvers, solve, unsmoothed, value_curvature
+from voltzone.control.backends import envelope, prepare_solvers, solve, unsmoothed, value_curvature
 from voltzone.control.controllers import OptimalController, StepInput, local_search
 from voltzone.control.devices import DeviceSet
-from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.status import Status, StopReason
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
+from voltzone.settings import Settings
 from voltzone.zones.model import Zoning
 
-METHODS = ("independent", "exchange")
-COUPLINGS = ("curvature", "penalty")
-POLISHES = ("newton", "admm")
-DEFAULT_MAX_ROUNDS = 600
-_DEBUG = bool(os.environ.get("VOLTZONE_DEBUG"))
-
-
-@dataclass(frozen=True)
-class AgentSettings:
-    method: str = "exchange"
-    tol_vm_pu: float = 1e-4
-    tol_va_rad: float = 1e-4
-    max_rounds: int = DEFAULT_MAX_ROUNDS
-    relax_rounds: int = 300
-    """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
-    relax_tol: float = 1e-4
-    """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
-    integer_rounds: int = 1
-    """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
-    integer_envelope: bool = True
-    """an integer round after agreed Newton rounds also solves the zone pulled to their agreed targets
-    with the steps it just decided and sends that envelope, so it is the first Newton round of the
-    pass (the Newton rounds start there instead of at the mean of the integer round's copies): one
-    round and one sync less a pass (``newton`` polish only)"""
-    integer_passes: int = 3
-    """times the zones decide their steps: after the first pass agrees, each zone decides again
-    against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
-    candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
-    warm_passes: str = "local"
-    """how the integer passes of a warm step decide: ``local`` (steepest descent over one-step moves of
-    single banks, :func:`~voltzone.control.controllers.local_search`, pass 1 from the relaxed steps
-    rounded, later passes from the last pass's steps: over the heavy day one step ends 0.10 % above
-    centralized instead of 0.01 %, the others alike, and a step takes 0.76 s instead of 1.15 s over
-    Zenoh) or ``minlp`` (the zonal MINLP each pass).  The ``scip`` solver (it proves its zonal
-    optimum) always runs the MINLP"""
-    cold_passes: str = "local"
-    """the same for a step that started with ADMM (a zone's model was cold: the first step, a restarted
-    agent, a rebuilt model), whose switching is free on the first step.  Measured in process against
-    ``minlp``: case118 (4 zones) decides its first step in 1.5 s instead of 25 s at the same
-    objective as centralized (11 s); south_norway16's first step ends +7.3 % above centralized
-    instead of +9.9 % on the heavy day, +8.0 % instead of +2.1 % on the light one (1.1 s against
-    10.8 s); the other steps are warm"""
-    candidate_rounds: int = 30
-    """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
-    candidate_margin: float = 0.01
-    """a candidate is dropped once the Newton model expects its summed objective more than this share
-    above the cheapest agreed one (measured: the expectation after one round was 0.5 % below to
-    1 % above the agreed value)"""
-    candidates: tuple[str, ...] = ("held", "rounded")
-    """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
-    its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
-    upper bounds (``newton`` polish only)"""
-    round_timeout_s: float = 30.0
-    """how long to wait for the other zones' messages of a round before going on with what arrived"""
-    rho0: float = RHO0
-    """initial consensus penalty (see voltzone.agents.coordination)"""
-    alpha: float = 1.6
-    """over-relaxation of the consensus update (1: plain ADMM); 1.6 took 30-45 % fewer rounds"""
-    overlap: int = 0
-    """rings of neighbouring buses a zone models with their power balance and devices (0: none)"""
-    integer_rho: float | None = None
-    """consensus penalty during the integer rounds (None: the current one; ``penalty`` coupling only)"""
-    switch_envelope: bool = False
-    """zone models write the switching cost as its convex envelope over the integers (the same cost
-    at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
-    relax: str = "newton"
-    """how the relaxed phase (bank steps continuous) agrees: ``admm`` or ``newton`` (the Newton rounds
-    of the polish; the curvature then comes with them).  A cold model (its first step, restarted, or
-    rebuilt after an outage) starts with ADMM, and then every zone does (from round 2): from the
-    measured state Newton did not converge"""
-    polish: str = "newton"
-    """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
-    gradient and Hessian of its optimal value in the common targets; all take the same Newton
-    step) or ``admm`` (the consensus rounds of the relaxed phase)"""
-    newton_tol: float = 1e-5
-    """largest Newton step (pu or rad) at which the Newton rounds may stop"""
-    newton_decrease_tol: float = 1e-4
-    """the Newton rounds of a pass or candidate may also stop where their model expects the summed
-    objective to fall by less than this (objective units) at its minimum: a tenth of the centralized
-    solver's absolute gap, as their values decide between candidates"""
-    relaxed_decrease_tol: float = 1e-3
-    """the same for the relaxed Newton rounds, whose value only bounds the passes (the model's expected
-    minimum is taken as that bound) and whose point seeds the integer round: the centralized absolute
-    gap.  case118, 3 zones, 11 warm steps: 4 rounds each against 4-10 with 1e-4, the same objectives"""
-    integer_coupling: str = "curvature"
-    """what a zone's integer round sees of its neighbours: ``curvature`` (their value functions' Hessians
-    in the shared voltages, exchanged in one extra round) or ``penalty`` (the ADMM penalty rho)"""
-    heartbeat_s: float = 0.5
-    """period of the application heartbeat (s)"""
-    resend_s: float = 0.05
-    """while waiting for the other zones' messages of a round, the zone's own is repeated this often (s)"""
-    heartbeat_timeout_s: float = 10.0
-    """a zone not heard from for this long is silent for the rest of the step (s)"""
-    decision_repeats: int = 3
-    """times the decision is repeated (one per heartbeat) until the next step"""
-    deadline_share: float = 0.8
-    """share of the step's deadline by which the agent publishes its decision, converged or not"""
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
-        if self.relax not in POLISHES:
-            raise ValueError(f"unknown relax {self.relax!r}; known: {', '.join(POLISHES)}")
-        if self.polish not in POLISHES:
-            raise ValueError(f"unknown polish {self.polish!r}; known: {', '.join(POLISHES)}")
-        for name in ("warm_passes", "cold_passes"):
-            if getattr(self, name) not in ("local", "minlp"):
-                raise ValueError(f"unknown {name} {getattr(self, name)!r}; known: local, minlp")
-        if set(self.candidates) - {"held", "rounded"}:
-            raise ValueError(f"unknown candidates {self.candidates!r}; known: held, rounded")
-        if self.integer_coupling not in COUPLINGS:
-            raise ValueError(f"unknown integer_coupling {self.integer_coupling!r}; known: {', '.join(COUPLINGS)}")
-        if self.max_rounds < self.integer_rounds + 4:
-            raise InputError("--max-rounds", "max_rounds", self.max_rounds, f"needs at least {self.integer_rounds + 4} "
-                             "(a relaxed, the curvature, the integer and two polishing rounds)")
-
-    @property
-    def relax_limit(self) -> int:
-        """Relaxed rounds allowed: ``relax_rounds``, but at most half of ``max_rounds``."""
-        return max(1, min(self.relax_rounds, self.max_rounds // 2))
-
+logger = logging.getLogger(__name__)
 
 def region(zone, net: Network, overlap: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The buses a zone models with their power balance (its own plus ``overlap`` rings of neighbours)
@@ -211,14 +84,15 @@ def shared_buses(zoning: Zoning, net: Network, overlap: int = 0) -> dict[int, li
 
 
 class ZoneAgent:
-    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
-                 zone_id: int, transport: Transport, run: str, settings: AgentSettings | None = None,
-                 clock: Callable[[], float] = time.monotonic, cut: Callable[[], bool] | None = None) -> None:
-        self.settings = settings or AgentSettings()
+    def __init__(self, net: Network, devices: DeviceSet, settings: Settings, zoning: Zoning, zone_id: int,
+                 transport: Transport, run: str, clock: Callable[[], float] = time.monotonic,
+                 cut: Callable[[], bool] | None = None) -> None:
+        self._configure(settings)
+        self._settings_text = ""
         self.zoning = zoning
         self.zone = zoning.zones[zone_id]
         self.zone_ids = [z.id for z in zoning.zones]
-        self.base_net, self.devices, self.weights, self.options = net, devices, weights, options
+        self.base_net, self.devices = net, devices
         self.transport, self.run, self.clock = transport, run, clock
         self.cut = cut or (lambda: False)
         """a network cut (fault injection): while it returns True nothing is sent and everything received is lost"""
@@ -240,13 +114,20 @@ class ZoneAgent:
         self._sent_at = 0.0
         self._beating = threading.Event()
 
+    def _configure(self, settings: Settings) -> None:
+        """Hold ``settings`` (the model is built, or rebuilt, by :meth:`_build`)."""
+        self.config = settings
+        self.digest = settings.digest()
+        self.settings, self.coord = settings.agent, settings.agent.coordination
+        self.weights, self.options = settings.weights, settings.solver
+
     def _build(self, net: Network) -> None:
         """The zone model on ``net`` (rebuilt when a line trips)."""
         self.net = net
         self.inside, self.ring = region(self.zone, net, self.settings.overlap)
         scope = F.Scope(owned=self.inside, boundary=self.ring)
         self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
-                                            name=f"zone{self.zone.id}",
+                                            name=f"zone{self.zone.id}", stability_limit=self.config.stability_limit,
                                             switch_envelope=self.settings.switch_envelope, prepare=False)
         self.model = self.controller.model
         self.warm = False
@@ -257,7 +138,7 @@ class ZoneAgent:
         if self.settings.method == "exchange":
             idx = net.bus_index
             add_consensus_terms(self.model, [idx[b] for b in self.shared],
-                                curvature=self.settings.integer_coupling == "curvature")
+                                curvature=self.settings.integer_coupling == "curvature", rho0=self.coord.rho0)
             free_boundary(self.model)
         exchange = self.settings.method == "exchange"
         prepare_solvers(self.model, self.options, warm=exchange, sensitivity=exchange)
@@ -373,7 +254,7 @@ class ZoneAgent:
             self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
         if self.state in ("solve", "wait") and self.clock() > self.deadline:
             self._settle()
-            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch, late=True)
+            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch, stop=StopReason.DEADLINE)
             return True
         if self.state == "solve":
             self._solve_round()
@@ -402,8 +283,26 @@ class ZoneAgent:
         return ({z for z in self.zone_ids if z in alive and z in self._fresh()} | {self.zone.id}) - self.silent
 
     # ------------------------------------------------------------------ the step
+    def _adopt(self, text: str) -> bool:
+        """Take the step's settings (JSON text); a model built with others is rebuilt.  False (and the
+        message counted as rejected) where they are not valid settings."""
+        if text == self._settings_text:
+            return True
+        try:
+            settings = Settings.from_json(json.loads(text), "step message")
+        except (ValueError, InputError):
+            self.guard.rejected["settings"] += 1
+            return False
+        self._settings_text = text
+        if settings.digest() != self.digest:
+            self._configure(settings)
+            self._build(self.net)
+        return True
+
     def _begin(self, msg: Message) -> None:
         p = msg.payload
+        if not self._adopt(p["settings"]):
+            return
         with self._lock:
             self._resend_left = 0
         now = time.monotonic()
@@ -437,7 +336,7 @@ class ZoneAgent:
         else:
             self.cons = ConsensusState(self.shared, {b: vm[b] for b in self.shared}, {b: va[b] for b in self.shared},
                                        dict.fromkeys(self.shared, 0.0), dict.fromkeys(self.shared, 0.0),
-                                       rho=self.settings.rho0)
+                                       rho=self.coord.rho0)
             idx = self.net.bus_index
             self.cold = not self.warm
             # start from the measured state: the shared buses always, every bus of the zone when this
@@ -580,14 +479,14 @@ class ZoneAgent:
         """This zone's value function in its shared V and theta near the agreed point (its own
         objective, bank steps held at the relaxed values): its Hessian, for the neighbours' integer round."""
         m = self.model
-        load_consensus(m, dataclasses.replace(self.cons, rho=CURVATURE_RHO))
+        load_consensus(m, dataclasses.replace(self.cons, rho=self.coord.curvature_rho))
         held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
         self.my_curvature = value_curvature(m, self.options, limit, held, target_variables(m), shared_variables(m),
-                                            CURVATURE_RHO)
-        if _DEBUG:
+                                            self.coord.curvature_rho)
+        if logger.isEnabledFor(logging.DEBUG):
             diag = np.diag(self.my_curvature) if self.my_curvature is not None else np.zeros(0)
-            print(f"[zone agents] zone {self.zone.id} step {self.step} curvature diag "
-                  f"{np.array2string(diag, precision=1)}", file=sys.stderr)
+            logger.debug(f"[zone agents] zone {self.zone.id} step {self.step} curvature diag "
+                  f"{np.array2string(diag, precision=1)}")
 
     def _their_curvature(self, msg: Message) -> np.ndarray | None:
         """The sender's curvature matrix, if its message has one of the right size."""
@@ -612,8 +511,8 @@ class ZoneAgent:
         self.newton_base = None
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
         self.newton_lam = (dict(self.cons.lam_vm), dict(self.cons.lam_va))
-        self.damping = NEWTON_DAMPING[0]
-        self.radius, self.clipped = NEWTON_MAX_STEP, False  # trust radius of the target steps (pu, rad)
+        self.damping = self.coord.newton_damping[0]
+        self.radius, self.clipped = self.coord.newton_max_step, False  # trust radius of the target steps (pu, rad)
         self.rejections = 0  # rejected rounds since the last accepted one
         self.expected = float("-inf")
 
@@ -625,15 +524,15 @@ class ZoneAgent:
         # the multipliers of the consensus rounds stay as the linear term: they carry most of the
         # gradient, so the copies end close to the targets
         lam_vm, lam_va = self.newton_lam
-        load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=NEWTON_RHO))
+        load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=self.coord.newton_rho))
         held = [] if self.frozen is None else [(m.n[k], float(self.frozen[k])) for k in m.K]
-        env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), NEWTON_RHO)
+        env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), self.coord.newton_rho)
         self.my_envelope = None
         if env is not None:
             z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
             lam = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
             # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
-            self.my_envelope = (env.hessian, NEWTON_RHO * (z - env.copies) - lam, env.result.objective)
+            self.my_envelope = (env.hessian, self.coord.newton_rho * (z - env.copies) - lam, env.result.objective)
             self.decision = self.controller.decision_from_model(self.inp, env.result)
 
     def _fixed_candidates(self, got: dict[int, Message]) -> list[np.ndarray]:
@@ -694,11 +593,11 @@ class ZoneAgent:
                 hold = np.array([not gone or b in self.owned[z] for b in buses] * 2, dtype=float)
                 s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
                 zt = np.array([self.targets[b][0] for b in buses] + [self.targets[b][1] for b in buses])
-                data[z] = (NEWTON_RHO * np.diag(hold), NEWTON_RHO * hold * (zt - s_last))
+                data[z] = (self.coord.newton_rho * np.diag(hold), self.coord.newton_rho * hold * (zt - s_last))
                 continue
             data[z] = (env[0], env[1])
             total += env[2]
-        start, low, high = NEWTON_DAMPING
+        start, low, high = self.coord.newton_damping
         base = self.newton_base
         worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
         if worse and self.damping < high:
@@ -710,24 +609,24 @@ class ZoneAgent:
                 self.newton_base = (dict(self.targets), NewtonModel(self.shared_of, data), total)
                 return True
             self.damping = min(high, 10.0 * self.damping)
-            self.radius, self.clipped = max(NEWTON_MAX_STEP, self.radius / 4.0), False
+            self.radius, self.clipped = max(self.coord.newton_max_step, self.radius / 4.0), False
             targets, base_model, value = base
             # a quadratic line search along the rejected step first (its length from the base value,
             # the model's slope and the value found); where the step is no descent of the model, the
             # damped step from the base point
             tried = {b: (self.targets[b][0] - v, self.targets[b][1] - a) for b, (v, a) in targets.items()}
-            frac = base_model.backtrack(tried, value, total)
+            frac = base_model.backtrack(tried, value, total, self.coord.backtrack)
             step = ({b: (frac * dv, frac * da) for b, (dv, da) in tried.items()} if frac is not None
                     else base_model.step(self.damping, self.radius))
-            if _DEBUG and self.zone.id == 0:
-                print(f"[zone agents] step {self.step} round {self.round} newton: rejected {total:.6f} above "
-                      f"{value:.6f}, back to {frac if frac is not None else 'a damped step'}", file=sys.stderr)
+            if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+                logger.debug(f"[zone agents] step {self.step} round {self.round} newton: rejected {total:.6f} above "
+                      f"{value:.6f}, back to {frac if frac is not None else 'a damped step'}")
             self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
             return False
         self.rejections = 0
         self.damping = start if base is None else max(low, self.damping / 3.0)
         if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
-            self.radius = min(NEWTON_MAX_RADIUS, 2.0 * self.radius)
+            self.radius = min(self.coord.newton_max_radius, 2.0 * self.radius)
         model = NewtonModel(self.shared_of, data)
         step = model.step(self.damping, self.radius)
         # the value the model expects at its own minimum, where that lies within the trust radius
@@ -740,10 +639,10 @@ class ZoneAgent:
         self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
         biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
         self.clipped = biggest >= 0.999 * self.radius
-        if _DEBUG and self.zone.id == 0:
-            print(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
+        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
                   f"step {biggest:.2e}, damping {self.damping:.1e}, radius {self.radius:.2g}, "
-                  f"expected {self.expected:.6f}", file=sys.stderr)
+                  f"expected {self.expected:.6f}")
         # settled: the step is tiny, or the model expects less than newton_decrease_tol from going on
         tol = self.settings.relaxed_decrease_tol if self.frozen is None else self.settings.newton_decrease_tol
         small = total - self.expected <= tol
@@ -768,14 +667,15 @@ class ZoneAgent:
         # (1.6e-4 pu at a marginal value of 160, where the stop asks 1e-4)
         pv, pa = self._spread_now = spread([v for z, v in states.items() if z not in self.gone])
         if self.phase != "newton":
-            self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha)
+            self.residual, self.dual_residual = update(self.cons, self.mine, others, alpha=self.settings.alpha,
+                                                                c=self.coord)
         mismatch = max(pv, pa)
         self.last_mismatch = mismatch
         if self.phase != "relax" and self.decision is not None and mismatch < self.most_agreed[0]:
             self.most_agreed = (mismatch, self.decision)
-        if _DEBUG and self.zone.id == 0:
-            print(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
-                  f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}", file=sys.stderr)
+        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[zone agents] step {self.step} round {self.round} {self.phase}: spread V {pv:.2e} pu, "
+                  f"theta {pa:.2e} rad, rho {self.cons.rho:.0e}, dual {self.dual_residual:.2e}")
         if self.round == 1:  # the same messages in every zone
             self.admm_step = any(msg.payload["phase"] == "relax" for msg in got.values())
         if self.round == 1 and self.phase == "newton" and self.admm_step:
@@ -790,7 +690,7 @@ class ZoneAgent:
                     self.kind, self.integer_left = "pass", self.integer_left - 1
         elif self.phase == "curvature":
             theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
-            self.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.cons.rho)
+            self.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.cons.rho, self.coord)
             self.phase, self.phase_round, self.kind = "integer", 0, "pass"
             self.integer_left -= 1
         elif self.phase == "integer":
@@ -825,7 +725,7 @@ class ZoneAgent:
         if self.round >= s.max_rounds:
             self.last_mismatch = mismatch
             self._settle()
-            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch)
+            self._publish_decision(rounds=self.round, mismatch=self.last_mismatch, stop=StopReason.ROUND_CAP)
             return
         self.inbox.pop((self.step, self.round), None)
         self.round += 1
@@ -863,9 +763,9 @@ class ZoneAgent:
             z = self.newton_base[0]
             lam_vm, lam_va = self.newton_lam
             for b, (v, a) in self.mine.items():
-                lam_vm[b] += NEWTON_RHO * (v - z[b][0])
-                lam_va[b] += NEWTON_RHO * (a - z[b][1])
-            self.newton_base, self.damping, self.rejections = None, NEWTON_DAMPING[0], 0
+                lam_vm[b] += self.coord.newton_rho * (v - z[b][0])
+                lam_va[b] += self.coord.newton_rho * (a - z[b][1])
+            self.newton_base, self.damping, self.rejections = None, self.coord.newton_damping[0], 0
         elif settled:
             if self.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
                 self.fixed_candidates = self._fixed_candidates(got)
@@ -901,7 +801,7 @@ class ZoneAgent:
             theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
             self.q_integer = combined_curvature(
                 self.shared, self.shared_of,
-                {z: None if e is None else unsmoothed(e[0], NEWTON_RHO) for z, e in theirs.items()},
+                {z: None if e is None else unsmoothed(e[0], self.coord.newton_rho) for z, e in theirs.items()},
                 self.cons.rho)
             # the integer round expands the neighbours around the agreed point: the targets there,
             # and the multipliers that agree them (the neighbours' marginal values)
@@ -949,9 +849,10 @@ class ZoneAgent:
         elif self.most_agreed[1] is not None:
             self.decision = self.most_agreed[1]
 
-    def _publish_decision(self, rounds: int, mismatch: float, late: bool = False) -> None:
+    def _publish_decision(self, rounds: int, mismatch: float, stop: StopReason = StopReason.CONVERGED) -> None:
         """Publish this zone's decision: the best found so far, or (nothing safe) the previous steps held."""
         d = self.decision
+        late = stop == StopReason.DEADLINE
         m = self.model
         own = set(self.zone.buses)  # with overlap the model also holds the neighbours' devices
         banks = [b.bus for b in m._devices.banks if b.bus in own]
@@ -962,6 +863,7 @@ class ZoneAgent:
             steps = {b: int(self.inp.prev_steps[full_pos[b]]) for b in banks}
             svc = {b: float(self.inp.prev_svc_mvar[svc_pos[b]]) for b in svcs}
             setp, pfree, vm, status, obj = {}, {}, {}, "error", float("nan")
+            stop = StopReason.FALLBACK
         else:
             steps = {b: int(d.bank_steps[full_pos[b]]) for b in banks}
             lim = {sv.bus: (sv.min_mvar, sv.max_mvar) for sv in self.devices.svcs}
@@ -978,7 +880,7 @@ class ZoneAgent:
             "status": status, "objective": obj, "rounds": rounds,
             "mismatch": mismatch if np.isfinite(mismatch) else 1e9,
             "seconds": self.clock() - self.t0, "degraded": int(late or bool(self.silent)),
-            "silent": {z: 1 for z in sorted(self.silent)},
+            "silent": {z: 1 for z in sorted(self.silent)}, "settings": self.digest, "stop": str(stop),
         }
         self._send("decision", key(self.run, "zone", self.zone.id, "decision"), payload)
         self.decisions_sent += 1
@@ -1000,4 +902,4 @@ def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float =
             time.sleep(0.001)
 
 
-__all__ = ["ZoneAgent", "AgentSettings", "drive", "METHODS", "pyo"]
+__all__ = ["ZoneAgent", "drive", "region", "shared_buses"]

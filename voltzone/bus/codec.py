@@ -9,7 +9,8 @@ Payload fields by kind:
 * ``step``: ``p_mw``, ``q_mvar`` (per bus), ``prev_steps`` (per bank), ``prev_svc_mvar``,
   ``boundary_vm``, ``boundary_va`` (measured voltages, per bus id), ``deadline_s`` (the step's
   deadline, s), ``out_branches`` (ids of tripped branches), ``solver_time_limit_s`` ({zone: s},
-  overrides of the solver time limit).
+  overrides of the solver time limit), ``settings`` (the run's :class:`voltzone.settings.Settings`
+  as JSON text: every agent solves with exactly these).
 * ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
   steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
   steps have not changed); optional ``curvature`` (row-major Hessian of the zone's value function
@@ -18,7 +19,9 @@ Payload fields by kind:
   optimal value's gradient and value, Newton rounds).
 * ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
   ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``, ``degraded``
-  (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from).
+  (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from),
+  ``settings`` (the digest of the settings the decision was made with), ``stop`` (why the zone
+  stopped: a :class:`voltzone.control.status.StopReason`).
 * ``heartbeat`` (the round counter is in the header), ``stop``: empty.
 
 On the wire a record is its msgpack bytes followed by their CRC-32, so a corrupted message is
@@ -36,18 +39,20 @@ from typing import Any
 
 import msgpack
 
-VERSION = 1
+VERSION = 2
 KINDS = ("step", "boundary", "decision", "heartbeat", "stop")
 REJECTED: Counter[str] = Counter()
 """reason -> count of rejected messages in this process"""
 
 _PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "step": {"p_mw": list, "q_mvar": list, "prev_steps": list, "prev_svc_mvar": list, "boundary_vm": dict,
-             "boundary_va": dict, "deadline_s": (int, float), "out_branches": list, "solver_time_limit_s": dict},
+             "boundary_va": dict, "deadline_s": (int, float), "out_branches": list, "solver_time_limit_s": dict,
+             "settings": str},
     "boundary": {"vm": dict, "va": dict, "steps": dict, "residual": (int, float), "stable": int},
     "decision": {"bank_steps": dict, "svc_mvar": dict, "svc_setpoint_pu": dict, "p_free_mw": dict, "vm": dict,
                  "status": str, "objective": (int, float), "rounds": int, "mismatch": (int, float),
-                 "seconds": (int, float), "degraded": int, "silent": dict},
+                 "seconds": (int, float), "degraded": int, "silent": dict, "settings": str,
+                 "stop": str},
     "heartbeat": {},
     "stop": {},
 }

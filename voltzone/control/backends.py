@@ -13,6 +13,7 @@ loaded into the Pyomo model's variables.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
@@ -22,7 +23,6 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from enum import StrEnum
 
 import numpy as np
 import pyomo.environ as pyo
@@ -31,7 +31,10 @@ from scipy.sparse.linalg import splu
 
 from voltzone import interrupts
 from voltzone.control.options import SolverOptions
+from voltzone.control.status import Status
 from voltzone.errors import SolverError
+
+logger = logging.getLogger(__name__)
 
 WARM_IPOPT = {
     "ipopt.warm_start_init_point": "yes",
@@ -43,30 +46,9 @@ WARM_IPOPT = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
 }
 """Ipopt started from the primal-dual point of the model's last solve (its targets moved a little):
-on south_norway16's zones 4.2 iterations a solve against 14.7 from the barrier's default start"""
+a few iterations a solve instead of a cold barrier start"""
 
 _IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-
-RANDOM_POINT_RADIUS = 1.0
-"""largest coordinate of BONMIN's random starting points for the root re-solves (its default, 1e5,
-applies to the unbounded stability sensitivities and such starts failed after 3000 iterations each:
-the cold step of case118 took 107 s, of case30 31 s; with 1.0 it takes 12 s and 3 s, the same
-objective; south_norway16's cold step is unchanged)"""
-
-FEAS_TOL = 1e-4
-"""largest constraint, bound or integrality violation accepted in a returned point (polished afterwards)"""
-
-
-class Status(StrEnum):
-    OPTIMAL = "optimal"
-    INTERRUPTED = "interrupted"
-    """stopped by a limit, with a feasible incumbent"""
-    INFEASIBLE = "infeasible"
-    ERROR = "error"
-    """no usable solution (solver failure, or a limit hit before any incumbent)"""
-    NOT_OPTIMISED = "not-optimised"
-    """a controller that does not optimise (rule, none)"""
-
 
 @dataclass(frozen=True)
 class SolveResult:
@@ -229,7 +211,7 @@ class _NlSession:
                 # starts each ran ~9 s on case118 (8 s limit, 10 re-solves: 103 s); each Ipopt call
                 # gets a share of the limit, so the root phase fits in it
                 "bonmin.max_cpu_time": time_limit_s / (opts.num_resolve_at_root + 1),
-                "bonmin.max_random_point_radius": RANDOM_POINT_RADIUS,
+                "bonmin.max_random_point_radius": opts.random_point_radius,
                 "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
                 "bonmin.node_comparison": opts.node_comparison,
                 "bonmin.bb_log_level": 1,
@@ -355,9 +337,9 @@ def _casadi_solve(
     xs = np.asarray(out["x"]).ravel()
     relaxed = plugin == "ipopt" and not fixed  # Ipopt without held steps: the continuous relaxation
     worst = sess.violation(xs, lbx, ubx, integral=not relaxed)
-    feasible = worst <= FEAS_TOL
-    if os.environ.get("VOLTZONE_DEBUG"):
-        print(f"[{plugin}] {ret} violation {worst:.3g} in {seconds:.3f} s", file=sys.stderr)
+    feasible = worst <= opts.feas_tol
+    if logger.isEnabledFor(logging.DEBUG):
+        logger.debug(f"[{plugin}] {ret} violation {worst:.3g} in {seconds:.3f} s")
     if plugin == "bonmin":
         ok = ret == "SUCCESS"
         limited = ret in ("LIMIT_EXCEEDED", "USER_INTERRUPT")
@@ -381,8 +363,6 @@ def _casadi_solve(
         # casadi's f is the NL objective at xs; with integers rounded, evaluate it at the rounded point
         exact = relaxed or sum(sess.discrete) == len(fixed or ())  # nothing was rounded
         objective = float(out["f"]) if exact else float(pyo.value(model.objective))
-        if os.environ.get("VOLTZONE_CHECK_F"):
-            assert abs(objective - float(pyo.value(model.objective))) <= 1e-7 * max(1.0, abs(objective)), objective
     held_grad = held_curv = None
     if objective is not None and plugin == "ipopt" and fixed:
         pos = np.fromiter(fixed.keys(), dtype=int)
@@ -419,16 +399,8 @@ class _KktParts:
         return np.asarray(h).ravel(), np.asarray(j).ravel()
 
 
-DENSE_KKT_MAX = 300
-"""largest model (variables) whose KKT system :func:`envelope` assembles and solves dense; above, its
-triplets are picked out of H's and A's and solved by sparse LU.  Measured per solve, dense against
-sparse: south_norway16's zones (165 variables) 0.07 / 0.22 ms; case118's 4 zones (219, 355, 1095,
-1160) 0.16 / 0.38, 1.03 / 0.80, 2.09 / 1.32, 2.07 / 1.52 ms; its 2 zones (751, 904) 2.65 / 1.64 and
-7.21 / 1.88 ms"""
-
-
 def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tuple[int, int], free: np.ndarray,
-               rows_g: np.ndarray, tpos: list[int]) -> np.ndarray:
+               rows_g: np.ndarray, tpos: list[int], dense_max: int) -> np.ndarray:
     """Solve [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] = -[H_ft; A_t] (see :func:`envelope`): H the
     Hessian of the Lagrangian and A the active constraint rows ``rows_g`` (nonzeros ``h_val``, ``j_val``),
     f the ``free`` variables, t the targets ``tpos``.  Active rows without a free variable constrain
@@ -436,7 +408,7 @@ def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tu
     rows repeat each other."""
     nx, ng = shape
     reg = 1e-10
-    if nx <= DENSE_KKT_MAX:
+    if nx <= dense_max:
         hess = np.zeros((nx, nx))
         hess[parts.h_row, parts.h_col] = h_val
         jac = np.zeros((ng, nx))
@@ -523,8 +495,8 @@ def envelope(
     out, ret, _ = sess.ipopt(opts, time_limit_s, lbx, ubx, warm=True)
     seconds = time.perf_counter() - t1
     if ret not in _IPOPT_DONE:
-        if os.environ.get("VOLTZONE_DEBUG"):
-            print(f"[envelope] {ret}", file=sys.stderr)
+        if logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[envelope] {ret}")
         return None
     x = np.asarray(out["x"]).ravel()
     lam_g = np.asarray(out["lam_g"]).ravel()
@@ -546,12 +518,12 @@ def envelope(
     free = np.flatnonzero(~fixed)
     try:
         with np.errstate(all="raise"):
-            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos)
+            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos, opts.dense_kkt_max)
         if not np.all(np.isfinite(sol_f)):
             raise FloatingPointError("non-finite sensitivity")
     except (np.linalg.LinAlgError, RuntimeError, FloatingPointError) as exc:
-        if os.environ.get("VOLTZONE_DEBUG"):
-            print(f"[envelope] KKT: {exc}", file=sys.stderr)
+        if logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[envelope] KKT: {exc}")
         return None
     nf = len(free)
     n = len(tpos)

@@ -18,9 +18,10 @@ import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.control import formulation as F
-from voltzone.control.backends import SolveResult, Status, prepare_solvers, solve
+from voltzone.control.backends import SolveResult, prepare_solvers, solve
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.status import Status
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
 

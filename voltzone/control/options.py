@@ -41,6 +41,9 @@ class Weights:
     first_step_w_switch: float = 0.0
     """w_switch on the first step, where no previous decision exists"""
 
+    def __post_init__(self) -> None:
+        self.validate("settings")
+
     def validate(self, source: str = "--weights") -> Weights:
         for f in fields(self):
             v = getattr(self, f.name)
@@ -60,7 +63,7 @@ class Weights:
             if k in names and (isinstance(v, bool) or not isinstance(v, int | float)):
                 raise InputError(where, k, v, "must be a number")
         kwargs = {k: float(v) for k, v in raw.items() if k in names}
-        return cls(**kwargs).validate(f"{source}:objective_weights")
+        return _made(f"{source}:objective_weights", cls, **kwargs)
 
     def with_overrides(self, spec: str | Mapping[str, float] | None, source: str = "--weights") -> Weights:
         """Apply ``"w_loss=0,w_flat=0"`` (CLI) or a mapping (API)."""
@@ -82,7 +85,7 @@ class Weights:
         for k in items:
             if k not in names:
                 raise InputError(source, k, items[k], f"unknown weight (known: {', '.join(sorted(names))})")
-        return replace(self, **items).validate(source)
+        return _made(source, replace, self, **items)
 
 
 @dataclass(frozen=True)
@@ -100,10 +103,21 @@ class SolverOptions:
     """start every step from the previous step's solution"""
     extra: tuple[tuple[str, object], ...] = ()
     """further raw solver options, e.g. (("bonmin.variable_selection", "most-fractional"),)"""
+    feas_tol: float = 1e-4
+    """largest constraint, bound or integrality violation accepted in a returned point"""
+    random_point_radius: float = 1.0
+    """largest coordinate of BONMIN's random starting points for the root re-solves: its default (1e5)
+    reaches the unbounded stability sensitivities, and such starts fail after thousands of iterations"""
+    dense_kkt_max: int = 300
+    """largest model (variables) whose sensitivity (KKT) system is assembled and solved dense; above,
+    by sparse LU (bench/profile_step.py times both)"""
 
     SOLVERS = ("bonmin", "scip", "ipopt")
     MINLP_SOLVERS = ("bonmin", "scip")
     """the backends that decide integer steps (Ipopt solves only the continuous relaxation)"""
+
+    def __post_init__(self) -> None:
+        self.validate("settings")
 
     def validate(self, source: str = "--solver") -> SolverOptions:
         if self.solver not in self.SOLVERS:
@@ -116,6 +130,12 @@ class SolverOptions:
             raise InputError(source, "num_resolve_at_root", self.num_resolve_at_root, "must be >= 0")
         if self.node_comparison not in ("best-bound", "depth-first", "breadth-first", "dynamic", "best-guess"):
             raise InputError(source, "node_comparison", self.node_comparison, "unknown BONMIN node comparison")
+        for name in ("feas_tol", "random_point_radius"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < math.inf:
+                raise InputError(source, name, v, "must be a positive number")
+        if isinstance(self.dense_kkt_max, bool) or not isinstance(self.dense_kkt_max, int) or self.dense_kkt_max < 0:
+            raise InputError(source, "dense_kkt_max", self.dense_kkt_max, "must be a whole number >= 0")
         return self
 
     @classmethod
@@ -138,4 +158,14 @@ class SolverOptions:
                     raise InputError("case:termination", src, v, kind)
                 kwargs[dst] = v
         kwargs.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**kwargs).validate()
+        return _made("--solver", cls, **kwargs)
+
+
+def _made(source: str, make: Any, *args: Any, **kwargs: Any) -> Any:
+    """``make(*args, **kwargs)``, its InputError (a record checks itself when built) naming ``source``."""
+    try:
+        return make(*args, **kwargs)
+    except InputError as exc:
+        raise InputError(source, exc.field, exc.value, exc.reason) from None
+    except TypeError as exc:  # an unknown field
+        raise InputError(source, "fields", sorted(kwargs), str(exc)) from None

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from voltzone import interrupts
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
+from voltzone.agents.settings import METHODS as AGENT_METHODS
+from voltzone.agents.settings import AgentSettings
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
@@ -167,8 +168,7 @@ SUMMARY_ROWS = [
 def summary_table(columns: dict[str, dict]) -> str:
     """KPI rows, one column per run."""
     rows = kpi_rows(SUMMARY_ROWS, list(columns.values()))
-    statuses = [", ".join(f"{k} {v}" for k, v in s["statuses"].items()) for s in columns.values()]
-    rows.append(["statuses", *statuses])
+    rows.append(T.counts_row("statuses", "statuses", list(columns.values())))
     return format_table(["KPI", *columns], rows) + T.failure_note(columns.values())
 
 
@@ -287,10 +287,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cfg = _run_config(args, "centralized")
     prep = prepare(cfg)
     out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds, deployment)
-    zones = len(out["zoning"].zones) if out["zoning"] else args.zones
+    zones = len(out.zoning.zones) if out.zoning else args.zones
     print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {zones} zones:")
-    print(format_table(["KPI", *out["results"]], C.table(out))
-          + T.failure_note(res["summary"] for res in out["results"].values()))
+    print(out.table())
     if args.out:
         C.write(args.out, cfg, prep, out)
         print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json and figures")
@@ -305,9 +304,7 @@ def cmd_agents(args: argparse.Namespace) -> int:
 
     case = load_case(args.case)
     zoning = zoning_for(case, case_device_set(case, args.devices), args.zones)
-    cfg = AgentConfig(case=args.case, zones=args.zones, zone=-1, run=args.run, method=args.method,
-                      connect=tuple(args.endpoint or ()), max_rounds=args.max_rounds, devices=args.devices,
-                      weights=args.weights, free_q=args.free_q)
+    cfg = AgentConfig(connect=tuple(args.endpoint or ()), **_agent_fields(args))
     procs = launch(cfg, [z.id for z in zoning.zones])
     print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}",
           flush=True)
@@ -322,12 +319,26 @@ def cmd_agents(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     from voltzone.agents.process import AgentConfig, run_agent
 
-    return run_agent(AgentConfig(case=args.case, zones=args.zones, zone=args.zone, run=args.run, method=args.method,
-                                 connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
-                                 zenoh_config=args.zenoh_config, max_rounds=args.max_rounds, devices=args.devices,
-                                 weights=args.weights, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
-                                 heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout,
-                                 free_q=args.free_q, connect_timeout_s=args.connect_timeout))
+    fields = {**_agent_fields(args), "zone": args.zone}
+    return run_agent(AgentConfig(connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                                 zenoh_config=args.zenoh_config, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
+                                 connect_timeout_s=args.connect_timeout, **fields))
+
+
+def _agent_fields(args: argparse.Namespace) -> dict:
+    """The AgentConfig fields shared by ``agent`` and ``agents``; the settings file is read here, so a
+    bad one is refused before any agent starts."""
+    if args.settings:
+        from voltzone.settings import Settings
+
+        Settings.load(args.settings)
+    if args.heartbeat_timeout <= args.heartbeat:
+        raise InputError("--heartbeat-timeout", "heartbeat_timeout", args.heartbeat_timeout,
+                         f"must exceed --heartbeat {args.heartbeat:g}")
+    return {"case": args.case, "zones": args.zones, "zone": -1, "run": args.run, "settings": args.settings,
+            "method": args.method, "max_rounds": args.max_rounds, "heartbeat_s": args.heartbeat,
+            "heartbeat_timeout_s": args.heartbeat_timeout, "weights": args.weights, "devices": args.devices,
+            "no_svc": args.no_svc, "free_q": args.free_q}
 
 
 def _is_device_file(path: Path) -> bool:
@@ -402,8 +413,9 @@ def _supervise_config(args: argparse.Namespace, log: str) -> object:
         raise InputError("--deadline/--heartbeat", "timing", f"{args.deadline}/{args.heartbeat}/"
                          f"{args.heartbeat_timeout}", "need deadline > 0 and heartbeat timeout > heartbeat > 0")
     return SuperviseConfig(case=args.case, profile=args.profile, zones=args.zones, steps=args.steps,
-                           method=args.method, devices=args.devices, weights=args.weights, deadline_s=args.deadline,
-                           heartbeat_s=args.heartbeat, heartbeat_timeout_s=args.heartbeat_timeout, log=log,
+                           method=args.method, max_rounds=args.max_rounds, devices=args.devices,
+                           weights=args.weights, deadline_s=args.deadline, heartbeat_s=args.heartbeat,
+                           heartbeat_timeout_s=args.heartbeat_timeout, log=log,
                            progress=not args.quiet, deployment=_deployment(args))
 
 
@@ -449,15 +461,13 @@ def _add_supervise_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="heavy", help="load profile of the case")
     p.add_argument("--zones", type=_zones_arg, default="3", help="number of zones or a zones.json")
     p.add_argument("--steps", type=_positive(int, "--steps"), help="run only the first N steps (default: all)")
-    p.add_argument("--method", default="exchange", choices=["independent", "exchange"], help="coordination")
     p.add_argument("--devices", help="device set of the case or a device file")
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
     p.add_argument("--inject", help="comma-separated fault specs: " + "kill:ZONE@STEP, hang:ZONE@STEP, drop:RATE, "
                    "delay:MS, duplicate:RATE, reorder:RATE, corrupt:RATE, partition:ZONE@STEP-STEP, "
                    "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based)")
     p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
-    p.add_argument("--heartbeat", type=float, default=0.25, help="agent heartbeat period, s")
-    p.add_argument("--heartbeat-timeout", type=float, default=2.0, help="a zone silent this long is taken over, s")
+    _add_agent_settings(p, "a zone silent this long is taken over")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     _add_deployment_options(p)
 
@@ -479,12 +489,25 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zones", type=_zones_arg, default="3",
                    help="number of zones or a zones.json (the same as the orchestrator's)")
     p.add_argument("--run", required=True, help="run id shared with the orchestrator")
-    p.add_argument("--method", default="exchange", choices=["independent", "exchange"], help="coordination")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS,
-                   help="coordination rounds per step at most")
-    p.add_argument("--devices", help="device set of the case or a device file")
+    p.add_argument("--settings", help="a settings JSON file (as the orchestrator writes it); without one the "
+                   "case's weights and solver options and the options below; the orchestrator's step messages "
+                   "bring its settings either way")
+    _add_agent_settings(p)
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
+    p.add_argument("--devices", help="device set of the case or a device file")
+    p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
     p.add_argument("--free-q", action="store_true", help="generators free-Q within their limits")
+
+
+def _add_agent_settings(p: argparse.ArgumentParser, heartbeat_help: str = "a zone silent this long is skipped") -> None:
+    """The agent settings a command line sets; defaults are :class:`AgentSettings`'."""
+    p.add_argument("--method", default=AgentSettings.method, choices=AGENT_METHODS, help="coordination")
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,
+                   help="coordination rounds per step at most")
+    p.add_argument("--heartbeat", type=_positive(float, "--heartbeat"), default=AgentSettings.heartbeat_s,
+                   help="agent heartbeat period, s")
+    p.add_argument("--heartbeat-timeout", type=_positive(float, "--heartbeat-timeout"),
+                   default=AgentSettings.heartbeat_timeout_s, help=f"{heartbeat_help}, s")
 
 
 class _Help(argparse.HelpFormatter):
@@ -544,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated: centralized, independent, exchange, rule, relax-round, none")
     p.add_argument("--transport", default="inprocess", choices=["inprocess", "zenoh"],
                    help="zone agents in this process, or one process each over Zenoh")
-    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=DEFAULT_MAX_ROUNDS,
+    p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,
                    help="coordination rounds per step at most")
     p.add_argument("--out", help="write compare.json and, per method, steps.csv, summary.json and figures into "
                    f"this folder ({REPLACE_HELP})")
@@ -560,8 +583,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--zenoh-config", help="a full Zenoh JSON5 config (routers, TLS, authentication)")
-    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s")
-    p.add_argument("--heartbeat-timeout", type=float, default=10.0, help="a zone silent this long is skipped, s")
     p.add_argument("--connect-timeout", type=_positive(float, "--connect-timeout"), default=30.0,
                    help="say which endpoints cannot be reached after this long, s (the agent keeps trying)")
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")

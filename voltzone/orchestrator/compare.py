@@ -8,11 +8,11 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS, AgentSettings
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
@@ -20,7 +20,7 @@ from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
 from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, fill_run, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
-from voltzone.orchestrator.tables import kpi_rows
+from voltzone.orchestrator.tables import format_table, kpi_rows
 from voltzone.outputs import atomic_dir
 from voltzone.zones.model import Zoning, write_zones, zoning_for
 
@@ -43,32 +43,29 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
     if method not in DECENTRALIZED:
         yield make_controller(method, prep)
         return
+    settings = prep.settings(AgentSettings(method=method, max_rounds=max_rounds))
     if transport == "inprocess":
-        ctrl = in_process(net, prep.devices, prep.weights, prep.options, zoning, method,
-                          AgentSettings(method=method, max_rounds=max_rounds))
-        try:
+        with in_process(net, prep.devices, zoning, settings) as ctrl:
             yield ctrl
-        finally:
-            ctrl.close()
         return
-    AgentSettings(method=method, max_rounds=max_rounds)  # what the agents will refuse, refused here first
     deployment = deployment or Deployment()
     run, endpoints = deployment.resolve()
-    # the agents read this zoning from a file, so they hold exactly the orchestrator's zones
+    # the agents read the zoning and the settings from files, so they hold exactly the orchestrator's
     with tempfile.TemporaryDirectory(prefix="voltzone-zones-") as tmp:
-        zones_file = Path(tmp) / "zones.json"
+        zones_file, settings_file = Path(tmp) / "zones.json", Path(tmp) / "settings.json"
         write_zones(zoning, zones_file)
+        settings.write(settings_file)
         zt = ZenohTransport(ZenohSettings(listen=endpoints))
-        ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, method)
+        ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, settings)
         ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
         procs = []
         try:
             if deployment.external:
                 deployment.announce(run, endpoints, str(len(zoning.zones)))
             else:
-                procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run, method=method,
-                                           connect=endpoints, max_rounds=max_rounds, devices=cfg.devices,
-                                           weights=cfg.weights, free_q=cfg.free_q), [z.id for z in zoning.zones])
+                procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run,
+                                           settings=str(settings_file), connect=endpoints, devices=cfg.devices,
+                                           no_svc=cfg.no_svc, free_q=cfg.free_q), [z.id for z in zoning.zones])
             ctrl.wait_for_agents(deployment.wait_s, endpoints)
             yield ctrl
         finally:
@@ -83,15 +80,40 @@ def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg:
         return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
 
 
-def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str, transport: str = "inprocess",
-            max_rounds: int = DEFAULT_MAX_ROUNDS, deployment: Deployment | None = None) -> dict:
-    """Every method on the same steps; ``zones``: a number of zones or a zones.json."""
+@dataclass(frozen=True)
+class MethodResult:
+    """One method's run: its verified step records and their totals (the KPIs of ``summary.json``)."""
+
+    records: list[StepRecord]
+    summary: dict
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Every method on the same steps: the zoning the decentralized ones used, and each method's result."""
+
+    zoning: Zoning | None
+    results: dict[str, MethodResult]
+
+    def table(self) -> str:
+        """The KPI table as the command line prints it."""
+        summaries = [res.summary for res in self.results.values()]
+        rows = [*kpi_rows(ROWS, summaries), T.counts_row("coordination stopped", "stop_reasons", summaries)]
+        return format_table(["KPI", *self.results], rows) + T.failure_note(r.summary for r in self.results.values())
+
+
+def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str | Zoning,
+            transport: str = "inprocess", max_rounds: int = DEFAULT_MAX_ROUNDS,
+            deployment: Deployment | None = None) -> Comparison:
+    """Every method on the same steps; ``zones``: a number of zones, a zones.json or a zoning."""
     for m in methods:
         if m not in METHODS:
             raise InputError("--methods", "methods", m, f"known: {', '.join(METHODS)}")
     if transport not in ("inprocess", "zenoh"):
         raise InputError("--transport", "transport", transport, "inprocess or zenoh")
-    zoning = zoning_of(prep, zones) if any(m in DECENTRALIZED for m in methods) else None
+    zoning = None
+    if any(m in DECENTRALIZED for m in methods):
+        zoning = zones if isinstance(zones, Zoning) else zoning_of(prep, zones)
     results = {}
     for m in methods:
         t0 = time.perf_counter()
@@ -100,8 +122,8 @@ def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str
         summary["wall_seconds_per_step"] = (time.perf_counter() - t0) / len(records)
         summary["rounds_per_step"] = statistics.mean(r.extra.get("rounds", 0) for r in records)
         summary["messages_per_step"] = statistics.mean(r.extra.get("messages", 0) for r in records)
-        results[m] = {"records": records, "summary": summary}
-    return {"zoning": zoning, "results": results}
+        results[m] = MethodResult(records, summary)
+    return Comparison(zoning, results)
 
 
 ROWS = [
@@ -119,22 +141,18 @@ ROWS = [
 ]
 
 
-def table(out: dict) -> list[list[object]]:
-    return kpi_rows(ROWS, [res["summary"] for res in out["results"].values()])
-
-
-def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: dict) -> None:
+def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: Comparison) -> None:
     """``compare.json`` and, per method, a run folder (steps.csv, summary.json, figures), atomically."""
     with atomic_dir(out_dir, "compare") as tmp:
-        doc = {**meta(cfg, prep), "zoning": out["zoning"].to_json() if out["zoning"] else None, "methods": {}}
-        for m, res in out["results"].items():
+        doc = {**meta(cfg, prep), "zoning": out.zoning.to_json() if out.zoning else None, "methods": {}}
+        for m, res in out.results.items():
             steps = []
-            for r in res["records"]:
+            for r in res.records:
                 d = r.to_json()
                 d["rounds"] = r.extra.get("rounds", 0)
                 d["messages"] = r.extra.get("messages", 0)
                 steps.append(d)
-            doc["methods"][m] = {"steps": steps, "totals": dict(res["summary"])}
-            fill_run(tmp / m, replace(cfg, controller=m), prep, res["records"], res["summary"],
+            doc["methods"][m] = {"steps": steps, "totals": dict(res.summary)}
+            fill_run(tmp / m, replace(cfg, controller=m), prep, res.records, res.summary,
                      title=f"{prep.case.name} {prep.profile or ''} {m}")
         (tmp / "compare.json").write_text(json.dumps(doc, indent=1, default=float))

@@ -8,26 +8,28 @@ Zenoh) and assembles them into one decision for the plant.
 
 from __future__ import annotations
 
+import json
 import time
 import uuid
 from dataclasses import dataclass
 
 import numpy as np
 
-from voltzone.agents.zone_agent import AgentSettings, ZoneAgent, drive
+from voltzone.agents.zone_agent import ZoneAgent, drive
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
-from voltzone.control.backends import Status
 from voltzone.control.controllers import Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
-from voltzone.control.options import SolverOptions, Weights
 from voltzone.control.plant import plant_flow
+from voltzone.control.status import Status, StopReason
 from voltzone.errors import PowerFlowError, VoltzoneError
 from voltzone.grid.network import Network
+from voltzone.settings import Settings
 from voltzone.zones.model import Zoning
 
 _STATUS_ORDER = ["error", "infeasible", "interrupted", "optimal"]
+_STOPS = {str(r) for r in StopReason}
 
 
 @dataclass(frozen=True)
@@ -38,16 +40,16 @@ class FailSafe:
     """every step ends by then: zones without a decision are taken over by the rule controller"""
     heartbeat_timeout_s: float = 10.0
     """a zone whose heartbeat (or any message) is older than this is hung and taken over at once"""
-    converged_mismatch: float = 1e-3
-    """an ``exchange`` step whose boundary spread stays above this (pu / rad) did not converge: degraded"""
 
 
 class DecentralizedController:
     """``independent`` or ``exchange`` over a transport; ``agents`` given: in-process, driven here."""
 
     def __init__(self, net: Network, devices: DeviceSet, zoning: Zoning, transport: Transport, run: str,
-                 method: str, agents: list[ZoneAgent] | None = None, failsafe: FailSafe | None = None) -> None:
-        self.name = method
+                 settings: Settings, agents: list[ZoneAgent] | None = None, failsafe: FailSafe | None = None) -> None:
+        self.name = settings.agent.method
+        self.settings, self.digest = settings, settings.digest()
+        self._settings_text = json.dumps(settings.to_json(), separators=(",", ":"))
         self.base_net, self.net, self.devices, self.zoning = net, net, devices, zoning
         self.transport, self.run, self.agents = transport, run, agents
         self.failsafe = failsafe or FailSafe()
@@ -64,6 +66,7 @@ class DecentralizedController:
         self.time_limits: tuple[float, float] | None = None
         """(first step, other steps) solver time limits for every zone (s); None: each agent's own"""
         self.last_seen: dict[int, float] = {}
+        self.closed = False
 
     @property
     def rejected(self) -> int:
@@ -91,14 +94,18 @@ class DecentralizedController:
         banks = {b.bus: b for b in self.devices.banks if b.bus in zone}
         svcs = {s.bus: s for s in self.devices.svcs if s.bus in zone}
         p = m.payload
-        if set(p["bank_steps"]) != set(banks) or not set(p["svc_mvar"]) <= set(svcs):
+        if p["settings"] != self.digest:  # made with other settings than this run's
+            self.guard.rejected["settings"] += 1
             return False
-        if not all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
-                   for b, n in p["bank_steps"].items()):
-            return False
-        if not all(svcs[b].min_mvar - 1e-3 <= q <= svcs[b].max_mvar + 1e-3 for b, q in p["svc_mvar"].items()):
-            return False
-        return set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
+        ok = (set(p["bank_steps"]) == set(banks) and set(p["svc_mvar"]) <= set(svcs)
+              and all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
+                      for b, n in p["bank_steps"].items())
+              and all(svcs[b].min_mvar - 1e-3 <= q <= svcs[b].max_mvar + 1e-3 for b, q in p["svc_mvar"].items())
+              and set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
+              and p["stop"] in _STOPS)
+        if not ok:
+            self.guard.rejected["content"] += 1
+        return ok
 
     def _limits(self, step: int) -> dict[int, float]:
         limits: dict[int, float] = {}
@@ -125,7 +132,7 @@ class DecentralizedController:
             "boundary_vm": {int(b): float(v) for b, v in zip(ids, vm, strict=True)},
             "boundary_va": {int(b): float(a) for b, a in zip(ids, va, strict=True)},
             "deadline_s": self.failsafe.step_deadline_s, "out_branches": list(self.outages),
-            "solver_time_limit_s": self._limits(inp.step),
+            "solver_time_limit_s": self._limits(inp.step), "settings": self._settings_text,
         })
         self.transport.publish(key(self.run, "step"), encode(msg))
         got: dict[int, Message] = {}
@@ -157,7 +164,6 @@ class DecentralizedController:
                 if self._valid_decision(m):
                     got[m.sender] = m
                 else:  # a zone that answers out of range is taken over for this step, not waited for
-                    self.guard.rejected["content"] += 1
                     lost.add(m.sender)
             alive = self.alive.names()
             lost.update(z for z in zones - set(got) if self._lost(z, now, alive))
@@ -185,7 +191,7 @@ class DecentralizedController:
         svc_pos = {s.bus: k for k, s in enumerate(self.devices.svcs)}
         p_free: dict[int, float] = {}
         vm: dict[int, float] = {}
-        statuses, rounds, mismatch, degraded = [], 0, 0.0, False
+        statuses, rounds, mismatch, degraded, stops = [], 0, 0.0, False, []
         silent: set[int] = set()
         objectives = []
         for m in got.values():
@@ -204,12 +210,17 @@ class DecentralizedController:
             mismatch = max(mismatch, p["mismatch"])
             degraded |= bool(p["degraded"])
             silent |= set(p["silent"])
+            stops.append(StopReason(p["stop"]))
         missing = sorted({z.id for z in self.zoning.zones} - set(got))
         if missing:  # fail-safe: the local rule controller takes over the silent zones' banks
             degraded = True
             steps = self._rule_takeover(inp, steps, setp, missing, bank_pos, measured_vm)
             statuses += ["interrupted"] * len(missing)
-        unconverged = self.name == "exchange" and mismatch > self.failsafe.converged_mismatch
+            stops.append(StopReason.TAKEOVER)
+        stop = StopReason.worst(stops)
+        # stopped before the copies agreed (out of rounds or time) and they still differ
+        tol = max(self.settings.agent.tol_vm_pu, self.settings.agent.tol_va_rad)
+        unconverged = self.name == "exchange" and stop in (StopReason.ROUND_CAP, StopReason.DEADLINE) and mismatch > tol
         free = {b.id for b, f in zip(self.net.buses, self.net.free_p_mask, strict=True) if f}
         free.discard(self.net.buses[self.net.ref_index].id)
         if not free <= set(p_free):
@@ -229,7 +240,7 @@ class DecentralizedController:
             + (f", zones {missing} taken over by the rule controller" if missing else ""),
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
-                   "unconverged": unconverged, "safety": safety,
+                   "unconverged": unconverged, "safety": safety, "stop_reason": str(stop),
                    "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
                    "silent_zones": sorted(silent), "rejected": self.rejected},
         )
@@ -319,29 +330,34 @@ class DecentralizedController:
                                 f"orchestrator{where} within {timeout_s:g} s")
 
     def close(self) -> None:
-        """Tell the agents to stop, then release the subscriptions."""
+        """Tell the agents to stop (in-process ones are stopped here), then release the subscriptions."""
+        if self.closed:
+            return
+        self.closed = True
         self.seq += 1
         self.transport.publish(key(self.run, "step"), encode(Message("stop", self.run, -1, 0, ORCHESTRATOR, self.seq,
                                                                      {})))
+        for agent in self.agents or ():
+            agent.stop()
         self.sub_dec.close()
         self.sub_bnd.close()
         self.sub_hb.close()
         self.alive.close()
 
+    def __enter__(self) -> DecentralizedController:
+        return self
 
-def in_process(net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions, zoning: Zoning,
-               method: str, settings: AgentSettings | None = None,
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def in_process(net: Network, devices: DeviceSet, zoning: Zoning, settings: Settings,
                failsafe: FailSafe | None = None) -> DecentralizedController:
-    """Agents and orchestrator in this process on the in-process transport (tests, quick runs)."""
-    if method not in ("independent", "exchange"):
-        raise VoltzoneError(f"unknown decentralized method {method!r}")
+    """Agents and orchestrator in this process on the in-process transport, ``settings.agent.method``
+    deciding; use it as a context manager (or call ``close()``): that stops the agents."""
     run = uuid.uuid4().hex[:8]
     hub = InProcessHub()
-    settings = settings or AgentSettings(method=method)
-    if settings.method != method:
-        raise VoltzoneError("settings.method differs from method")
-    agents = [ZoneAgent(net, devices, weights, options, zoning, z.id, InProcessTransport(hub), run, settings)
-              for z in zoning.zones]
+    agents = [ZoneAgent(net, devices, settings, zoning, z.id, InProcessTransport(hub), run) for z in zoning.zones]
     for a in agents:
         a.start()
-    return DecentralizedController(net, devices, zoning, InProcessTransport(hub), run, method, agents, failsafe)
+    return DecentralizedController(net, devices, zoning, InProcessTransport(hub), run, settings, agents, failsafe)

@@ -59,7 +59,8 @@ def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[d
     pids = Path(cfg.log).with_suffix(".pids")
     argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "supervise", "--case", cfg.case, "--zones", cfg.zones,
             "--method", cfg.method, "--log", cfg.log, "--pids-file", str(pids), "--deadline", str(cfg.deadline_s),
-            "--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s), "--quiet"]
+            "--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s),
+            "--max-rounds", str(cfg.max_rounds), "--quiet"]
     if cfg.profile:
         argv += ["--profile", cfg.profile]
     if cfg.steps:

@@ -44,6 +44,7 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
     ids = [b.id for b in net.buses]
     viol = dict.fromkeys(VIOLATION_THRESHOLDS_KV, 0)
     statuses = dict.fromkeys(STATUSES, 0)
+    stops: dict[str, int] = {}
     costs = dict.fromkeys(COST_LEVELS, 0)
     max_cap = max_reac = both = optimizations = plant_failures = 0
     per_sim: dict[str, list[float]] = {k: [] for k in (
@@ -58,6 +59,8 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
         for r in c["records"]:
             optimizations += 1
             statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+            if r.get("stop_reason"):
+                stops[r["stop_reason"]] = stops.get(r["stop_reason"], 0) + 1
             steps = {int(b): int(n) for b, n in r["bank_steps"].items()}
             pos = [n for n in steps.values() if n > 0]
             neg = [-n for n in steps.values() if n < 0]
@@ -111,6 +114,7 @@ def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
         "both_coupled": both,
         "both_coupled_rate": both / optimizations if optimizations else 0.0,
         "statuses": {k: v for k, v in statuses.items() if v or k in STATUSES[:3]},
+        "stop_reasons": stops,
         "cost_levels": costs,
         "per_simulation": per_sim,
         "largest_capacitors_per_bus": {str(b): n for b, n in sorted(largest_cap_bus.items())},
@@ -248,7 +252,9 @@ def write_report(out: str | Path, net: Network, weights: Weights, results: dict[
     ]
     for m, k in kpis.items():
         lines += [f"## {m}", "", key_table(k), "", "Status of the optimizations: "
-                  + ", ".join(f"{s} {n}" for s, n in k["statuses"].items()) + ".", "",
+                  + ", ".join(f"{s} {n}" for s, n in k["statuses"].items()) + "."
+                  + ("  The zone agents stopped: " + ", ".join(f"{s} {n}" for s, n in k["stop_reasons"].items())
+                     + "." if k["stop_reasons"] else ""), "",
                   "Cost levels (study objective at the plant; no < w_switch <= low < w_svc <= medium < "
                   "10 w_svc <= high): " + ", ".join(f"{s} {n}" for s, n in k["cost_levels"].items()) + ".", ""]
         if k["errors"]:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voltzone.agents.settings import AgentSettings
 from voltzone.control.controllers import (
     Controller,
     NoneController,
@@ -28,6 +29,7 @@ from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.outputs import atomic_dir
+from voltzone.settings import Settings
 
 CONTROLLERS = ("centralized", "rule", "relax-round", "none")
 
@@ -68,6 +70,12 @@ class Prepared:
     stability_limit: float | None = DEFAULT_STABILITY_LIMIT
     profile: str | None = None
     """the profile the injections come from (resolved: a case's default where "heavy" is absent)"""
+    config: RunConfig | None = None
+    """what it was prepared from (agent processes load the same case, devices and options)"""
+
+    def settings(self, agent: AgentSettings | None = None) -> Settings:
+        """This run's settings, with ``agent`` for its zone agents."""
+        return Settings(self.weights, self.options, agent or AgentSettings(), self.stability_limit)
 
 
 def prepare(cfg: RunConfig) -> Prepared:
@@ -101,7 +109,7 @@ def prepare(cfg: RunConfig) -> Prepared:
     injections = [case.injections(profile, k) for k in range(cfg.start - 1, cfg.start - 1 + steps)]
     if cfg.stability_limit is not None and not cfg.stability_limit > 0:
         raise InputError("--stability-limit", "stability_limit", cfg.stability_limit, "must be positive (or 'off')")
-    return Prepared(case, devices, weights, options, injections, cfg.stability_limit, profile)
+    return Prepared(case, devices, weights, options, injections, cfg.stability_limit, profile, cfg)
 
 
 def make_controller(kind: str, prep: Prepared) -> Controller:

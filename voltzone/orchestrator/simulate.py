@@ -9,12 +9,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from voltzone.control.backends import Status
 from voltzone.control.controllers import Controller, Decision, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.formulation import study_objective
 from voltzone.control.options import Weights
 from voltzone.control.plant import plant_flow, verify
+from voltzone.control.status import Status
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network
 
@@ -50,6 +50,8 @@ class StepRecord:
     message: str = ""
     grid_objective: float | None = None
     """the whole objective evaluated at the plant's state: comparable across controllers"""
+    stop_reason: str | None = None
+    """why the zone agents stopped (a :class:`~voltzone.control.status.StopReason`); None: one controller"""
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -121,7 +123,7 @@ def record_step(
             svc_mvar=dict(zip(svcs, decision.svc_mvar.tolist(), strict=True)),
             plant_v_kv={}, max_violation_kv=float("inf"), losses_mw=None, max_opt_plant_dv_pu=None,
             max_svc_dev_mvar=None, plant_ok=False, message=f"{decision.message}; plant: {exc}".strip("; "),
-            extra=extra,
+            stop_reason=extra.get("stop_reason"), extra=extra,
         )
     pf = plant.pf
     dv = None
@@ -153,6 +155,7 @@ def record_step(
         plant_ok=True,
         message=decision.message,
         grid_objective=whole,
+        stop_reason=(decision.extra or {}).get("stop_reason"),
         extra=dict(decision.extra or {}),
     )
 
@@ -226,8 +229,11 @@ def totals(records: Sequence[StepRecord]) -> dict:
     collapsed step out would make a collapsing run look cheapest."""
     ok = [r for r in records if r.plant_ok]
     statuses: dict[str, int] = {}
+    stops: dict[str, int] = {}
     for r in records:
         statuses[r.status] = statuses.get(r.status, 0) + 1
+        if r.stop_reason is not None:
+            stops[r.stop_reason] = stops.get(r.stop_reason, 0) + 1
     seconds = [r.seconds + r.overhead_seconds for r in records]
     whole = len(ok) == len(records)  # a sum over the plant's steps means nothing once one has collapsed
     objs = [r.objective for r in records]
@@ -249,6 +255,7 @@ def totals(records: Sequence[StepRecord]) -> dict:
         "solver_seconds": float(sum(r.seconds for r in records)),
         "overhead_seconds": float(sum(r.overhead_seconds for r in records)),
         "statuses": statuses,
+        "stop_reasons": stops,
     }
     return out
 

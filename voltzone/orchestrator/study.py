@@ -24,7 +24,7 @@ from multiprocessing import active_children, get_context
 from pathlib import Path
 
 from voltzone import interrupts
-from voltzone.agents.zone_agent import DEFAULT_MAX_ROUNDS
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.scenarios import MonteCarloRules, scenario
 from voltzone.orchestrator.runs import Prepared, RunConfig, prepare

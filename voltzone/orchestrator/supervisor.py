@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
+from voltzone.agents.settings import AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
 from voltzone.control.controllers import Decision, OptimalController, StepInput
 from voltzone.errors import InputError
@@ -119,13 +120,14 @@ class SuperviseConfig:
     profile: str | None = "heavy"
     zones: str = "3"
     steps: int | None = None
-    method: str = "exchange"
+    method: str = AgentSettings.method
+    max_rounds: int = AgentSettings.max_rounds
     devices: str | None = None
     weights: str | None = None
     deadline_s: float = 60.0
     """every step ends by then (s)"""
-    heartbeat_s: float = 0.25
-    heartbeat_timeout_s: float = 2.0
+    heartbeat_s: float = AgentSettings.heartbeat_s
+    heartbeat_timeout_s: float = AgentSettings.heartbeat_timeout_s
     log: str = "out/decisions.jsonl"
     pids_file: str | None = None
     """where the agents' process ids are written (for whoever must clean up after a killed orchestrator)"""
@@ -180,12 +182,15 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
     if external and (faults or cfg.pids_file):
         raise InputError("--agents", "agents", "external", "faults and --pids-file need the agents launched here")
     run, endpoints = cfg.deployment.resolve()
+    settings = prep.settings(AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds, heartbeat_s=cfg.heartbeat_s,
+                                           heartbeat_timeout_s=cfg.heartbeat_timeout_s))
     with tempfile.TemporaryDirectory(prefix="voltzone-cuts-") as cuts:
+        settings.write(Path(cuts) / "settings.json")
         transport = ZenohTransport(ZenohSettings(listen=endpoints))
         agents = _Agents(AgentConfig(
-            case=cfg.case, zones=cfg.zones, zone=-1, run=run, method=cfg.method, connect=endpoints,
-            devices=cfg.devices, weights=cfg.weights, net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()),
-            cut_dir=cuts, heartbeat_s=cfg.heartbeat_s, heartbeat_timeout_s=cfg.heartbeat_timeout_s))
+            case=cfg.case, zones=cfg.zones, zone=-1, run=run, settings=str(Path(cuts) / "settings.json"),
+            connect=endpoints, devices=cfg.devices,
+            net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()), cut_dir=cuts))
         ctrl = None
         try:
             if external:
@@ -194,7 +199,7 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
                 for z in zone_ids:
                     agents.start(z)
                 agents.write_pids(cfg.pids_file)
-            ctrl = DecentralizedController(case.network, devices, zoning, transport, run, cfg.method,
+            ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
             ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints)
             prev, prev_svc, prev_set, outages = _state(log, prep)

@@ -41,6 +41,11 @@ def kpi_rows(spec: Sequence[tuple[str, str, str]], columns: Sequence[dict]) -> l
     return rows
 
 
+def counts_row(label: str, key: str, columns: Sequence[dict]) -> list[object]:
+    """A row of ``{name: count}`` maps ("converged 11, round-cap 1"; "-" where empty)."""
+    return [label, *(", ".join(f"{k} {v}" for k, v in (s.get(key) or {}).items()) or "-" for s in columns)]
+
+
 def bus_ranges(ids: Sequence[int]) -> str:
     """Bus ids as runs, every id shown: ``1-8 12 15-20``."""
     out: list[str] = []

@@ -1,0 +1,149 @@
+"""How a zone agent solves and agrees: every tuning constant of the agents, validated, in one record.
+
+:class:`AgentSettings` is one part of :class:`voltzone.settings.Settings`, the object every agent
+of a run receives whole (in process, or as JSON over Zenoh).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from voltzone.agents.coordination import Coordination
+from voltzone.errors import InputError
+
+METHODS = ("independent", "exchange")
+COUPLINGS = ("curvature", "penalty")
+POLISHES = ("newton", "admm")
+PASSES = ("local", "minlp")
+CANDIDATES = ("held", "rounded")
+DEFAULT_MAX_ROUNDS = 600
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    method: str = "exchange"
+    tol_vm_pu: float = 1e-4
+    tol_va_rad: float = 1e-4
+    max_rounds: int = DEFAULT_MAX_ROUNDS
+    relax_rounds: int = 300
+    """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
+    relax_tol: float = 1e-4
+    """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
+    integer_rounds: int = 1
+    """rounds in which the zonal MINLP decides the steps; afterwards they are frozen"""
+    integer_envelope: bool = True
+    """an integer round after agreed Newton rounds also solves the zone pulled to their agreed targets
+    with the steps it just decided and sends that envelope, so it is the first Newton round of the
+    pass (the Newton rounds start there instead of at the mean of the integer round's copies): one
+    round and one sync less a pass (``newton`` polish only)"""
+    integer_passes: int = 3
+    """times the zones decide their steps: after the first pass agrees, each zone decides again
+    against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
+    candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
+    warm_passes: str = "local"
+    """how the integer passes of a warm step decide: ``local`` (steepest descent over one-step moves of
+    single banks, :func:`~voltzone.control.controllers.local_search`, pass 1 from the relaxed steps
+    rounded, later passes from the last pass's steps: faster, rarely a little dearer) or ``minlp``
+    (the zonal MINLP each pass).  The ``scip`` solver (it proves its zonal
+    optimum) always runs the MINLP"""
+    cold_passes: str = "local"
+    """the same for a step that started with ADMM (a zone's model was cold: the first step, a restarted
+    agent, a rebuilt model), whose switching is free on the first step (bench/decentralized.py
+    compares the two)"""
+    candidate_rounds: int = 30
+    """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
+    candidate_margin: float = 0.01
+    """a candidate is dropped once the Newton model expects its summed objective more than this share
+    above the cheapest agreed one (the model's expectation after one round is close to the agreed value)"""
+    candidates: tuple[str, ...] = ("held", "rounded")
+    """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
+    its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
+    upper bounds (``newton`` polish only)"""
+    round_timeout_s: float = 30.0
+    """how long to wait for the other zones' messages of a round before going on with what arrived"""
+    alpha: float = 1.6
+    """over-relaxation of the consensus update (1: plain ADMM; Boyd et al. 2011 suggest 1.5-1.8)"""
+    overlap: int = 0
+    """rings of neighbouring buses a zone models with their power balance and devices (0: none)"""
+    integer_rho: float | None = None
+    """consensus penalty during the integer rounds (None: the current one; ``penalty`` coupling only)"""
+    switch_envelope: bool = False
+    """zone models write the switching cost as its convex envelope over the integers (the same cost
+    at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
+    relax: str = "newton"
+    """how the relaxed phase (bank steps continuous) agrees: ``admm`` or ``newton`` (the Newton rounds
+    of the polish; the curvature then comes with them).  A cold model (its first step, restarted, or
+    rebuilt after an outage) starts with ADMM, and then every zone does (from round 2): from the
+    measured state Newton did not converge"""
+    polish: str = "newton"
+    """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
+    gradient and Hessian of its optimal value in the common targets; all take the same Newton
+    step) or ``admm`` (the consensus rounds of the relaxed phase)"""
+    newton_tol: float = 1e-5
+    """largest Newton step (pu or rad) at which the Newton rounds may stop"""
+    newton_decrease_tol: float = 1e-4
+    """the Newton rounds of a pass or candidate may also stop where their model expects the summed
+    objective to fall by less than this (objective units) at its minimum: a tenth of the centralized
+    solver's absolute gap, as their values decide between candidates"""
+    relaxed_decrease_tol: float = 1e-3
+    """the same for the relaxed Newton rounds, whose value only bounds the passes (the model's expected
+    minimum is taken as that bound) and whose point seeds the integer round: the centralized absolute
+    gap"""
+    integer_coupling: str = "curvature"
+    """what a zone's integer round sees of its neighbours: ``curvature`` (their value functions' Hessians
+    in the shared voltages, exchanged in one extra round) or ``penalty`` (the ADMM penalty rho)"""
+    heartbeat_s: float = 0.5
+    """period of the application heartbeat (s)"""
+    resend_s: float = 0.05
+    """while waiting for the other zones' messages of a round, the zone's own is repeated this often (s)"""
+    heartbeat_timeout_s: float = 10.0
+    """a zone not heard from for this long is silent for the rest of the step (s)"""
+    decision_repeats: int = 3
+    """times the decision is repeated (one per heartbeat) until the next step"""
+    deadline_share: float = 0.8
+    """share of the step's deadline by which the agent publishes its decision, converged or not"""
+    coordination: Coordination = Coordination()
+    """the constants of the coordination maths (penalties, trust region, damping)"""
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self, source: str = "settings") -> None:
+        """Refuse what cannot run, naming the field (InputError); ``max_rounds`` as ``--max-rounds``."""
+        for name, known in (("method", METHODS), ("relax", POLISHES), ("polish", POLISHES),
+                            ("warm_passes", PASSES), ("cold_passes", PASSES), ("integer_coupling", COUPLINGS)):
+            if getattr(self, name) not in known:
+                raise InputError(source, name, getattr(self, name), f"known: {', '.join(known)}")
+        if not isinstance(self.candidates, tuple) or set(self.candidates) - set(CANDIDATES):
+            raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
+        for name in ("max_rounds", "relax_rounds", "integer_rounds", "integer_passes", "candidate_rounds",
+                     "decision_repeats"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "decision_repeats" else 1):
+                raise InputError(source, name, v, "must be a whole number >= 1")
+        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "newton_decrease_tol",
+                     "relaxed_decrease_tol", "round_timeout_s", "heartbeat_s", "resend_s", "heartbeat_timeout_s",
+                     "candidate_margin", "alpha"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
+                raise InputError(source, name, v, "must be a positive number")
+        if not 0 < self.deadline_share <= 1:
+            raise InputError(source, "deadline_share", self.deadline_share, "must be in (0, 1]")
+        if not 0 < self.alpha < 2:
+            raise InputError(source, "alpha", self.alpha, "over-relaxation needs 0 < alpha < 2")
+        if self.heartbeat_timeout_s <= self.heartbeat_s:
+            raise InputError(source, "heartbeat_timeout_s", self.heartbeat_timeout_s,
+                             f"must exceed heartbeat_s={self.heartbeat_s:g}")
+        if isinstance(self.overlap, bool) or not isinstance(self.overlap, int) or self.overlap < 0:
+            raise InputError(source, "overlap", self.overlap, "must be a whole number >= 0")
+        if self.integer_rho is not None and not self.integer_rho > 0:
+            raise InputError(source, "integer_rho", self.integer_rho, "must be positive (or null)")
+        self.coordination.check(source)
+        if self.max_rounds < self.integer_rounds + 4:
+            raise InputError("--max-rounds", "max_rounds", self.max_rounds, f"needs at least {self.integer_rounds + 4} "
+                             "(a relaxed, the curvature, the integer and two polishing rounds)")
+
+    @property
+    def relax_limit(self) -> int:
+        """Relaxed rounds allowed: ``relax_rounds``, but at most half of ``max_rounds``."""
+        return max(1, min(self.relax_rounds, self.max_rounds // 2))
