@@ -107,3 +107,27 @@ def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypat
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
                 proc.wait(30)
+
+
+def python_blocks(path: Path) -> list[str]:
+    """The ```python blocks of a Markdown file."""
+    return re.findall(r"^```python\n(.*?)^```", path.read_text(encoding="utf-8"), flags=re.S | re.M)
+
+
+@pytest.mark.timeout(300)
+def test_the_readme_api_example_runs_as_written(tmp_path, monkeypatch, capsys):
+    blocks = python_blocks(ROOT / "README.md")
+    assert blocks, "README.md has no python example"
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - the project's own documentation
+    out = capsys.readouterr().out
+    assert "objective at the plant" in out and "exchange" in out
+    records = scope["records"]
+    assert len(records) == 2 and all(r.plant_ok and r.stop_reason == "converged" for r in records)
+    result = scope["result"]
+    assert set(result.results) == {"centralized", "exchange"}
+    assert all(len(m.records) == 2 for m in result.results.values())
+    # the agents of the with block were stopped when it ended
+    assert all(a._beating.is_set() for a in scope["ctrl"].agents)

@@ -10,7 +10,7 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-_API = {"Problem", "problem", "zones", "controller", "decentralized", "simulate", "compare", "Comparison",
+_API = {"Problem", "problem", "partition", "controller", "decentralized", "simulate", "compare", "Comparison",
         "StepRecord", "METHODS"}
 _SETTINGS = {"Settings", "AgentSettings"}
 

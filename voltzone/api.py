@@ -2,7 +2,7 @@
 
     import voltzone as vz
     problem = vz.problem("case118", start=12, steps=2)
-    zoning = vz.zones(problem, 3)
+    zoning = vz.partition(problem, 3)
     result = vz.compare(problem, ["centralized", "exchange"], zoning)
     print(result.table())
 
@@ -41,7 +41,7 @@ def problem(case: str = "south_norway16", profile: str | None = None, start: int
     return prepare(cfg)
 
 
-def zones(p: Problem, k: int | str = 3, max_share: float = 0.6) -> Zoning:
+def partition(p: Problem, k: int | str = 3, max_share: float = 0.6) -> Zoning:
     """Partition the grid into ``k`` weakly coupled zones ("auto": the partitioner picks k), or load a
     zones.json; the same zoning every agent computes."""
     return zoning_for(p.case, p.devices, str(k), max_share)
@@ -72,5 +72,5 @@ def compare(p: Problem, methods: Sequence[str], zoning: Zoning | int = 3, transp
 
 METHODS = (*CONTROLLERS, "independent", "exchange")
 
-__all__ = ["Problem", "problem", "zones", "controller", "decentralized", "simulate", "compare", "Comparison",
+__all__ = ["Problem", "problem", "partition", "controller", "decentralized", "simulate", "compare", "Comparison",
            "StepRecord", "METHODS"]

@@ -162,12 +162,12 @@ class UnreachedWarning:
 
 IDLE_WAIT_S = 0.02
 """longest an idle agent waits for a message before it looks at its deadlines again (s); a message
-wakes it at once (a 2 ms sleep before: up to 2 ms of every round, and the polling took CPU)"""
+wakes it at once (polling with short sleeps cost part of every round and CPU)"""
 
 SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """set to 1 in the agents :func:`launch` starts, unless already set: agents launched together share one
-machine, and OpenBLAS threads (numpy's, and the one casadi's MUMPS uses) that wait by spinning took
-the cores from the other agents (case118, 4 agents on 2 cores: a warm step 3.3 s -> 1.6 s)"""
+machine, and OpenBLAS threads (numpy's, and the one casadi's MUMPS uses) that wait by spinning take
+the cores from the other agents"""
 
 
 def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:

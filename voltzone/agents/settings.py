@@ -121,8 +121,11 @@ class AgentSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "decision_repeats" else 1):
                 raise InputError(source, name, v, "must be a whole number >= 1")
-        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "newton_decrease_tol",
-                     "relaxed_decrease_tol", "round_timeout_s", "heartbeat_s", "resend_s", "heartbeat_timeout_s",
+        for name in ("newton_decrease_tol", "relaxed_decrease_tol"):  # 0: that test is off
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < float("inf"):
+                raise InputError(source, name, v, "must be a number >= 0")
+        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s", "resend_s", "heartbeat_timeout_s",
                      "candidate_margin", "alpha"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):

@@ -3,8 +3,9 @@
 Lifecycle hooks are kept apart from the maths: :meth:`ZoneAgent.start` (subscribe, declare the
 liveliness token), :meth:`ZoneAgent.poll` (take in messages and advance: solve a round, publish,
 wait for the other zones' round), :meth:`ZoneAgent.converged`, :meth:`ZoneAgent.stop`.  The
-transport and the clock are injected, so tests drive several agents in one process
-deterministically (:func:`drive`), and ``voltzone agent`` runs one per process over Zenoh.
+transport and the clock (every time the agent reads) are injected and the heartbeat thread is
+optional, so tests drive several agents in one process deterministically (:func:`drive`), and
+``voltzone agent`` runs one per process over Zenoh.
 
 Methods: ``independent`` (the study's scheme: boundary voltages held at the values measured at
 the start of the step, one solve) and ``exchange`` (:mod:`voltzone.agents.coordination`,
@@ -148,18 +149,23 @@ class ZoneAgent:
         return self.guard.total
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self, heartbeat: bool = True) -> None:
+        """Subscribe, declare the liveliness token and (``heartbeat``) start the heartbeat thread; without
+        it nothing runs beside :meth:`poll` (a test drives the agent alone, its clock its own)."""
         self.sub_step = self.transport.subscribe(key(self.run, "step"))
         self.sub_bnd = self.transport.subscribe(key(self.run, "zone", "*", "boundary"))
         self.sub_hb = self.transport.subscribe(key(self.run, "zone", "*", "heartbeat"))
         self.transport.declare_alive(f"zone{self.zone.id}", self.run)
         self.alive = self.transport.watch_alive(self.run)
-        self._beater = threading.Thread(target=self._beat, name=f"zone{self.zone.id}-heartbeat", daemon=True)
-        self._beater.start()
+        self._beater = None
+        if heartbeat:
+            self._beater = threading.Thread(target=self._beat, name=f"zone{self.zone.id}-heartbeat", daemon=True)
+            self._beater.start()
 
     def stop(self) -> None:
         self._beating.set()
-        self._beater.join(5.0)
+        if self._beater is not None:
+            self._beater.join(5.0)
         self.sub_step.close()
         self.sub_bnd.close()
         self.sub_hb.close()
@@ -202,7 +208,7 @@ class ZoneAgent:
         tick = min(self.settings.heartbeat_s, self.settings.resend_s)
         next_beat = 0.0
         while not self._beating.wait(tick):
-            now = time.monotonic()
+            now = self.clock()
             if now >= next_beat:
                 self._send("heartbeat", key(self.run, "zone", self.zone.id, "heartbeat"), {})
                 next_beat = now + self.settings.heartbeat_s
@@ -226,13 +232,13 @@ class ZoneAgent:
 
     def _fresh(self) -> set[int]:
         """Zones heard from (any message or heartbeat) within the heartbeat timeout."""
-        now = time.monotonic()
+        now = self.clock()
         return {z for z, t in self.heard.items() if now - t <= self.settings.heartbeat_timeout_s}
 
     def poll(self) -> bool:
         """Take in messages and advance as far as possible; True if anything happened."""
         acted = False
-        now = time.monotonic()
+        now = self.clock()
         for msg in self._drain(self.sub_hb):
             self.heard[msg.sender] = now
         for msg in self._drain(self.sub_step):
@@ -305,7 +311,7 @@ class ZoneAgent:
             return
         with self._lock:
             self._resend_left = 0
-        now = time.monotonic()
+        now = self.clock()
         for z in self.zone_ids:  # every zone gets a fresh allowance at a new step
             self.heard[z] = max(self.heard.get(z, now), now)
         self.step = msg.step
@@ -378,7 +384,7 @@ class ZoneAgent:
     def _limit(self) -> float:
         """Solver time limit of a round: this step's limit, or near the step's deadline the largest
         halving of it that ends before the deadline (s).  Halvings keep the distinct limits, and so the
-        solvers built for them (one per limit, 0.3 s each for a 35-bus zone), few."""
+        solvers built for them (one per limit, each costly to build), few."""
         left, limit = self.deadline - self.clock(), self.time_limit
         while limit > left and limit > 0.01:
             limit /= 2.0
@@ -411,9 +417,8 @@ class ZoneAgent:
             if passes == "local" and self.options.solver == "bonmin":
                 # descend from the relaxed steps rounded (pass 1) or the last pass's steps
                 start = self.controller._rounded() if self.frozen is None else self.frozen
-                # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`): the
-                # zone's own relaxation, one NLP of each pass, never changed a decision of the heavy
-                # day or of case118; a cold step's descents stop on it (case118: 34 rounds without it)
+                # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`), a
+                # cold step's descents on the zone's own relaxation (one NLP of each pass)
                 found = local_search(m, self.options, limit, start, gap_test=self.admm_step)
                 if found is not None:  # the model is at the descent's end
                     self.decision = self.controller.decision_from_model(self.inp, found[1])
@@ -465,7 +470,7 @@ class ZoneAgent:
         self.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.deadline)
         with self._lock:
             self._boundary = ((self.step, self.round), payload)
-            self._sent_at = time.monotonic()
+            self._sent_at = self.clock()
             self.state = "wait"
 
     def _merged_integer_round(self) -> bool:
@@ -604,7 +609,7 @@ class ZoneAgent:
             self.rejections += 1
             if self.rejections >= 2 and total - base[2] <= self.settings.newton_decrease_tol:
                 # cut back twice and still (a little) above: the value rises along the model's direction
-                # (a kink where a limit binds, case118 with 3 zones: four cuts in a row, each above);
+                # (a kink where a limit binds);
                 # settle there, at this point (the copies are at its targets)
                 self.newton_base = (dict(self.targets), NewtonModel(self.shared_of, data), total)
                 return True

@@ -27,7 +27,8 @@ _FROM_ORCHESTRATOR = ("step", "stop")
 
 
 def sequence_start() -> int:
-    """A sender's first sequence number: microseconds since the epoch (monotonic across restarts)."""
+    """A sender's first sequence number: microseconds since the epoch, so a restarted sender starts
+    above its last run's numbers (as long as the wall clock does not step back)."""
     return time.time_ns() // 1000
 
 

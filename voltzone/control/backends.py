@@ -7,8 +7,10 @@
 * ``ipopt``: the continuous relaxation (or a model whose integers are fixed) through the same bridge.
 * ``scip``: SCIP through Pyomo's ``scip_direct`` (global; reports its dual bound).
 
-A backend never knows which formulation it got; on success the solution is
-loaded into the Pyomo model's variables.
+A backend sees a Pyomo model, not the physics: of the formulation it knows only the bank-step
+variables ``model.n`` over ``model.K`` (to hold them or warm-start them) and
+:func:`~voltzone.control.formulation.weight_key` (when a cached NL session is stale).  On success
+the solution is loaded into the model's variables.
 """
 
 from __future__ import annotations
@@ -207,9 +209,9 @@ class _NlSession:
                 "bonmin.algorithm": "B-BB",
                 "bonmin.allowable_gap": opts.absolute_gap,
                 "bonmin.time_limit": time_limit_s,
-                # BONMIN checks its time limit between NLPs, and the root's re-solves from random
-                # starts each ran ~9 s on case118 (8 s limit, 10 re-solves: 103 s); each Ipopt call
-                # gets a share of the limit, so the root phase fits in it
+                # BONMIN checks its time limit between NLPs only, and the root's re-solves from
+                # random starts can each take as long as the limit; each Ipopt call gets a share of
+                # the limit, so the root phase fits in it
                 "bonmin.max_cpu_time": time_limit_s / (opts.num_resolve_at_root + 1),
                 "bonmin.max_random_point_radius": opts.random_point_radius,
                 "bonmin.num_resolve_at_root": opts.num_resolve_at_root,
@@ -282,8 +284,8 @@ def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = 
                     sensitivity: bool = False) -> None:
     """Build the model's NL session and its Ipopt solvers for both step limits of ``opts`` (the first
     step's and the others'; with ``warm`` also the warm-start ones), and with ``sensitivity`` the KKT
-    functions of :func:`envelope`, before the first step.  A solver is built per time limit: built
-    on first use, the solvers of case118's 35-bus zones took 0.3 s each on the first warm step.
+    functions of :func:`envelope`, before the first step.  A solver is built per time limit, which
+    costs a first warm step noticeably when left to first use.
     Only for the casadi backends; the model's structure must be final."""
     if opts.solver not in ("bonmin", "ipopt"):
         return
