@@ -125,8 +125,8 @@ class AgentSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < float("inf"):
                 raise InputError(source, name, v, "must be a number >= 0")
-        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s", "resend_s", "heartbeat_timeout_s",
-                     "candidate_margin", "alpha"):
+        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
+                     "resend_s", "heartbeat_timeout_s", "candidate_margin", "alpha"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
                 raise InputError(source, name, v, "must be a positive number")
