@@ -64,6 +64,14 @@ class MessageGuard:
             return None
         return msg
 
+    def refuse(self, reason: str) -> None:
+        """Count a well-formed message refused for its content (``reason``: content, settings, ...)."""
+        self.rejected[reason] += 1
+
+    def late(self) -> None:
+        """Count a message of an earlier round, dropped."""
+        self.stale += 1
+
     @property
     def total(self) -> int:
         """Rejected messages (schema, run, sender, replay); stale ones are in :attr:`stale`."""

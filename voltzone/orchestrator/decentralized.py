@@ -95,7 +95,7 @@ class DecentralizedController:
         svcs = {s.bus: s for s in self.devices.svcs if s.bus in zone}
         p = m.payload
         if p["settings"] != self.digest:  # made with other settings than this run's
-            self.guard.rejected["settings"] += 1
+            self.guard.refuse("settings")
             return False
         ok = (set(p["bank_steps"]) == set(banks) and set(p["svc_mvar"]) <= set(svcs)
               and all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
@@ -104,7 +104,7 @@ class DecentralizedController:
               and set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
               and p["stop"] in _STOPS)
         if not ok:
-            self.guard.rejected["content"] += 1
+            self.guard.refuse("content")
         return ok
 
     def _limits(self, step: int) -> dict[int, float]:

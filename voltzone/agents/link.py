@@ -1,0 +1,142 @@
+"""A zone agent's side of the message bus: what it sends and takes in, and its heartbeat.
+
+:class:`AgentLink` holds the subscriptions, the liveliness token and watch, the message guard and
+the sequence numbers, and a heartbeat thread that runs beside the solver: it beats every
+``heartbeat_s`` (so a long solve does not look like a dead agent), repeats the zone's last
+decision a few times until the next step (one lost decision does not cost the zone its step), and
+while the zone waits for a round repeats its boundary message every ``resend_s`` (a lost one costs
+a round that long, not a heartbeat).  The agent's coordination never touches the transport.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from enum import StrEnum
+
+from voltzone.bus.codec import Message, encode
+from voltzone.bus.guard import MessageGuard, sequence_start
+from voltzone.bus.transport import Transport, key
+
+
+class Mode(StrEnum):
+    """What the agent is doing, as the heartbeat thread needs to know it."""
+
+    IDLE = "idle"
+    """between steps: its decision is out (and repeated)"""
+    SOLVE = "solve"
+    """a round is to be solved"""
+    WAIT = "wait"
+    """its message of a round is out (and repeated): waiting for the other zones'"""
+
+
+class AgentLink:
+    def __init__(self, transport: Transport, run: str, zone: int, zones: list[int], clock: Callable[[], float],
+                 header: Callable[[], tuple[int, int]], cut: Callable[[], bool] | None = None) -> None:
+        """``header``: the (step, round) a heartbeat or a repeated decision carries, read when it is sent."""
+        self.transport, self.run, self.zone, self.clock, self.header = transport, run, zone, clock, header
+        self.cut = cut or (lambda: False)
+        """a network cut (fault injection): while it returns True nothing is sent and everything received is lost"""
+        self.seq = sequence_start()
+        self.guard = MessageGuard(run, set(zones))
+        self.mode = Mode.IDLE
+        self._lock = threading.RLock()  # the heartbeat thread sends too
+        self._decision: dict | None = None
+        self._repeats_left = 0
+        self._boundary: tuple[tuple[int, int], dict] | None = None
+        self._sent_at = 0.0
+        self._stopping = threading.Event()
+        self._beater: threading.Thread | None = None
+        self.timing = (0.5, 0.05)
+        """(heartbeat period, resend period), s: read by the heartbeat thread as it goes"""
+
+    def start(self, heartbeat_s: float | None, resend_s: float) -> None:
+        """Subscribe, declare the liveliness token, and (``heartbeat_s`` given) start the heartbeat thread."""
+        self.steps = self.transport.subscribe(key(self.run, "step"))
+        self.boundaries = self.transport.subscribe(key(self.run, "zone", "*", "boundary"))
+        self.heartbeats = self.transport.subscribe(key(self.run, "zone", "*", "heartbeat"))
+        self.transport.declare_alive(f"zone{self.zone}", self.run)
+        self.alive = self.transport.watch_alive(self.run)
+        if heartbeat_s is not None:
+            self.timing = (heartbeat_s, resend_s)
+            self._beater = threading.Thread(target=self._beat, name=f"zone{self.zone}-heartbeat", daemon=True)
+            self._beater.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self._beater is not None:
+            self._beater.join(5.0)
+        for sub in (self.steps, self.boundaries, self.heartbeats, self.alive):
+            sub.close()
+
+    def send(self, kind: str, payload: dict, step: int, rnd: int) -> None:
+        """Publish one message of this zone on its key of ``kind``."""
+        with self._lock:
+            self.seq += 1
+            msg = Message(kind, self.run, step, rnd, self.zone, self.seq, payload)
+            if self.cut():
+                return
+            self.transport.publish(key(self.run, "zone", self.zone, kind), encode(msg))
+
+    def drain(self, sub, step: int) -> list[Message]:
+        """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted)."""
+        out = []
+        cut = self.cut()
+        while not sub.queue.empty():
+            _, data = sub.queue.get_nowait()
+            if cut:
+                continue
+            msg = self.guard.admit(data, step if step >= 0 else None)
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    def zones_alive(self) -> set[int]:
+        """The zones whose liveliness token is up."""
+        return {int(n[4:]) for n in self.alive.names() if n.startswith("zone") and n[4:].isdigit()}
+
+    def solving(self) -> None:
+        """A round is to be solved: nothing is repeated meanwhile."""
+        with self._lock:
+            self.mode = Mode.SOLVE
+
+    def new_step(self) -> None:
+        """A step began: the last one's decision is no longer repeated."""
+        with self._lock:
+            self._repeats_left = 0
+
+    def offer_boundary(self, step: int, rnd: int, payload: dict) -> None:
+        """Send this zone's message of a round, and repeat it until the round ends."""
+        self.send("boundary", payload, step, rnd)
+        with self._lock:
+            self._boundary = ((step, rnd), payload)
+            self._sent_at = self.clock()
+            self.mode = Mode.WAIT
+
+    def offer_decision(self, step: int, rnd: int, payload: dict, repeats: int) -> None:
+        """Send this zone's decision of the step, and repeat it ``repeats`` times (one per heartbeat)."""
+        self.send("decision", payload, step, rnd)
+        with self._lock:
+            self.mode = Mode.IDLE
+            self._decision, self._repeats_left = payload, repeats
+
+    def _beat(self) -> None:
+        tick = min(self.timing)
+        next_beat = 0.0
+        while not self._stopping.wait(tick):
+            now = self.clock()
+            if now >= next_beat:
+                self.send("heartbeat", {}, *self.header())
+                next_beat = now + self.timing[0]
+                with self._lock:
+                    again = self._decision if self._repeats_left > 0 and self.mode == Mode.IDLE else None
+                    self._repeats_left -= again is not None
+                if again is not None:
+                    self.send("decision", again, *self.header())
+            with self._lock:
+                boundary = self._boundary if self.mode == Mode.WAIT and now - self._sent_at >= tick else None
+            if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
+                self.send("boundary", boundary[1], *boundary[0])
+
+
+__all__ = ["AgentLink", "Mode"]

@@ -1,0 +1,92 @@
+"""Everything a zone agent knows about the step under way, in one record built at the step's start.
+
+A new step replaces the whole record (:meth:`ZoneAgent._begin`), so nothing of the last step can
+leak into the next; what outlives a step (the zone model, its warm start, the zones heard from)
+stays on the agent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from voltzone.agents.coordination import ConsensusState, NewtonModel
+from voltzone.control.controllers import StepInput
+
+Values = dict[int, tuple[float, float]]
+"""bus id -> (V pu, theta rad) of shared buses"""
+
+
+@dataclass
+class StepState:
+    inp: StepInput
+    t0: float
+    """when the step began (the agent's clock, s)"""
+    deadline: float
+    """by then the decision is out, converged or not (s)"""
+    time_limit: float
+    """the solver time limit of a round this step (s)"""
+    last_values: dict[int, Values]
+    """per zone, its latest values of its shared buses (the measured state until heard from)"""
+    phase: str
+    """the :class:`~voltzone.agents.zone_agent.Phase` of the current round"""
+    integer_left: int
+    """integer passes still to run"""
+    kind: str
+    """what the current Newton rounds agree (a :class:`~voltzone.agents.zone_agent.Candidate`)"""
+    cons: ConsensusState | None = None
+    """targets, multipliers and penalty of the consensus (``exchange``)"""
+    silent: set[int] = field(default_factory=set)
+    """zones not heard from in time this step"""
+    gone: set[int] = field(default_factory=set)
+    """silent zones whose liveliness token is down too (a subset)"""
+    last_mismatch: float = float("nan")
+    phase_round: int = 0
+    residual: float = float("inf")
+    dual_residual: float = float("inf")
+    stable: int = 0
+    """rounds this zone's steps have not changed"""
+    last_steps: np.ndarray | None = None
+    frozen: np.ndarray | None = None
+    """the bank steps held in the current rounds (None: free)"""
+    decision: object | None = None
+    """this zone's best decision so far"""
+    my_curvature: np.ndarray | None = None
+    my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
+    newton_base: tuple[dict, NewtonModel, float] | None = None
+    """(targets, model, value) of the last accepted point of the Newton rounds"""
+    passes: list[tuple[float, object, float]] = field(default_factory=list)
+    """(summed objective, decision, spread) per agreed candidate"""
+    fixed_candidates: list[np.ndarray] = field(default_factory=list)
+    relaxed_value: float = float("-inf")
+    """summed value of the agreed relaxed problem (Newton rounds only)"""
+    candidate_configs: list[tuple | None] = field(default_factory=list)
+    """every zone's steps of each fixed candidate"""
+    evaluated: list[tuple] = field(default_factory=list)
+    """every zone's steps of each agreed candidate"""
+    q_integer: np.ndarray | None = None
+    """the integer round's penalty matrix from the neighbours' curvature"""
+    admm_step: bool = False
+    """the step's relaxed phase is ADMM (a zone's model was cold), from round 1"""
+    most_agreed: tuple[float, object] = (float("inf"), None)
+    """(spread, decision) of the most agreed round"""
+    targets: dict = field(default_factory=dict)
+    """the Newton rounds' common targets: bus -> (V, theta)"""
+    damping: float = 0.0
+    radius: float = 0.0
+    """the Newton rounds' trust radius (pu, rad)"""
+    clipped: bool = False
+    rejections: int = 0
+    expected: float = 0.0
+    """the summed objective the Newton model expects at its step"""
+    mine: Values = field(default_factory=dict)
+    """this zone's values of its shared buses this round"""
+    newton_lam: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
+    wait_deadline: float = 0.0
+    """until then the zone waits for the other zones' messages of a round (s)"""
+    spread_now: tuple[float, float] = (float("inf"), float("inf"))
+    """the spread (V pu, theta rad) of the round just ended"""
+
+
+__all__ = ["StepState", "Values"]
