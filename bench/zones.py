@@ -10,11 +10,11 @@ from __future__ import annotations
 import statistics
 import time
 
-from voltzone.control.devices import case_device_set
+from voltzone.control.placement import case_device_set
 from voltzone.grid.cases import load_case
 from voltzone.grid.pegase import available
 from voltzone.grid.powerflow import run_pf
-from voltzone.zones.coupling import sensitivity
+from voltzone.grid.sensitivity import sensitivity
 from voltzone.zones.model import make_zones
 
 RUNS = 5

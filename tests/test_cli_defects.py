@@ -47,7 +47,7 @@ def test_case300_free_q_zoning_starts_from_a_converged_point():
 
 def test_zoning_falls_back_to_b_double_prime_when_no_flow_converges(monkeypatch):
     case = load_case("south_norway16")
-    from voltzone.control.devices import case_device_set
+    from voltzone.control.placement import case_device_set
 
     def diverge(*args, **kwargs):
         raise PowerFlowError("diverged")

@@ -13,7 +13,7 @@ import pytest
 from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
 from voltzone.bus.codec import Message, encode
 from voltzone.bus.guard import MessageGuard
-from voltzone.control.devices import case_device_set
+from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
 from voltzone.orchestrator.cli import main

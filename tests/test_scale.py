@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voltzone.control.devices import case_device_set, device_file_dict, device_set_from_dict
+from voltzone.control.devices import device_file_dict, device_set_from_dict
+from voltzone.control.placement import case_device_set
 from voltzone.grid.cases import load_case
 from voltzone.grid.network import BusType
 from voltzone.grid.profiles import RTS_WINTER_WEEKDAY_PCT, daily_profile

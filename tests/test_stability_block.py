@@ -6,8 +6,8 @@ import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.control import formulation as F
-from voltzone.control.devices import case_device_set
 from voltzone.control.options import Weights
+from voltzone.control.placement import case_device_set
 from voltzone.grid.cases import load_case
 from voltzone.grid.powerflow import qv_sensitivity, run_pf
 from voltzone.orchestrator.runs import RunConfig, execute
@@ -30,7 +30,7 @@ def test_block_rows_are_the_power_flow_jacobian() -> None:
 
     pq = np.flatnonzero(net.bus_types == 1)
     v = res.vm_pu * np.exp(1j * res.va_rad)
-    jac = pf._Jacobian(net.admittance.ybus, pq, pq, pq, None)(v, net.admittance.ybus @ v).toarray()
+    jac = pf.Jacobian(net.admittance.ybus, pq, pq, pq, None)(v, net.admittance.ybus @ v).toarray()
     s = np.linalg.solve(jac, np.r_[np.zeros(len(pq)), np.ones(len(pq))])
     assert np.allclose(s[len(pq):], s_v[pq])
     for k, i in enumerate(pq):

@@ -9,13 +9,15 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from voltzone.control.devices import Bank, DeviceSet, case_device_set
+from voltzone.control.devices import Bank, DeviceSet
+from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import load_case
 from voltzone.grid.network import Branch, Bus, BusType, Load, Network
 from voltzone.grid.powerflow import run_pf
+from voltzone.grid.sensitivity import sensitivity
 from voltzone.orchestrator.cli import main
-from voltzone.zones.coupling import coupling_index, sensitivity
+from voltzone.zones.coupling import coupling_index
 from voltzone.zones.model import load_zones, make_zones, operating_point
 from voltzone.zones.partition import branch_graph, random_connected_partition
 

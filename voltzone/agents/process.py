@@ -21,8 +21,9 @@ from voltzone.agents.settings import AgentSettings
 from voltzone.agents.zone_agent import ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ENDPOINT, ZenohSettings, ZenohTransport, free_loopback_port
-from voltzone.control.devices import case_device_set, with_free_q
+from voltzone.control.devices import with_free_q
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
 from voltzone.settings import Settings

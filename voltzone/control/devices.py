@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from voltzone.errors import InputError
-from voltzone.grid.cases import Case
 from voltzone.grid.network import Network
 
 
@@ -270,18 +269,3 @@ def load_device_file(path: str | Path, net: Network) -> DeviceSet:
     return device_set_from_dict(raw, net, p.stem, str(p))
 
 
-def case_device_set(case: Case, name: str | None = None) -> DeviceSet:
-    """A device set named in the case file (default: the first one), or a device file path."""
-    sets = case.data.get("devices", {})
-    if name is None:
-        if not sets:
-            from voltzone.control.placement import default_devices
-
-            return validate_devices(default_devices(case.network), case.network, f"{case.name}:default devices")
-        name = next(iter(sets))
-    if name in sets:
-        return device_set_from_case_spec(sets[name], case.network, name, f"{case.name}:devices")
-    if Path(name).suffix in (".json", ".toml"):
-        return load_device_file(name, case.network)
-    known = ", ".join(sets) or "none"
-    raise InputError("--devices", "devices", name, f"unknown device set (case sets: {known}; or a .json/.toml file)")

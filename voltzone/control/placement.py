@@ -1,4 +1,4 @@
-"""Default devices for a network that has none (deterministic, documented, editable).
+"""The device set of a case (:func:`case_device_set`), and default devices for a network that has none.
 
 Rule:
 
@@ -24,11 +24,22 @@ NAME --out FILE`` writes the result as a device file to edit and load back with
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from voltzone.control.devices import Bank, DeviceSet, Svc
+from voltzone.control.devices import (
+    Bank,
+    DeviceSet,
+    Svc,
+    device_set_from_case_spec,
+    load_device_file,
+    validate_devices,
+)
+from voltzone.errors import InputError
+from voltzone.grid.cases import Case
 from voltzone.grid.network import BusType, Network
-from voltzone.zones.coupling import sensitivity
+from voltzone.grid.sensitivity import sensitivity
 
 
 def default_devices(net: Network) -> DeviceSet:
@@ -66,3 +77,18 @@ def default_devices(net: Network) -> DeviceSet:
         svcs.append(Svc(bus=int(net.bus_ids[cp.index[k]]), min_mvar=-size, max_mvar=size))
     svcs.sort(key=lambda sv: sv.bus)
     return DeviceSet(name="default", s_base_mva=net.base_mva, banks=ordered, svcs=tuple(svcs))
+
+
+def case_device_set(case: Case, name: str | None = None) -> DeviceSet:
+    """A device set named in the case file (default: the first one), or a device file path."""
+    sets = case.data.get("devices", {})
+    if name is None:
+        if not sets:
+            return validate_devices(default_devices(case.network), case.network, f"{case.name}:default devices")
+        name = next(iter(sets))
+    if name in sets:
+        return device_set_from_case_spec(sets[name], case.network, name, f"{case.name}:devices")
+    if Path(name).suffix in (".json", ".toml"):
+        return load_device_file(name, case.network)
+    known = ", ".join(sets) or "none"
+    raise InputError("--devices", "devices", name, f"unknown device set (case sets: {known}; or a .json/.toml file)")

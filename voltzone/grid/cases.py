@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from voltzone.errors import InputError
+from voltzone.grid import pegase
 from voltzone.grid.matpower import load_matpower, network_from_ppc, pypower_case
 from voltzone.grid.network import Branch, Bus, BusType, Network
 from voltzone.grid.units import line_pu_from_km
@@ -256,17 +257,16 @@ def load_case(name: str) -> Case:
     if name in BUNDLED_PYPOWER:
         net = network_from_ppc(pypower_case(name), name=name, source=f"pypower:{name}")
         return with_day(Case(name=name, network=net, description=f"IEEE {name} from the PYPOWER package"))
-    from voltzone.grid.pegase import PANDAPOWER_CASES, load_pandapower_case
-
-    if name in PANDAPOWER_CASES:
-        return with_day(load_pandapower_case(name))
+    if name in pegase.PANDAPOWER_CASES:
+        net = pegase.load_pandapower_network(name)
+        return with_day(Case(name=name, network=net, description=f"{name} from the pandapower package"))
     path = Path(name)
     if path.suffix == ".m":
         net = load_matpower(path)
         return with_day(Case(name=net.name, network=net, description=f"MATPOWER case file {path}"))
     if path.suffix == ".json":
         return load_study_json(path)
-    known = ", ".join(BUILTIN + BUNDLED_PYPOWER + PANDAPOWER_CASES)
+    known = ", ".join(BUILTIN + BUNDLED_PYPOWER + pegase.PANDAPOWER_CASES)
     raise InputError("--case", "case", name, f"unknown case (known: {known}; or a path to a .m or .json file)")
 
 
@@ -282,8 +282,6 @@ def with_day(case: Case, seed: int = 0) -> Case:
 
 def case_listing() -> list[tuple[str, str, int, int, str]]:
     """(name, kind, buses, branches, description) for every built-in, bundled and optional case."""
-    from voltzone.grid import pegase
-
     rows = []
     for name in BUILTIN + BUNDLED_PYPOWER:
         c = load_case(name)

@@ -15,6 +15,8 @@ from functools import cached_property
 
 import numpy as np
 
+from voltzone.grid.ybus import Admittance, make_ybus
+
 
 class BusType(IntEnum):
     """Bus type, with MATPOWER's numeric codes."""
@@ -158,10 +160,8 @@ class Network:
         return f, t
 
     @cached_property
-    def admittance(self):  # -> voltzone.grid.ybus.Admittance (lazy import avoids a cycle)
+    def admittance(self) -> Admittance:
         """Ybus, Yf, Yt of this network, built once."""
-        from voltzone.grid.ybus import make_ybus
-
         return make_ybus(self)
 
     def scheduled_mw_mvar(self) -> tuple[np.ndarray, np.ndarray]:

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from voltzone.errors import InputError
-from voltzone.grid.cases import Case
 from voltzone.grid.matpower import network_from_ppc
+from voltzone.grid.network import Network
 
 PANDAPOWER_CASES = ("case1354pegase", "case2869pegase", "case9241pegase")
 SIZES = {"case1354pegase": (1354, 1991), "case2869pegase": (2869, 4582), "case9241pegase": (9241, 16049)}
@@ -20,8 +20,8 @@ def available() -> bool:
     return True
 
 
-def load_pandapower_case(name: str) -> Case:
-    """Convert a pandapower network function's grid to a voltzone case (through its PYPOWER form)."""
+def load_pandapower_network(name: str) -> Network:
+    """Convert a pandapower network function's grid to a voltzone network (through its PYPOWER form)."""
     if not available():
         hint = f"needs the optional pandapower package: {EXTRA_HINT}"
         raise InputError("--case", "case", name, hint)
@@ -34,5 +34,4 @@ def load_pandapower_case(name: str) -> Case:
     ppc["bus"] = ppc["bus"][:, :13]
     ppc["gen"] = ppc["gen"][:, :21]
     ppc["branch"] = ppc["branch"][:, :13]
-    network = network_from_ppc(ppc, name=name, source=f"pandapower:{name}")
-    return Case(name=name, network=network, description=f"{name} from the pandapower package")
+    return network_from_ppc(ppc, name=name, source=f"pandapower:{name}")

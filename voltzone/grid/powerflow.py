@@ -60,7 +60,7 @@ def islands_without_reference(net: Network) -> list[list[int]]:
     return list(groups.values())
 
 
-class _Jacobian:
+class Jacobian:
     """Assembles the polar power-flow Jacobian straight from Ybus's sparsity pattern.
 
     Entries, for S_i = V_i conj(sum_j Y_ij V_j):
@@ -173,7 +173,7 @@ def run_pf(
     lam = 0.0
     n_va, n_vm = len(pvpq), len(pq)
 
-    jacobian = _Jacobian(ybus, p_rows, pvpq, pq, alpha if distributed_slack else None)
+    jacobian = Jacobian(ybus, p_rows, pvpq, pq, alpha if distributed_slack else None)
 
     def mismatch() -> np.ndarray:
         s = v * np.conj(ybus @ v) - sbus
@@ -242,7 +242,7 @@ def qv_sensitivity(res: PowerFlowResult) -> np.ndarray:
     pvpq = np.flatnonzero(types != BusType.REF)
     v = res.vm_pu * np.exp(1j * res.va_rad)
     ybus = net.admittance.ybus
-    jac = _Jacobian(ybus, pvpq, pvpq, pq, None)(v, ybus @ v)
+    jac = Jacobian(ybus, pvpq, pvpq, pq, None)(v, ybus @ v)
     rhs = np.r_[np.zeros(len(pvpq)), np.ones(len(pq))]
     out = np.zeros(net.n_bus)
     try:

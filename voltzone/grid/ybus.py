@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
-from voltzone.grid.network import Network
+if TYPE_CHECKING:  # the network builds its admittance with this module
+    from voltzone.grid.network import Network
 
 
 @dataclass(frozen=True)

@@ -239,7 +239,7 @@ def _zones_arg(text: str) -> str:
 
 
 def cmd_zones(args: argparse.Namespace) -> int:
-    from voltzone.control.devices import case_device_set
+    from voltzone.control.placement import case_device_set
     from voltzone.zones.figure import zones_figure
     from voltzone.zones.model import load_zones, make_zones, operating_point, write_zones
 
@@ -299,7 +299,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_agents(args: argparse.Namespace) -> int:
     """One agent process per zone, kept until they stop (the orchestrator's ``stop``) or Ctrl-C."""
     from voltzone.agents.process import AgentConfig, launch, terminate
-    from voltzone.control.devices import case_device_set
+    from voltzone.control.placement import case_device_set
     from voltzone.zones.model import zoning_for
 
     case = load_case(args.case)
@@ -355,7 +355,8 @@ def cmd_devices(args: argparse.Namespace) -> int:
     """Show a case's device set (its own, or the default placement) and write it as a device file."""
     import json
 
-    from voltzone.control.devices import case_device_set, device_file_dict
+    from voltzone.control.devices import device_file_dict
+    from voltzone.control.placement import case_device_set
 
     if args.out:
         if Path(args.out).suffix != ".json":
@@ -421,7 +422,7 @@ def _supervise_config(args: argparse.Namespace, log: str) -> object:
 
 def cmd_supervise(args: argparse.Namespace) -> int:
     """Operate decentralized control step by step with the fail-safe; resumes from its decision log."""
-    from voltzone.control.devices import case_device_set
+    from voltzone.control.placement import case_device_set
     from voltzone.orchestrator.decision_log import claim_log
     from voltzone.orchestrator.supervisor import parse_faults, supervised_run
     from voltzone.zones.model import zoning_for

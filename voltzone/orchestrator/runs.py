@@ -22,9 +22,10 @@ from voltzone.control.controllers import (
     RelaxRoundController,
     RuleController,
 )
-from voltzone.control.devices import DeviceSet, case_device_set, with_free_q
+from voltzone.control.devices import DeviceSet, with_free_q
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize

@@ -17,8 +17,9 @@ from voltzone.errors import InputError, PowerFlowError
 from voltzone.grid.cases import Case
 from voltzone.grid.network import Network
 from voltzone.grid.powerflow import PowerFlowResult
+from voltzone.grid.sensitivity import Coupling, sensitivity
 from voltzone.outputs import atomic_file
-from voltzone.zones.coupling import Coupling, coupling_index, sensitivity
+from voltzone.zones.coupling import coupling_index
 from voltzone.zones.partition import partition
 
 

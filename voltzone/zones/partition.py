@@ -1,6 +1,6 @@
 """Partition a grid into k voltage-control zones.
 
-Weights are the dV/dQ similarity W of :mod:`voltzone.zones.coupling` between
+Weights are the dV/dQ similarity W of :mod:`voltzone.grid.sensitivity` between
 *every* pair of buses; connectivity comes from the branch graph.  Methods:
 
 * ``greedy`` (default): agglomerative clustering, average linkage on W, where
