@@ -302,3 +302,30 @@ def test_local_search_ends_at_a_point_no_single_step_move_improves() -> None:
             if lo[k] <= trial[k] <= hi[k]:
                 r = solve(m, prep.options, 60.0, fixed_steps=trial)
                 assert not r.has_solution or r.objective >= best.objective - 1e-6, (k, d)
+
+
+def test_newton_rounds_settle_at_the_minimum_of_quadratic_zones_within_the_trust_region() -> None:
+    """The same two zones (V_A = (V-1)^2 + 2 (th-0.1)^2, V_B = 3 (V-2)^2 + th^2, minimum V = 1.75,
+    th = 1/15), iterated as the agents do, with no messages and no clock: the trust radius starts at
+    ``newton_max_step`` and doubles after each whole-radius step up to ``newton_max_radius``, so the
+    targets walk to the minimum and settle there."""
+    from voltzone.agents.coordination import Coordination, NewtonRounds
+
+    shared_of = {0: [7], 1: [7]}
+    h = {0: np.diag([2.0, 4.0]), 1: np.diag([6.0, 2.0])}
+    centre = {0: np.array([1.0, 0.1]), 1: np.array([2.0, 0.0])}
+    c = Coordination()
+    rounds = NewtonRounds.start(c, {7: (0.0, 0.0)}, ({}, {}))
+    radii = []
+    for _ in range(200):
+        z = np.array(rounds.targets[7])
+        data = {j: (h[j], h[j] @ (z - centre[j])) for j in h}
+        total = sum(0.5 * (z - centre[j]) @ h[j] @ (z - centre[j]) for j in h)
+        radii.append(rounds.radius)
+        if rounds.advance(shared_of, data, total, True, settle_tol=1e-9, kink_tol=1e-4, step_tol=1e-7):
+            break
+    else:
+        pytest.fail("the Newton rounds did not settle")
+    assert rounds.targets[7] == pytest.approx((1.75, 1.0 / 15.0), abs=1e-6)
+    assert radii[0] == c.newton_max_step and max(radii) == c.newton_max_radius
+    assert all(b <= 2 * a for a, b in zip(radii, radii[1:], strict=False))  # doubling at most

@@ -326,3 +326,84 @@ def model_decrease(shared_of: dict[int, list[int]], data: dict[int, tuple[np.nda
                    step: dict[int, tuple[float, float]]) -> float:
     """The decrease the second-order model predicts for ``step`` (:meth:`NewtonModel.decrease`)."""
     return NewtonModel(shared_of, data).decrease(step)
+
+
+Targets = dict[int, tuple[float, float]]
+"""bus id -> (V pu, theta rad): the common targets of the shared buses"""
+
+
+@dataclass
+class NewtonRounds:
+    """The trust-region Newton iteration on the common targets of a pass or candidate.
+
+    Every zone runs the same iteration on the same numbers (the envelopes all zones sent in a
+    round), so all move the targets alike and settle in the same round.  Pure: no messages, no
+    clock; :meth:`advance` takes one round's envelopes and moves :attr:`targets`.
+    """
+
+    c: Coordination
+    targets: Targets
+    lam: tuple[dict[int, float], dict[int, float]]
+    """the consensus multipliers (V, theta), held through the rounds: each zone's value is a function of z"""
+    damping: float
+    radius: float
+    """trust radius of the target steps (pu, rad)"""
+    base: tuple[Targets, NewtonModel, float] | None = None
+    """(targets, model, summed value) of the last accepted point"""
+    clipped: bool = False
+    """the last accepted step went the whole radius"""
+    rejections: int = 0
+    """rejected rounds since the last accepted one"""
+    expected: float = float("-inf")
+    """the summed value the model expects at its minimum (-inf: not trusted)"""
+
+    @classmethod
+    def start(cls, c: Coordination, targets: Targets, lam: tuple[dict, dict]) -> NewtonRounds:
+        return cls(c, dict(targets), lam, c.newton_damping[0], c.newton_max_step)
+
+    def restart(self) -> None:
+        """After a multiplier update: the value functions changed, so no point is accepted yet."""
+        self.base, self.damping, self.rejections = None, self.c.newton_damping[0], 0
+
+    def advance(self, shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
+                total: float, complete: bool, settle_tol: float, kink_tol: float, step_tol: float) -> bool:
+        """One round: ``data`` zone -> (Hessian, gradient) of its envelope at :attr:`targets`, ``total``
+        their summed value (``complete``: every zone's is in it).  A point whose value rose is rejected
+        (a line search back along the step, else a damped step from the last accepted point, the
+        damping ten times higher); an accepted one lowers the damping threefold.  True once settled:
+        the step is below ``step_tol``, or the model expects less than ``settle_tol`` from going on,
+        or a twice cut-back step is still above by no more than ``kink_tol`` (a kink where a limit binds)."""
+        start, low, high = self.c.newton_damping
+        base = self.base
+        worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
+        if worse and self.damping < high:
+            self.rejections += 1
+            if self.rejections >= 2 and total - base[2] <= kink_tol:
+                self.base = (dict(self.targets), NewtonModel(shared_of, data), total)  # settle at this point
+                return True
+            self.damping = min(high, 10.0 * self.damping)
+            self.radius, self.clipped = max(self.c.newton_max_step, self.radius / 4.0), False
+            targets, base_model, value = base
+            tried = {b: (self.targets[b][0] - v, self.targets[b][1] - a) for b, (v, a) in targets.items()}
+            frac = base_model.backtrack(tried, value, total, self.c.backtrack)
+            step = ({b: (frac * dv, frac * da) for b, (dv, da) in tried.items()} if frac is not None
+                    else base_model.step(self.damping, self.radius))
+            self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
+            return False
+        self.rejections = 0
+        self.damping = start if base is None else max(low, self.damping / 3.0)
+        if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
+            self.radius = min(self.c.newton_max_radius, 2.0 * self.radius)
+        model = NewtonModel(shared_of, data)
+        step = model.step(self.damping, self.radius)
+        # the value the model expects at its own minimum, where that lies within the trust radius
+        # (farther out the model is not trusted): a candidate whose expected value is clearly above an
+        # agreed one is not agreed further
+        full = model.step(low, float("inf"))
+        near = max((max(abs(dv), abs(da)) for dv, da in full.values()), default=0.0) <= self.radius
+        self.expected = total - model.decrease(full) if complete and near else float("-inf")
+        self.base = (dict(self.targets), model, total if complete else float("inf"))
+        self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
+        biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
+        self.clipped = biggest >= 0.999 * self.radius
+        return complete and (biggest <= step_tol or total - self.expected <= settle_tol)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from voltzone.agents.coordination import ConsensusState, NewtonModel
+from voltzone.agents.coordination import ConsensusState, NewtonRounds
 from voltzone.control.controllers import StepInput
 
 Values = dict[int, tuple[float, float]]
@@ -54,8 +54,8 @@ class StepState:
     """this zone's best decision so far"""
     my_curvature: np.ndarray | None = None
     my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
-    newton_base: tuple[dict, NewtonModel, float] | None = None
-    """(targets, model, value) of the last accepted point of the Newton rounds"""
+    newton: NewtonRounds | None = None
+    """the Newton rounds under way (their targets, trust region and damping)"""
     passes: list[tuple[float, object, float]] = field(default_factory=list)
     """(summed objective, decision, spread) per agreed candidate"""
     fixed_candidates: list[np.ndarray] = field(default_factory=list)
@@ -71,18 +71,8 @@ class StepState:
     """the step's relaxed phase is ADMM (a zone's model was cold), from round 1"""
     most_agreed: tuple[float, object] = (float("inf"), None)
     """(spread, decision) of the most agreed round"""
-    targets: dict = field(default_factory=dict)
-    """the Newton rounds' common targets: bus -> (V, theta)"""
-    damping: float = 0.0
-    radius: float = 0.0
-    """the Newton rounds' trust radius (pu, rad)"""
-    clipped: bool = False
-    rejections: int = 0
-    expected: float = 0.0
-    """the summed objective the Newton model expects at its step"""
     mine: Values = field(default_factory=dict)
     """this zone's values of its shared buses this round"""
-    newton_lam: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
     wait_deadline: float = 0.0
     """until then the zone waits for the other zones' messages of a round (s)"""
     spread_now: tuple[float, float] = (float("inf"), float("inf"))

@@ -34,7 +34,7 @@ import numpy as np
 
 from voltzone.agents.coordination import (
     ConsensusState,
-    NewtonModel,
+    NewtonRounds,
     add_consensus_terms,
     combined_curvature,
     coordination_variables,
@@ -350,39 +350,51 @@ class ZoneAgent:
         elif self.st.phase == Phase.RELAX:
             solve(m, self.options, limit, "ipopt", warm=True)  # on failure the last point stays
         elif self.st.phase == Phase.INTEGER:
-            opts = self.options
-            if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
-                opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
-            self.st.decision = None
-            passes = self.settings.cold_passes if self.st.admm_step else self.settings.warm_passes
-            if passes == "local" and self.options.solver == "bonmin":
-                # descend from the relaxed steps rounded (pass 1) or the last pass's steps
-                start = self.controller._rounded() if self.st.frozen is None else self.st.frozen
-                # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`), a
-                # cold step's descents on the zone's own relaxation (one NLP of each pass)
-                found = local_search(m, self.options, limit, start, gap_test=self.st.admm_step)
-                if found is not None:  # the model is at the descent's end
-                    self.st.decision = self.controller.decision_from_model(self.st.inp, found[1])
-            if self.st.decision is None:  # the MINLP (also when the descent found no feasible start)
-                self.controller.options = opts
-                try:
-                    self.st.decision = self.controller.decide(self.st.inp)
-                finally:
-                    self.controller.options = self.options
-            if self.st.decision.status in (Status.ERROR, Status.INFEASIBLE):
-                self.st.decision = None  # nothing safe: the previous steps are held
-            self.st.my_envelope = None
-            if self._merged_integer_round() and self.st.decision is not None:
-                # the pass's first Newton round: the agreed targets, the steps just decided
-                decided = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
-                frozen, self.st.frozen = self.st.frozen, decided
-                self.st.targets = dict(self.st.newton_base[0])
-                self._newton_solve(limit)
-                self.st.frozen = frozen
+            self._solve_integer(limit)
         else:
             r = solve(m, self.options, limit, fixed_steps=self.st.frozen)
             if r.has_solution:
                 self.st.decision = self.controller.decision_from_model(self.st.inp, r)
+        self._send_round()
+
+    def _solve_integer(self, limit: float) -> None:
+        """The integer round: the pruned descent over one-step bank moves, else the zonal MINLP; where
+        this round is also the pass's first Newton round, the envelope at the agreed targets too."""
+        m = self.model
+        opts = self.options
+        if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
+            opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
+        self.st.decision = None
+        passes = self.settings.cold_passes if self.st.admm_step else self.settings.warm_passes
+        if passes == "local" and self.options.solver == "bonmin":
+            # descend from the relaxed steps rounded (pass 1) or the last pass's steps
+            start = self.controller._rounded() if self.st.frozen is None else self.st.frozen
+            # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`), a
+            # cold step's descents on the zone's own relaxation (one NLP of each pass)
+            found = local_search(m, self.options, limit, start, gap_test=self.st.admm_step)
+            if found is not None:  # the model is at the descent's end
+                self.st.decision = self.controller.decision_from_model(self.st.inp, found[1])
+        if self.st.decision is None:  # the MINLP (also when the descent found no feasible start)
+            self.controller.options = opts
+            try:
+                self.st.decision = self.controller.decide(self.st.inp)
+            finally:
+                self.controller.options = self.options
+        if self.st.decision.status in (Status.ERROR, Status.INFEASIBLE):
+            self.st.decision = None  # nothing safe: the previous steps are held
+        self.st.my_envelope = None
+        if self._merged_integer_round() and self.st.decision is not None:
+            # the pass's first Newton round: the agreed targets, the steps just decided
+            decided = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
+            frozen, self.st.frozen = self.st.frozen, decided
+            self.st.newton.targets = dict(self.st.newton.base[0])
+            self._newton_solve(limit)
+            self.st.frozen = frozen
+
+    def _send_round(self) -> None:
+        """After a round's solve: this zone's steps and copies of the shared buses out to the others (or,
+        ``independent``, its decision)."""
+        m = self.model
         steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
         frozen_phase = self.st.phase in (Phase.RELAX, Phase.CURVATURE)
         same = not frozen_phase and self.st.last_steps is not None and np.array_equal(steps, self.st.last_steps)
@@ -415,7 +427,7 @@ class ZoneAgent:
         it follows agreed Newton rounds, whose targets it starts from.  The same in every zone."""
         s = self.settings
         return (self.st.phase == Phase.INTEGER and s.integer_envelope and s.polish == "newton" and s.integer_rounds == 1
-                and self.st.newton_base is not None)
+                and self.st.newton is not None and self.st.newton.base is not None)
 
     def _curvature(self, limit: float) -> None:
         """This zone's value function in its shared V and theta near the agreed point (its own
@@ -449,23 +461,17 @@ class ZoneAgent:
                     by_bus.setdefault(b, []).append(va)
             targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
                        for b, x in by_bus.items()}
-        self.st.targets = dict(targets)
-        self.st.newton_base = None
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
-        self.st.newton_lam = (dict(self.st.cons.lam_vm), dict(self.st.cons.lam_va))
-        self.st.damping = self.coord.newton_damping[0]
-        self.st.radius, self.st.clipped = self.coord.newton_max_step, False  # trust radius (pu, rad)
-        self.st.rejections = 0  # rejected rounds since the last accepted one
-        self.st.expected = float("-inf")
+        self.st.newton = NewtonRounds.start(self.coord, targets, (dict(self.st.cons.lam_vm), dict(self.st.cons.lam_va)))
 
     def _newton_solve(self, limit: float) -> None:
         """Solve the zone pulled to the common targets and take the envelope's gradient and Hessian."""
         m = self.model
-        z_vm = {b: self.st.targets[b][0] for b in self.shared}
-        z_va = {b: self.st.targets[b][1] for b in self.shared}
+        z_vm = {b: self.st.newton.targets[b][0] for b in self.shared}
+        z_va = {b: self.st.newton.targets[b][1] for b in self.shared}
         # the multipliers of the consensus rounds stay as the linear term: they carry most of the
         # gradient, so the copies end close to the targets
-        lam_vm, lam_va = self.st.newton_lam
+        lam_vm, lam_va = self.st.newton.lam
         load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=self.coord.newton_rho))
         held = [] if self.st.frozen is None else [(m.n[k], float(self.st.frozen[k])) for k in m.K]
         env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), self.coord.newton_rho)
@@ -508,13 +514,11 @@ class ZoneAgent:
         return np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value)
 
     def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
-        """Move the common targets; True if this round's point was accepted with a step below ``newton_tol``.
+        """Every zone's envelope of this round into :meth:`NewtonRounds.advance`; True once settled.
 
         A zone without envelope data this round counts as a stiff spring: a gone zone (its liveliness
         token down) on the buses it owns (at their last values; it does not keep the round from
-        settling), a silent one or one whose solve failed on all its copies.  A point whose summed value rose is
-        rejected: the step from the last accepted point is recomputed with ten times the damping;
-        an accepted point lowers the damping threefold.
+        settling), a silent one or one whose solve failed on all its copies.
         """
         data: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         total = 0.0
@@ -534,61 +538,20 @@ class ZoneAgent:
                 last = self.st.last_values.get(z, {})
                 hold = np.array([not gone or b in self.owned[z] for b in buses] * 2, dtype=float)
                 s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
-                zt = np.array([self.st.targets[b][0] for b in buses] + [self.st.targets[b][1] for b in buses])
+                tg = self.st.newton.targets
+                zt = np.array([tg[b][0] for b in buses] + [tg[b][1] for b in buses])
                 data[z] = (self.coord.newton_rho * np.diag(hold), self.coord.newton_rho * hold * (zt - s_last))
                 continue
             data[z] = (env[0], env[1])
             total += env[2]
-        start, low, high = self.coord.newton_damping
-        base = self.st.newton_base
-        worse = complete and base is not None and total > base[2] + 1e-9 * max(1.0, abs(base[2]))
-        if worse and self.st.damping < high:
-            self.st.rejections += 1
-            if self.st.rejections >= 2 and total - base[2] <= self.settings.newton_decrease_tol:
-                # cut back twice and still (a little) above: the value rises along the model's direction
-                # (a kink where a limit binds);
-                # settle there, at this point (the copies are at its targets)
-                self.st.newton_base = (dict(self.st.targets), NewtonModel(self.shared_of, data), total)
-                return True
-            self.st.damping = min(high, 10.0 * self.st.damping)
-            self.st.radius, self.st.clipped = max(self.coord.newton_max_step, self.st.radius / 4.0), False
-            targets, base_model, value = base
-            # a quadratic line search along the rejected step first (its length from the base value,
-            # the model's slope and the value found); where the step is no descent of the model, the
-            # damped step from the base point
-            tried = {b: (self.st.targets[b][0] - v, self.st.targets[b][1] - a) for b, (v, a) in targets.items()}
-            frac = base_model.backtrack(tried, value, total, self.coord.backtrack)
-            step = ({b: (frac * dv, frac * da) for b, (dv, da) in tried.items()} if frac is not None
-                    else base_model.step(self.st.damping, self.st.radius))
-            if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
-                logger.debug(f"[zone agents] step {self.step} round {self.round} newton: rejected {total:.6f} above "
-                      f"{value:.6f}, back to {frac if frac is not None else 'a damped step'}")
-            self.st.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in targets.items()}
-            return False
-        self.st.rejections = 0
-        self.st.damping = start if base is None else max(low, self.st.damping / 3.0)
-        if base is not None and self.st.clipped:  # a whole-radius step was accepted: allow a longer one
-            self.st.radius = min(self.coord.newton_max_radius, 2.0 * self.st.radius)
-        model = NewtonModel(self.shared_of, data)
-        step = model.step(self.st.damping, self.st.radius)
-        # the value the model expects at its own minimum, where that lies within the trust radius
-        # (farther out the model is not trusted: a cold step's pass expected 6.3 and agreed at 2.14):
-        # a candidate whose expected value is clearly above an agreed one is not agreed further
-        full = model.step(low, float("inf"))
-        near = max((max(abs(dv), abs(da)) for dv, da in full.values()), default=0.0) <= self.st.radius
-        self.st.expected = total - model.decrease(full) if complete and near else float("-inf")
-        self.st.newton_base = (dict(self.st.targets), model, total if complete else float("inf"))
-        self.st.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.st.targets.items()}
-        biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)
-        self.st.clipped = biggest >= 0.999 * self.st.radius
-        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
-            logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
-                  f"step {biggest:.2e}, damping {self.st.damping:.1e}, radius {self.st.radius:.2g}, "
-                  f"expected {self.st.expected:.6f}")
-        # settled: the step is tiny, or the model expects less than newton_decrease_tol from going on
         tol = self.settings.relaxed_decrease_tol if self.st.frozen is None else self.settings.newton_decrease_tol
-        small = total - self.st.expected <= tol
-        return complete and (biggest <= self.settings.newton_tol or small)
+        settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, self.settings.newton_decrease_tol,
+                                         self.settings.newton_tol)
+        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+            n = self.st.newton
+            logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
+                         f"damping {n.damping:.1e}, radius {n.radius:.2g}, expected {n.expected:.6f}")
+        return settled
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
@@ -623,47 +586,8 @@ class ZoneAgent:
         if self.round == 1 and self.st.phase == Phase.NEWTON and self.st.admm_step:
             # a zone with a cold model (restarted, rebuilt) relaxes with ADMM: so does every zone
             self.st.phase, self.st.phase_round = Phase.RELAX, 0
-        elif self.st.phase == Phase.RELAX:
-            if mismatch <= s.relax_tol or self.st.phase_round >= s.relax_limit:
-                self.st.fixed_candidates = self._fixed_candidates(got)
-                self.st.phase = Phase.CURVATURE if s.integer_coupling == "curvature" else Phase.INTEGER
-                self.st.phase_round = 0
-                if self.st.phase == Phase.INTEGER:
-                    self.st.kind, self.st.integer_left = Candidate.PASS, self.st.integer_left - 1
-        elif self.st.phase == Phase.CURVATURE:
-            theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
-            self.st.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.st.cons.rho, self.coord)
-            self.st.phase, self.st.phase_round, self.st.kind = Phase.INTEGER, 0, Candidate.PASS
-            self.st.integer_left -= 1
-        elif self.st.phase == Phase.INTEGER:
-            if self.st.phase_round >= s.integer_rounds:
-                merged = self._merged_integer_round()
-                start = dict(self.st.newton_base[0]) if merged else None
-                self.st.phase = Phase.NEWTON if s.polish == "newton" else Phase.POLISH
-                self.st.phase_round = 0
-                self.st.frozen = self.st.last_steps
-                if self.st.phase == Phase.NEWTON and self.st.passes and self._agreed_before(self._configuration(got)):
-                    # every zone decided steps agreed already (this round's messages carry them): the
-                    # passes have settled, with no Newton round to find it out
-                    self.st.integer_left = 0
-                    if self._next_candidate(got, states, mismatch):
-                        return
-                else:
-                    self._start_newton(states, start)
-                    if merged:  # this round was also the pass's first Newton round: on with its envelopes
-                        self.st.phase_round = 1
-                        if self._end_newton_round(got, states, mismatch):
-                            return
-        elif self.st.phase == Phase.NEWTON:
-            if self._end_newton_round(got, states, mismatch):
-                return
-        else:
-            heard = [msg for z, msg in got.items() if z not in self.st.silent]
-            everyone_done = len(heard) == len(self.zone_ids) - len(self.st.silent) and all(
-                msg.payload["stable"] >= 2 for msg in heard)
-            if everyone_done and pv <= s.tol_vm_pu and pa <= s.tol_va_rad:
-                self._publish_decision(rounds=self.round, mismatch=mismatch)
-                return
+        elif self._END[self.st.phase](self, got, states, mismatch):
+            return
         if self.round >= s.max_rounds:
             self.st.last_mismatch = mismatch
             self._settle()
@@ -672,6 +596,60 @@ class ZoneAgent:
         self.inbox.pop((self.step, self.round), None)
         self.round += 1
         self.link.solving()
+
+    def _end_relax(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """Relaxed (ADMM) rounds until the copies roughly agree; then the fixed candidates are taken and
+        the curvature round (or the integer round) follows."""
+        s = self.settings
+        if mismatch <= s.relax_tol or self.st.phase_round >= s.relax_limit:
+            self.st.fixed_candidates = self._fixed_candidates(got)
+            self.st.phase = Phase.CURVATURE if s.integer_coupling == "curvature" else Phase.INTEGER
+            self.st.phase_round = 0
+            if self.st.phase == Phase.INTEGER:
+                self.st.kind, self.st.integer_left = Candidate.PASS, self.st.integer_left - 1
+        return False
+
+    def _end_curvature(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """The neighbours' curvature in: the integer round's penalty matrix."""
+        theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
+        self.st.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.st.cons.rho, self.coord)
+        self.st.phase, self.st.phase_round, self.st.kind = Phase.INTEGER, 0, Candidate.PASS
+        self.st.integer_left -= 1
+        return False
+
+    def _end_integer(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """The steps decided: frozen for the Newton (or ADMM polish) rounds that agree the rest, unless
+        every zone's steps were agreed already.  True if the decision was published."""
+        s = self.settings
+        if self.st.phase_round < s.integer_rounds:
+            return False
+        merged = self._merged_integer_round()
+        start = dict(self.st.newton.base[0]) if merged else None
+        self.st.phase = Phase.NEWTON if s.polish == "newton" else Phase.POLISH
+        self.st.phase_round = 0
+        self.st.frozen = self.st.last_steps
+        if self.st.phase == Phase.NEWTON and self.st.passes and self._agreed_before(self._configuration(got)):
+            # every zone decided steps agreed already (this round's messages carry them): the passes
+            # have settled, with no Newton round to find it out
+            self.st.integer_left = 0
+            return self._next_candidate(got, states, mismatch)
+        self._start_newton(states, start)
+        if merged:  # this round was also the pass's first Newton round: on with its envelopes
+            self.st.phase_round = 1
+            return self._end_newton_round(got, states, mismatch)
+        return False
+
+    def _end_polish(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
+        """ADMM polish: done once every zone's steps held for two rounds and the copies agree."""
+        s = self.settings
+        pv, pa = self.st.spread_now
+        heard = [msg for z, msg in got.items() if z not in self.st.silent]
+        everyone_done = len(heard) == len(self.zone_ids) - len(self.st.silent) and all(
+            msg.payload["stable"] >= 2 for msg in heard)
+        if everyone_done and pv <= s.tol_vm_pu and pa <= s.tol_va_rad:
+            self._publish_decision(rounds=self.round, mismatch=mismatch)
+            return True
+        return False
 
     def _end_newton_round(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
         """The end of a Newton round: move the targets, and once settled the next candidate.  True if
@@ -690,7 +668,7 @@ class ZoneAgent:
         # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
         hopeless = (self.st.frozen is not None and self.st.passes and not settled
                     and (self.st.kind == Candidate.FIXED or not self.st.admm_step)
-                    and self.st.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
+                    and self.st.newton.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
         if repeated or over or hopeless:
             # these steps (every zone's) were agreed already: a repeated integer pass means the
             # passes have settled, a repeated fixed candidate adds nothing
@@ -702,20 +680,21 @@ class ZoneAgent:
             # the targets are optimal, the copies still apart: a multiplier update (method of
             # multipliers) moves each zone's linear term to the gradient it reported, then Newton
             # goes on with the new value functions
-            z = self.st.newton_base[0]
-            lam_vm, lam_va = self.st.newton_lam
+            z = self.st.newton.base[0]
+            lam_vm, lam_va = self.st.newton.lam
             for b, (v, a) in self.st.mine.items():
                 lam_vm[b] += self.coord.newton_rho * (v - z[b][0])
                 lam_va[b] += self.coord.newton_rho * (a - z[b][1])
-            self.st.newton_base, self.st.damping, self.st.rejections = None, self.coord.newton_damping[0], 0
+            self.st.newton.restart()
         elif settled:
             if self.st.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
                 self.st.fixed_candidates = self._fixed_candidates(got)
                 # the bound of the passes: the model's expected minimum, where it has one
-                value = self.st.newton_base[2]
-                self.st.relaxed_value = min(value, self.st.expected) if np.isfinite(self.st.expected) else value
+                value = self.st.newton.base[2]
+                expected = self.st.newton.expected
+                self.st.relaxed_value = min(value, expected) if np.isfinite(expected) else value
             else:
-                self.st.passes.append((self.st.newton_base[2], self.st.decision, mismatch))
+                self.st.passes.append((self.st.newton.base[2], self.st.decision, mismatch))
                 self.st.evaluated.append(self._configuration(got))
             if self._next_candidate(got, states, mismatch):
                 return True
@@ -747,11 +726,11 @@ class ZoneAgent:
                 self.st.cons.rho)
             # the integer round expands the neighbours around the agreed point: the targets there,
             # and the multipliers that agree them (the neighbours' marginal values)
-            z = self.st.newton_base[0]
+            z = self.st.newton.base[0]
             self.st.cons.z_vm.update({b: z[b][0] for b in self.shared})
             self.st.cons.z_va.update({b: z[b][1] for b in self.shared})
-            self.st.cons.lam_vm.update(self.st.newton_lam[0])
-            self.st.cons.lam_va.update(self.st.newton_lam[1])
+            self.st.cons.lam_vm.update(self.st.newton.lam[0])
+            self.st.cons.lam_va.update(self.st.newton.lam[1])
             self.st.phase, self.st.phase_round, self.st.kind = Phase.INTEGER, 0, Candidate.PASS
             return False
         while self.st.fixed_candidates:
@@ -826,6 +805,12 @@ class ZoneAgent:
         }
         self.link.offer_decision(self.step, self.round, payload, self.settings.decision_repeats)
         self.decisions_sent += 1
+
+
+ZoneAgent._END = {Phase.RELAX: ZoneAgent._end_relax, Phase.CURVATURE: ZoneAgent._end_curvature,
+                  Phase.INTEGER: ZoneAgent._end_integer, Phase.NEWTON: ZoneAgent._end_newton_round,
+                  Phase.POLISH: ZoneAgent._end_polish}
+"""how a round of each phase ends: True where the step's decision was published"""
 
 
 def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float = 600.0) -> None:
