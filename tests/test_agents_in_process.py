@@ -81,7 +81,7 @@ def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
     p, q = prep.injections[0]
     c.decide(StepInput(1, p, q, prev, np.zeros(len(prep.devices.svcs))))
     full = {b.bus: int(n) for b, n in zip(prep.devices.banks, prev, strict=True)}
-    for k, bank in enumerate(c.model._devices.banks):
+    for k, bank in enumerate(c.model.device_set.banks):
         assert c.model.q_prev[k].value == full[bank.bus] * bank.step_mvar / prep.devices.s_base_mva
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import time
 
 import msgpack
@@ -12,7 +11,15 @@ from hypothesis import strategies as st
 
 from voltzone.bus.codec import REJECTED, VERSION, DecodeError, Message, decode, encode, seal
 from voltzone.bus.faults import FaultSpec, FaultyTransport
-from voltzone.bus.transport import InProcessHub, InProcessTransport, ZenohSettings, ZenohTransport, key, wait_alive
+from voltzone.bus.transport import (
+    InProcessHub,
+    InProcessTransport,
+    ZenohSettings,
+    ZenohTransport,
+    free_loopback_port,
+    key,
+    wait_alive,
+)
 
 EXAMPLES = {
     "step": {"p_mw": [1.0, -2.5], "q_mvar": [0.0, 0.0], "prev_steps": [1, -2], "prev_svc_mvar": [0.0],
@@ -152,16 +159,11 @@ def test_fault_injection_rates_and_kinds() -> None:
     assert got != msg and len(got) == len(msg)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_zenoh_peers_on_loopback() -> None:
-    p = _free_port()
+    p = free_loopback_port()
     a = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{p}",)))
-    b = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{_free_port()}",), connect=(f"tcp/127.0.0.1:{p}",)))
+    q = free_loopback_port()
+    b = ZenohTransport(ZenohSettings(listen=(f"tcp/127.0.0.1:{q}",), connect=(f"tcp/127.0.0.1:{p}",)))
     try:
         sub = a.subscribe(key("zt", "zone", "*", "boundary"))
         b.declare_alive("zone1", "zt")

@@ -28,13 +28,27 @@ def test_no_plant_violation_and_plant_agrees(run) -> None:
 
 
 def test_first_step_switching_is_free_and_later_steps_pay(run) -> None:
+    """The study objective of each record, recomputed by hand from the plant's voltages: step 1 has
+    no switching term although banks were coupled from their initial steps, step 2 pays w_switch."""
     prep, records, _ = run
-    w = prep.weights
+    w, devs, net = prep.weights, prep.devices, prep.case.network
     assert w.first_step_w_switch == 0.0 and w.w_switch == 0.1
-    first = records[0]
-    # the study objective of step 1 has no switching term although banks were coupled from zero
-    steps = np.array(list(first.bank_steps.values()))
-    assert first.switches == int(np.abs(steps).sum())
+    step_pu = np.array([b.step_mvar for b in devs.banks]) / devs.s_base_mva
+    cost = np.array([s.cost for s in devs.svcs])
+    prev = devs.initial_steps()
+    for k, r in enumerate(records[:2]):
+        steps = np.array([r.bank_steps[b.bus] for b in devs.banks])
+        vm = np.array([r.plant_v_kv[b.id] for b in net.buses]) / net.base_kv
+        eps = np.maximum(0.0, np.maximum(net.vmin_pu - vm, vm - net.vmax_pu))
+        qs = np.array([r.svc_mvar[s.bus] for s in devs.svcs]) / devs.s_base_mva
+        switching = np.sum(((steps - prev) * step_pu) ** 2)
+        rest = w.w_v * np.sum(eps**2) + w.w_comp * np.sum((steps * step_pu) ** 2) + w.w_svc * np.sum(cost * qs**2)
+        if k == 0:
+            assert switching > 0  # banks were coupled on the first step ...
+            assert r.study_objective == pytest.approx(rest, rel=1e-9)  # ... for free
+        else:
+            assert r.study_objective == pytest.approx(rest + w.w_switch * switching, rel=1e-9)
+        prev = steps
 
 
 def test_first_step_weight_in_the_model() -> None:

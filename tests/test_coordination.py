@@ -81,7 +81,7 @@ def _zone_model(prep, zoning, zone_id: int):
     add_consensus_terms(m, [idx[b] for b in shared], curvature=True)
     free_boundary(m)
     p, q = prep.injections[1]
-    F.set_step_data(m, p, q, ctrl._local(prep.devices.initial_steps()), prep.weights, first_step=False)
+    F.set_step_data(m, p, q, ctrl.local_steps(prep.devices.initial_steps()), prep.weights, first_step=False)
     pf = run_pf(net, p, q)
     for b in (*inside, *ring):
         m.vm[idx[b]].set_value(float(pf.vm_pu[idx[b]]), skip_validation=True)

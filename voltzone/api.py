@@ -20,7 +20,7 @@ from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.orchestrator.compare import Comparison
 from voltzone.orchestrator.compare import compare as _compare
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
-from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, make_controller, prepare
+from voltzone.orchestrator.runs import METHODS, Prepared, RunConfig, make_controller, prepare
 from voltzone.orchestrator.simulate import StepRecord
 from voltzone.orchestrator.simulate import simulate as _simulate
 from voltzone.zones.model import Zoning, zoning_for
@@ -69,8 +69,6 @@ def compare(p: Problem, methods: Sequence[str], zoning: Zoning | int = 3, transp
     agent process per zone on loopback."""
     return _compare(p.config or RunConfig(), p, list(methods), zoning, transport)
 
-
-METHODS = (*CONTROLLERS, "independent", "exchange")
 
 __all__ = ["Problem", "problem", "partition", "controller", "decentralized", "simulate", "compare", "Comparison",
            "StepRecord", "METHODS"]

@@ -115,7 +115,7 @@ def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curva
     else:
         quad = sum(0.5 * m.rho * d**2 for d in dev)
     m.coordination.set_value(linear + quad)
-    m._structure_version += 1
+    m.structure_version += 1
 
 
 def free_boundary(m: pyo.ConcreteModel) -> None:
@@ -129,7 +129,7 @@ def free_boundary(m: pyo.ConcreteModel) -> None:
 
 def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
     """Targets, multipliers and the penalty rho I of the ADMM rounds."""
-    idx = m._net.bus_index
+    idx = m.grid.bus_index
     for b in state.shared:
         i = idx[b]
         hold(m.z_vm[i], state.z_vm[b])

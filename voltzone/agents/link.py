@@ -80,16 +80,7 @@ class AgentLink:
 
     def drain(self, sub, step: int) -> list[Message]:
         """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted)."""
-        out = []
-        cut = self.cut()
-        while not sub.queue.empty():
-            _, data = sub.queue.get_nowait()
-            if cut:
-                continue
-            msg = self.guard.admit(data, step if step >= 0 else None)
-            if msg is not None:
-                out.append(msg)
-        return out
+        return self.guard.drain(sub, step if step >= 0 else None, discard=self.cut())
 
     def zones_alive(self) -> set[int]:
         """The zones whose liveliness token is up."""

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from voltzone.agents.coordination import Coordination
 from voltzone.errors import InputError
 
-METHODS = ("independent", "exchange")
+COORDINATIONS = ("independent", "exchange")
+"""the decentralized methods: zone agents that coordinate"""
 COUPLINGS = ("curvature", "penalty")
 POLISHES = ("newton", "admm")
 PASSES = ("local", "minlp")
@@ -110,7 +111,7 @@ class AgentSettings:
 
     def check(self, source: str = "settings") -> None:
         """Refuse what cannot run, naming the field (InputError); ``max_rounds`` as ``--max-rounds``."""
-        for name, known in (("method", METHODS), ("relax", POLISHES), ("polish", POLISHES),
+        for name, known in (("method", COORDINATIONS), ("relax", POLISHES), ("polish", POLISHES),
                             ("warm_passes", PASSES), ("cold_passes", PASSES), ("integer_coupling", COUPLINGS)):
             if getattr(self, name) not in known:
                 raise InputError(source, name, getattr(self, name), f"known: {', '.join(known)}")

@@ -89,14 +89,11 @@ class Candidate(StrEnum):
 def region(zone, net: Network, overlap: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The buses a zone models with their power balance (its own plus ``overlap`` rings of neighbours)
     and the ring beyond them, whose voltages it models without their balance (bus ids)."""
-    adj: dict[int, set[int]] = {}
-    for br in net.in_service_branches:
-        adj.setdefault(br.from_bus, set()).add(br.to_bus)
-        adj.setdefault(br.to_bus, set()).add(br.from_bus)
+    adj = net.graph
     inside = set(zone.buses)
     for _ in range(overlap):
-        inside |= {n for b in inside for n in adj.get(b, ())}
-    ring = {n for b in inside for n in adj.get(b, ())} - inside
+        inside |= {n for b in inside for n in adj[b]}
+    ring = {n for b in inside for n in adj[b]} - inside
     return tuple(sorted(inside)), tuple(sorted(ring))
 
 
@@ -314,7 +311,7 @@ class ZoneAgent:
                 self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
                 self.model.va[idx[b]].set_value(va[b], skip_validation=True)
             self.warm = True
-        F.set_step_data(self.model, inp.p_mw, inp.q_mvar, self.controller._local(inp.prev_steps),
+        F.set_step_data(self.model, inp.p_mw, inp.q_mvar, self.controller.local_steps(inp.prev_steps),
                         self.controller.weights, first_step=inp.step == 0)
         if self.settings.method == "exchange" and self.settings.relax == "newton" and not self.cold:
             self.st.phase = Phase.NEWTON  # with no steps frozen: the relaxed problem
@@ -368,7 +365,7 @@ class ZoneAgent:
         passes = self.settings.cold_passes if self.st.admm_step else self.settings.warm_passes
         if passes == "local" and self.options.solver == "bonmin":
             # descend from the relaxed steps rounded (pass 1) or the last pass's steps
-            start = self.controller._rounded() if self.st.frozen is None else self.st.frozen
+            start = self.controller.rounded_steps() if self.st.frozen is None else self.st.frozen
             # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`), a
             # cold step's descents on the zone's own relaxation (one NLP of each pass)
             found = local_search(m, self.options, limit, start, gap_test=self.st.admm_step)
@@ -408,7 +405,7 @@ class ZoneAgent:
         payload = {
             "vm": {b: v for b, (v, _) in self.st.mine.items()},
             "va": {b: a for b, (_, a) in self.st.mine.items()},
-            "steps": {b.bus: int(n) for b, n in zip(m._devices.banks, steps, strict=True)},
+            "steps": {b.bus: int(n) for b, n in zip(m.device_set.banks, steps, strict=True)},
             "phase": str(self.st.phase),
             "residual": self.st.residual if np.isfinite(self.st.residual) else 1e9,
             "stable": self.st.stable,
@@ -486,16 +483,13 @@ class ZoneAgent:
     def _fixed_candidates(self, got: dict[int, Message]) -> list[np.ndarray]:
         """The fixed step candidates of ``settings.candidates``, taken at the end of the relaxed phase
         (this round's messages ``got``), and in :attr:`candidate_configs` every zone's steps of each."""
-        m = self.model
-        options = {"held": lambda: self.controller._local(self.st.inp.prev_steps),
-                   "rounded": lambda: np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)}
-        mine = [options[c]() for c in self.settings.candidates]
+        mine = [self.controller.candidate_steps(c, self.st.inp.prev_steps) for c in self.settings.candidates]
         # the others' steps of each candidate: "held" their previous ones, "rounded" the relaxed steps
         # they sent this round (what their own candidate is); None if a zone's message is missing
         self.st.candidate_configs = [None] * len(mine)
         if set(got) | {self.zone.id} == set(self.zone_ids):
-            pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
-            banks = self.model._devices.banks
+            pos = self.devices.bank_position
+            banks = self.model.device_set.banks
             for c, (name, steps) in enumerate(zip(self.settings.candidates, mine, strict=True)):
                 config = {z: tuple(sorted((b, int(self.st.inp.prev_steps[pos[b]]) if name == "held" else int(n))
                                           for b, n in msg.payload["steps"].items()))
@@ -705,7 +699,7 @@ class ZoneAgent:
         if set(got) | {self.zone.id} != set(self.zone_ids):
             return None
         steps = {z: tuple(sorted(msg.payload["steps"].items())) for z, msg in got.items()}
-        steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.model._devices.banks,
+        steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.model.device_set.banks,
                                                                              self.st.frozen, strict=True)))
         return tuple(sorted(steps.items()))
 
@@ -748,8 +742,8 @@ class ZoneAgent:
 
     def _within_gap(self) -> bool:
         """The cheapest agreed pass is within ``options.absolute_gap`` of the agreed relaxed value."""
-        return bool(self.st.passes) and np.isfinite(self.st.relaxed_value) and (
-            self._cheapest() - self.st.relaxed_value <= self.options.absolute_gap)
+        return bool(self.st.passes) and np.isfinite(self.st.relaxed_value) and self.options.within_gap(
+            self._cheapest(), self.st.relaxed_value)
 
     def _agreed_before(self, config: tuple | None) -> bool:
         """Every zone's steps ``config`` (None: unknown) were agreed already this step, known before a
@@ -776,10 +770,9 @@ class ZoneAgent:
         late = stop == StopReason.DEADLINE
         m = self.model
         own = set(self.zone.buses)  # with overlap the model also holds the neighbours' devices
-        banks = [b.bus for b in m._devices.banks if b.bus in own]
-        svcs = [sv.bus for sv in m._devices.svcs if sv.bus in own]
-        full_pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
-        svc_pos = {sv.bus: k for k, sv in enumerate(self.devices.svcs)}
+        banks = [b.bus for b in m.device_set.banks if b.bus in own]
+        svcs = [sv.bus for sv in m.device_set.svcs if sv.bus in own]
+        full_pos, svc_pos = self.devices.bank_position, self.devices.svc_position
         if d is None:
             steps = {b: int(self.st.inp.prev_steps[full_pos[b]]) for b in banks}
             svc = {b: float(self.st.inp.prev_svc_mvar[svc_pos[b]]) for b in svcs}

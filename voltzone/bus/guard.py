@@ -64,6 +64,19 @@ class MessageGuard:
             return None
         return msg
 
+    def drain(self, sub, current_step: int | None = None, discard: bool = False) -> list[Message]:
+        """Every message waiting on the subscription ``sub`` that :meth:`admit` lets through (with
+        ``discard``, as under a network cut, all are taken off and lost)."""
+        out = []
+        while not sub.queue.empty():
+            _, data = sub.queue.get_nowait()
+            if discard:
+                continue
+            msg = self.admit(data, current_step)
+            if msg is not None:
+                out.append(msg)
+        return out
+
     def refuse(self, reason: str) -> None:
         """Count a well-formed message refused for its content (``reason``: content, settings, ...)."""
         self.rejected[reason] += 1

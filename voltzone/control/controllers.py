@@ -116,8 +116,8 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     held on all 931 moves of the zones' 75 descents; with it they re-solve 194 of them and end at the
     same steps.
     """
-    lo = np.array([b.min_steps for b in m._devices.banks])
-    hi = np.array([b.max_steps for b in m._devices.banks])
+    lo = np.array([b.min_steps for b in m.device_set.banks])
+    hi = np.array([b.max_steps for b in m.device_set.banks])
     best = np.clip(np.asarray(steps, dtype=int), lo, hi)
     bound = float("-inf")
     if gap_test:
@@ -127,7 +127,7 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     if not r.has_solution:
         return None
     value, at_best, here = r.objective, _ModelSnapshot(m), r
-    while value - bound > options.absolute_gap:
+    while not options.within_gap(value, bound):
         moves = sorted((_move_bound(here, k, d), k, d) for k in range(len(best)) for d in (-1, 1)
                        if lo[k] <= best[k] + d <= hi[k])
         found: tuple[float, np.ndarray, _ModelSnapshot, SolveResult] | None = None
@@ -191,12 +191,12 @@ class OptimalController:
         spent = 0.0
         candidates = []
         if inp.step > 0:
-            candidates.append(self._local(inp.prev_steps))
+            candidates.append(self.candidate_steps("held", inp.prev_steps))
         r = solve(m, opts, opts.time_limit_s, "ipopt")
         spent += r.seconds + r.overhead_seconds
         relaxed = r.objective if r.has_solution else None
         if r.has_solution:
-            candidates.append(self._rounded())
+            candidates.append(self.candidate_steps("rounded", inp.prev_steps))
         for steps in candidates:
             r = solve(m, opts, opts.time_limit_s, fixed_steps=steps)
             spent += r.seconds + r.overhead_seconds
@@ -204,29 +204,34 @@ class OptimalController:
                 best = (r.objective, _ModelSnapshot(m))
         return best[0], best[1], spent, relaxed
 
-    def _rounded(self) -> np.ndarray:
+    def candidate_steps(self, name: str, prev_steps: np.ndarray) -> np.ndarray:
+        """The model's bank steps of a fixed candidate: ``held`` (the previous steps, ``prev_steps`` of
+        the full device set) or ``rounded`` (the model's current, relaxed steps rounded)."""
+        return self.local_steps(prev_steps) if name == "held" else self.rounded_steps()
+
+    def rounded_steps(self) -> np.ndarray:
         """The model's current (relaxed) steps rounded into their limits."""
         m = self.model
-        lo = np.array([b.min_steps for b in m._devices.banks])
-        hi = np.array([b.max_steps for b in m._devices.banks])
+        lo = np.array([b.min_steps for b in m.device_set.banks])
+        hi = np.array([b.max_steps for b in m.device_set.banks])
         return np.clip(np.round([m.n[k].value for k in m.K]), lo, hi).astype(int)
 
-    def _local(self, full_steps: np.ndarray) -> np.ndarray:
+    def local_steps(self, full_steps: np.ndarray) -> np.ndarray:
         """The model's banks' entries of a full-device-set step vector."""
-        pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
-        return np.array([full_steps[pos[b.bus]] for b in self.model._devices.banks], dtype=int)
+        pos = self.devices.bank_position
+        return np.array([full_steps[pos[b.bus]] for b in self.model.device_set.banks], dtype=int)
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, self._local(inp.prev_steps), self.weights,
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         ub, incumbent, ub_seconds, relaxed = (None, None, 0.0, None)
-        if opts.solver == "bonmin" and self.model._devices.banks:
+        if opts.solver == "bonmin" and self.model.device_set.banks:
             ub, incumbent, ub_seconds, relaxed = self._upper_bound(inp)
             if incumbent is not None:
                 incumbent.restore()
-            if incumbent is not None and relaxed is not None and inp.step > 0 and ub - relaxed <= opts.absolute_gap:
+            if incumbent is not None and relaxed is not None and inp.step > 0 and opts.within_gap(ub, relaxed):
                 # the bounding point is within the gap of the relaxation: BONMIN would prune its root
                 # and return it (a warm step; the cold one re-solves its root from other starts)
                 res = SolveResult(Status.OPTIMAL, ub, relaxed, 0.0, 0.0, 0, opts.solver,
@@ -281,7 +286,7 @@ class OptimalController:
         if not len(m.K):
             return 0.0
         keep = _ModelSnapshot(m)
-        r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self._rounded())
+        r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.rounded_steps())
         if not r.has_solution:
             keep.restore()
         return r.seconds + r.overhead_seconds
@@ -297,10 +302,10 @@ class OptimalController:
 
     # a zone model holds a subset of the devices: map back to the full device set
     def _full_steps(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        return _scatter(self.devices.banks, self.model._devices.banks, sub, prev)
+        return _scatter(self.devices.banks, self.model.device_set.banks, sub, prev)
 
     def _full_svc(self, sub: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        return _scatter(self.devices.svcs, self.model._devices.svcs, sub, prev)
+        return _scatter(self.devices.svcs, self.model.device_set.svcs, sub, prev)
 
 
 def _scatter(full: tuple, subset: tuple, values: np.ndarray, default: np.ndarray) -> np.ndarray:
@@ -321,13 +326,13 @@ class RelaxRoundController(OptimalController):
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, self._local(inp.prev_steps), self.weights,
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         relaxed = solve(m, opts, limit, "ipopt")
         if not relaxed.has_solution:
             return _hold(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held", relaxed)
-        res = solve(m, opts, limit, "ipopt", fixed_steps=self._rounded())
+        res = solve(m, opts, limit, "ipopt", fixed_steps=self.rounded_steps())
         if not res.has_solution:
             return _hold(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
         sol = F.extract(m, res.objective)

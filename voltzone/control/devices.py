@@ -13,6 +13,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,16 @@ class DeviceSet:
 
     def without_svcs(self) -> DeviceSet:
         return replace(self, name=f"{self.name}-nosvc", svcs=())
+
+    @cached_property
+    def bank_position(self) -> dict[int, int]:
+        """bus id -> position of its bank in :attr:`banks` (and in every step vector)"""
+        return {b.bus: k for k, b in enumerate(self.banks)}
+
+    @cached_property
+    def svc_position(self) -> dict[int, int]:
+        """bus id -> position of its SVC in :attr:`svcs`"""
+        return {s.bus: k for k, s in enumerate(self.svcs)}
 
     @property
     def bank_buses(self) -> list[int]:

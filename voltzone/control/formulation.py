@@ -26,7 +26,7 @@ import pyomo.environ as pyo
 
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import Weights
-from voltzone.grid.network import BusType, Network
+from voltzone.grid.network import BusType, Network, band_excess
 from voltzone.grid.ybus import branch_admittances
 
 V_BOUNDS_PU = (0.5, 1.5)
@@ -94,8 +94,8 @@ def build_model(
 
     ybus = net.admittance.ybus.tocsr()
     m = pyo.ConcreteModel(name=f"voltzone:{net.name}")
-    m._net = net
-    m._devices = devs
+    m.grid = net
+    m.device_set = devs
     m._scope = scope
     m._whole = not boundary
 
@@ -123,7 +123,7 @@ def build_model(
     # w_switch changes between the first step and the others: held by bounds like the step data
     m.w_switch = pyo.Var(initialize=weights.first_step_w_switch)
     hold(m.w_switch, weights.first_step_w_switch)
-    m._structure_version = 0
+    m.structure_version = 0
 
     # variables
     def vm_init(_, i):
@@ -363,8 +363,8 @@ def set_step_data(
 ) -> None:
     """Load one step: scheduled injections (MW, MVAr per network bus), the previous steps of the
     model's own banks (a zone model's subset, in its order)."""
-    net: Network = m._net
-    devs: DeviceSet = m._devices
+    net: Network = m.grid
+    devs: DeviceSet = m.device_set
     for i in m.OWN:
         hold(m.p_sched[i], float(p_mw[i]) / net.base_mva)
         hold(m.q_sched[i], float(q_mvar[i]) / net.base_mva)
@@ -377,7 +377,7 @@ def set_step_data(
 
 def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float]) -> None:
     """Hold the boundary buses (ids) at the given voltage magnitude (pu) and angle (rad)."""
-    idx = m._net.bus_index
+    idx = m.grid.bus_index
     for bus, v in vm.items():
         hold(m.vm[idx[bus]], v)
     for bus, a in va.items():
@@ -386,7 +386,7 @@ def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float
 
 def extract(m: pyo.ConcreteModel, objective: float | None = None) -> ModelSolution:
     """The solution held in the model's variables; ``objective`` if the solver reported it."""
-    net: Network = m._net
+    net: Network = m.grid
     base = net.base_mva
     steps = np.array([int(round(pyo.value(m.n[k]))) for k in m.K], dtype=int)
     svc = np.array([pyo.value(m.qsvc[s]) * base for s in m.S], dtype=float)
@@ -413,7 +413,7 @@ def relax_integers(m: pyo.ConcreteModel, relax: bool = True) -> None:
     """Make the bank steps continuous (``relax``) or integer again (Pyomo-side, for SCIP)."""
     for k in m.K:
         m.n[k].domain = pyo.Reals if relax else pyo.Integers
-    m._structure_version += 1
+    m.structure_version += 1
 
 
 def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
@@ -423,13 +423,13 @@ def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
             m.n[k].unfix()
         else:
             m.n[k].fix(int(steps[k]))
-    m._structure_version += 1
+    m.structure_version += 1
 
 
 def weight_key(m: pyo.ConcreteModel) -> tuple:
     """What, besides bounds, the NL of ``m`` depends on: the weights and the fixed-variable pattern."""
     return tuple(pyo.value(getattr(m, w)) for w in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat")) + (
-        m._structure_version,
+        m.structure_version,
     )
 
 
@@ -451,7 +451,7 @@ def study_objective(
     (the plant's sum of injections, pu = its losses): the whole objective, comparable across
     controllers.
     """
-    eps = np.maximum(0.0, np.maximum(vmin_pu - vm_pu, vm_pu - vmax_pu))
+    eps = band_excess(vm_pu, vmin_pu, vmax_pu)
     step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
     q = steps * step_pu if len(steps) else np.zeros(0)
     qp = prev_steps * step_pu if len(steps) else np.zeros(0)

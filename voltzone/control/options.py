@@ -119,6 +119,11 @@ class SolverOptions:
     def __post_init__(self) -> None:
         self.validate("settings")
 
+    def within_gap(self, upper: float, lower: float) -> bool:
+        """``upper`` (a feasible objective) is within the absolute gap of ``lower`` (a bound): nothing
+        can be cheaper by more than the gap, so the search may stop there."""
+        return upper - lower <= self.absolute_gap
+
     def validate(self, source: str = "--solver") -> SolverOptions:
         if self.solver not in self.SOLVERS:
             raise InputError(source, "solver", self.solver, f"unknown solver (known: {', '.join(self.SOLVERS)})")

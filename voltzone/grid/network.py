@@ -94,6 +94,12 @@ class Load:
     q_mvar: float = 0.0
 
 
+
+def band_excess(v: np.ndarray, vmin: np.ndarray, vmax: np.ndarray) -> np.ndarray:
+    """How far each voltage is outside [vmin, vmax] (the same unit, 0 inside): the one definition of a
+    band violation (the objective's eps, the plant's KPIs, the fail-safe's check)."""
+    return np.maximum(0.0, np.maximum(vmin - v, v - vmax))
+
 @dataclass(frozen=True)
 class Network:
     """A whole grid.  Bus ids are external (any integers); arrays are in bus order."""
@@ -130,6 +136,20 @@ class Network:
         """Position of the (single) reference bus."""
         refs = np.flatnonzero(self.bus_types == BusType.REF)
         return int(refs[0])
+
+    @cached_property
+    def graph(self):  # -> networkx.Graph
+        """The buses (ids) joined by the in-service branches: the one adjacency every layer uses."""
+        import networkx as nx
+
+        g = nx.Graph()
+        g.add_nodes_from(b.id for b in self.buses)
+        g.add_edges_from((br.from_bus, br.to_bus) for br in self.in_service_branches)
+        return g
+
+    def band_excess_kv(self, v_kv: np.ndarray) -> np.ndarray:
+        """How far each bus voltage (kV, network bus order) is outside its band (kV, 0 inside)."""
+        return band_excess(v_kv, self.vmin_pu * self.base_kv, self.vmax_pu * self.base_kv)
 
     @cached_property
     def vmin_pu(self) -> np.ndarray:

@@ -41,13 +41,10 @@ class Coupling:
         w[np.ix_(self.index, self.index)] = sym
         pq = np.zeros(n, dtype=bool)
         pq[self.index] = True
+        idx, ids = net.bus_index, net.bus_ids
         f, t = net.branch_ends
-        nbrs: dict[int, set[int]] = {}
-        for a, b in zip(f.tolist(), t.tolist(), strict=True):
-            nbrs.setdefault(a, set()).add(b)
-            nbrs.setdefault(b, set()).add(a)
         for v in np.flatnonzero(~pq):
-            near = [u for u in nbrs.get(int(v), ()) if pq[u]]
+            near = [idx[u] for u in net.graph.neighbors(int(ids[v])) if pq[idx[u]]]
             if near:  # scaled down: it guides where the bus goes, but hardly counts in the cut
                 w[v, :] = 1e-3 * w[near, :].mean(axis=0)
                 w[:, v] = w[v, :]

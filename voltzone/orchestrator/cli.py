@@ -18,15 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from voltzone import interrupts
-from voltzone.agents.settings import METHODS as AGENT_METHODS
-from voltzone.agents.settings import AgentSettings
+from voltzone.agents.settings import COORDINATIONS, AgentSettings
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.cases import case_listing, load_case
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator import tables as T
-from voltzone.orchestrator.runs import CONTROLLERS, RunConfig, execute, fill_run, prepare, write_run
+from voltzone.orchestrator.runs import CONTROLLERS, METHODS, RunConfig, execute, fill_run, prepare, write_run
 from voltzone.orchestrator.tables import bus_ranges, format_table, kpi_rows
 from voltzone.outputs import REPLACE_HELP, atomic_dir, atomic_file, claim_dir, claim_file, first_line
 
@@ -502,7 +501,7 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
 
 def _add_agent_settings(p: argparse.ArgumentParser, heartbeat_help: str = "a zone silent this long is skipped") -> None:
     """The agent settings a command line sets; defaults are :class:`AgentSettings`'."""
-    p.add_argument("--method", default=AgentSettings.method, choices=AGENT_METHODS, help="coordination")
+    p.add_argument("--method", default=AgentSettings.method, choices=COORDINATIONS, help="coordination")
     p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,
                    help="coordination rounds per step at most")
     p.add_argument("--heartbeat", type=_positive(float, "--heartbeat"), default=AgentSettings.heartbeat_s,
@@ -565,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--zones", type=_zones_arg, default="3", help="number of zones or a zones.json")
     p.add_argument("--methods", default="centralized,independent,exchange,rule",
-                   help="comma-separated: centralized, independent, exchange, rule, relax-round, none")
+                   help=f"comma-separated: {', '.join(METHODS)}")
     p.add_argument("--transport", default="inprocess", choices=["inprocess", "zenoh"],
                    help="zone agents in this process, or one process each over Zenoh")
     p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,

@@ -12,20 +12,17 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
-from voltzone.agents.settings import DEFAULT_MAX_ROUNDS, AgentSettings
+from voltzone.agents.settings import COORDINATIONS, DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport
 from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
 from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
-from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, fill_run, make_controller, meta
+from voltzone.orchestrator.runs import METHODS, Prepared, RunConfig, fill_run, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.orchestrator.tables import format_table, kpi_rows
 from voltzone.outputs import atomic_dir
 from voltzone.zones.model import Zoning, write_zones, zoning_for
-
-DECENTRALIZED = ("independent", "exchange")
-METHODS = CONTROLLERS + DECENTRALIZED
 
 
 def zoning_of(prep: Prepared, zones: int | str, max_share: float = 0.6) -> Zoning:
@@ -40,7 +37,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
     process each over Zenoh, launched here or, with ``deployment.external``, started elsewhere),
     stopped when the block ends."""
     net = prep.case.network
-    if method not in DECENTRALIZED:
+    if method not in COORDINATIONS:
         yield make_controller(method, prep)
         return
     settings = prep.settings(AgentSettings(method=method, max_rounds=max_rounds))
@@ -112,7 +109,7 @@ def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str
     if transport not in ("inprocess", "zenoh"):
         raise InputError("--transport", "transport", transport, "inprocess or zenoh")
     zoning = None
-    if any(m in DECENTRALIZED for m in methods):
+    if any(m in COORDINATIONS for m in methods):
         zoning = zones if isinstance(zones, Zoning) else zoning_of(prep, zones)
     results = {}
     for m in methods:

@@ -24,7 +24,7 @@ from voltzone.control.devices import DeviceSet
 from voltzone.control.plant import plant_flow
 from voltzone.control.status import Status, StopReason
 from voltzone.errors import PowerFlowError, VoltzoneError
-from voltzone.grid.network import Network
+from voltzone.grid.network import Network, band_excess
 from voltzone.settings import Settings
 from voltzone.zones.model import Zoning
 
@@ -145,13 +145,7 @@ class DecentralizedController:
             self.last_seen[z] = max(self.last_seen.get(z, start), start)
 
         def take(sub) -> list[Message]:
-            out = []
-            while not sub.queue.empty():
-                _, data = sub.queue.get_nowait()
-                m = self.guard.admit(data, inp.step)
-                if m is not None and m.step == inp.step:
-                    out.append(m)
-            return out
+            return [m for m in self.guard.drain(sub, inp.step) if m.step == inp.step]
 
         def collect() -> bool:
             nonlocal boundary_msgs
@@ -187,8 +181,7 @@ class DecentralizedController:
         svc = inp.prev_svc_mvar.copy()
         setp = (inp.prev_svc_setpoint_pu.copy() if inp.prev_svc_setpoint_pu is not None
                 else np.ones(len(self.devices.svcs)))
-        bank_pos = {b.bus: k for k, b in enumerate(self.devices.banks)}
-        svc_pos = {s.bus: k for k, s in enumerate(self.devices.svcs)}
+        bank_pos, svc_pos = self.devices.bank_position, self.devices.svc_position
         p_free: dict[int, float] = {}
         vm: dict[int, float] = {}
         statuses, rounds, mismatch, degraded, stops = [], 0, 0.0, False, []
@@ -280,7 +273,7 @@ class DecentralizedController:
                             setp if self.devices.svcs else None).pf
         except PowerFlowError:
             return float("inf"), None
-        out = np.maximum(0.0, np.maximum(self.net.vmin_pu - pf.vm_pu, pf.vm_pu - self.net.vmax_pu)) * self.net.base_kv
+        out = band_excess(pf.vm_pu, self.net.vmin_pu, self.net.vmax_pu) * self.net.base_kv
         return float(np.sum(out**2)), pf.vm_pu
 
     def _safety_check(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,

@@ -39,13 +39,12 @@ THRESHOLD_KV = 0.1
 def violating(net: Network, records: list[dict], threshold_kv: float = THRESHOLD_KV) -> set[tuple[int, int]]:
     """(step, bus id) where the plant is outside the band by more than ``threshold_kv`` (collapse: every bus)."""
     out = set()
-    lo, hi = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
     for r in records:
         if not r["plant_ok"]:
             out |= {(r["step"], b.id) for b in net.buses}
             continue
         v = np.array([r["plant_v_kv"][str(b.id)] for b in net.buses])
-        bad = np.maximum(lo - v, v - hi) > threshold_kv
+        bad = net.band_excess_kv(v) > threshold_kv
         out |= {(r["step"], net.buses[i].id) for i in np.flatnonzero(bad)}
     return out
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from voltzone.agents.settings import AgentSettings
+from voltzone.agents.settings import COORDINATIONS, AgentSettings
 from voltzone.control.controllers import (
     Controller,
     NoneController,
@@ -33,6 +33,9 @@ from voltzone.outputs import atomic_dir
 from voltzone.settings import Settings
 
 CONTROLLERS = ("centralized", "rule", "relax-round", "none")
+"""the methods one controller in this process decides"""
+METHODS = CONTROLLERS + COORDINATIONS
+"""every method a run or a comparison can use"""
 
 
 @dataclass(frozen=True)

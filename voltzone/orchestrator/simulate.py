@@ -16,7 +16,7 @@ from voltzone.control.options import Weights
 from voltzone.control.plant import plant_flow, verify
 from voltzone.control.status import Status
 from voltzone.errors import PowerFlowError
-from voltzone.grid.network import Network
+from voltzone.grid.network import Network, band_excess
 
 VIOLATION_THRESHOLDS_KV = (0.1, 0.05, 0.01)
 PLANT_FAILED = "plant-failed"
@@ -63,9 +63,7 @@ class StepRecord:
 
 def violation_kv(net: Network, vm_pu: np.ndarray) -> np.ndarray:
     """Distance outside the band per bus (kV, 0 inside)."""
-    below = net.vmin_pu - vm_pu
-    above = vm_pu - net.vmax_pu
-    return np.maximum(0.0, np.maximum(below, above)) * net.base_kv
+    return band_excess(vm_pu, net.vmin_pu, net.vmax_pu) * net.base_kv
 
 
 class Progress:
@@ -263,14 +261,13 @@ def totals(records: Sequence[StepRecord]) -> dict:
 def count_violations(net: Network, records: Sequence[StepRecord]) -> dict[str, int]:
     """Bus-steps whose plant voltage is outside the band by more than each threshold (kV)."""
     counts = {f"violations_above_{t}_kv": 0 for t in VIOLATION_THRESHOLDS_KV}
-    vmin_kv, vmax_kv = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
     for r in records:
         if not r.plant_ok:
             for t in VIOLATION_THRESHOLDS_KV:
                 counts[f"violations_above_{t}_kv"] += net.n_bus  # a collapsed step violates everywhere
             continue
         v = np.array([r.plant_v_kv[b.id] for b in net.buses])
-        d = np.maximum(0.0, np.maximum(vmin_kv - v, v - vmax_kv))
+        d = net.band_excess_kv(v)
         for t in VIOLATION_THRESHOLDS_KV:
             counts[f"violations_above_{t}_kv"] += int(np.sum(d > t))
     return counts

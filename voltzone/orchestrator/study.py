@@ -24,10 +24,10 @@ from multiprocessing import active_children, get_context
 from pathlib import Path
 
 from voltzone import interrupts
-from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
+from voltzone.agents.settings import COORDINATIONS, DEFAULT_MAX_ROUNDS
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.grid.scenarios import MonteCarloRules, scenario
-from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
+from voltzone.orchestrator.runs import CONTROLLERS, Prepared, RunConfig, prepare
 from voltzone.outputs import atomic_file, claim_dir, mark_dir
 
 
@@ -104,7 +104,7 @@ def check(cfg: StudyConfig) -> None:
 
 def prepare_model(cfg: StudyConfig, name: str) -> tuple[Prepared, MonteCarloRules]:
     spec = MODELS[name]
-    controller = spec.method if spec.method in ("centralized", "rule", "relax-round", "none") else "centralized"
+    controller = spec.method if spec.method in CONTROLLERS else "centralized"
     run = RunConfig(case=cfg.case, profile=None, controller=controller, devices=spec.devices, no_svc=spec.no_svc,
                     time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s,
                     progress=False)
@@ -122,7 +122,7 @@ def case_path(out: Path, model: str, index: int) -> Path:
 
 def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
     """Run one model on one scenario and write its case file; returns a short status."""
-    from voltzone.orchestrator.compare import DECENTRALIZED, run_method, zoning_of
+    from voltzone.orchestrator.compare import run_method, zoning_of
 
     t0 = time.perf_counter()
     result: dict = {"model": model, "case": index, "seed": cfg.seed, "steps": cfg.steps}
@@ -132,7 +132,7 @@ def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
         prep = replace(prep, injections=[prep.case.injections_of(row) for row in mw])
         spec = MODELS[model]
         run = RunConfig(case=cfg.case, profile=None, devices=spec.devices, no_svc=spec.no_svc, progress=False)
-        zoning = zoning_of(prep, cfg.zones) if spec.method in DECENTRALIZED else None
+        zoning = zoning_of(prep, cfg.zones) if spec.method in COORDINATIONS else None
         records = run_method(spec.method, prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS)
         result["records"] = [r.to_json() for r in records]
         result["scenario_mw"] = [[None if v != v else float(v) for v in row] for row in mw]

@@ -16,9 +16,7 @@ from voltzone.zones.model import Zoning  # noqa: E402
 
 
 def zones_figure(net: Network, zoning: Zoning, path: str | Path, seed: int = 0) -> None:
-    g = nx.Graph()
-    g.add_nodes_from(b.id for b in net.buses)
-    g.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
+    g = net.graph
     pos = LAYOUTS.get(net.name) or nx.spring_layout(g, seed=seed)
     cmap = plt.get_cmap("tab10" if len(zoning.zones) <= 10 else "tab20")
     color = {b: cmap(z.id % cmap.N) for z in zoning.zones for b in z.buses}

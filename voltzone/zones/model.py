@@ -201,9 +201,7 @@ def load_zones(path: str | Path, net: Network, devices: DeviceSet, coupling: Cou
         raise InputError(src, "zones", missing[:5], f"{len(missing)} bus(es) assigned to no zone")
     if raw.get("case") not in (None, net.name):
         raise InputError(src, "case", raw.get("case"), f"a zoning of another case, not of {net.name}")
-    graph = nx.Graph()
-    graph.add_nodes_from(known)
-    graph.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
+    graph = net.graph
     dev = set(devices.bank_buses) | set(devices.svc_buses)
     for z, grp in enumerate(groups):
         if not nx.is_connected(graph.subgraph(grp)):

@@ -30,15 +30,12 @@ import numpy as np
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 
-METHODS = ("greedy", "spectral", "louvain")
+PARTITIONERS = ("greedy", "spectral", "louvain")
 
 
 def branch_graph(net: Network) -> nx.Graph:
-    g = nx.Graph()
-    g.add_nodes_from(range(net.n_bus))
-    f, t = net.branch_ends
-    g.add_edges_from(zip(f.tolist(), t.tolist(), strict=True))
-    return g
+    """:attr:`Network.graph` over bus positions (the partitioner works on matrix rows)."""
+    return nx.relabel_nodes(net.graph, net.bus_index)
 
 
 class _Problem:
@@ -265,8 +262,8 @@ def partition(
     restarts: int = 8,
 ) -> list[set[int]]:
     """Zones as sets of bus positions.  ``k``: an integer >= 1, or ``"auto"`` (Louvain's choice)."""
-    if method not in METHODS:
-        raise InputError("--method", "method", method, f"known: {', '.join(METHODS)}")
+    if method not in PARTITIONERS:
+        raise InputError("--method", "method", method, f"known: {', '.join(PARTITIONERS)}")
     if not 0 < max_share <= 1:
         raise InputError("--max-share", "max_share", max_share, "must be in (0, 1]")
     idx = net.bus_index
