@@ -77,42 +77,52 @@ def build_model(
 ) -> pyo.ConcreteModel:
     """Create the model; loads, previous steps, weights and boundary values are mutable parameters.
 
-    ``stability_limit`` (pu V per pu Q; None = off) adds the voltage-stability
-    constraint of :func:`_declare_stability`.  ``switch_envelope`` writes the switching
-    cost through :func:`_declare_switch_envelope`: the same value at integer steps, a
+    One family of components after the other (:func:`declare_sets`, :func:`declare_step_data`,
+    :func:`declare_variables`, :func:`declare_power_flow`, the stability block, and
+    :func:`declare_objective`).  ``stability_limit`` (pu V per pu Q; None = off) adds the
+    voltage-stability constraint of :func:`_declare_stability`.  ``switch_envelope`` writes the
+    switching cost through :func:`_declare_switch_envelope`: the same value at integer steps, a
     tighter continuous relaxation.
     """
     scope = scope or Scope.whole(net)
     idx = net.bus_index
     owned = [idx[b] for b in scope.owned]
     boundary = [idx[b] for b in scope.boundary]
-    allb = owned + boundary
-    inside = set(allb)
     devs = _subset(devices, set(scope.owned))
-    base = net.base_mva
-    dscale = base / devs.s_base_mva  # network pu -> device pu
-
-    ybus = net.admittance.ybus.tocsr()
     m = pyo.ConcreteModel(name=f"voltzone:{net.name}")
     m.grid = net
     m.device_set = devs
     m._scope = scope
     m._whole = not boundary
+    declare_sets(m, net, devs, owned, boundary)
+    declare_step_data(m, devs, weights)
+    declare_variables(m, net, devs, owned, boundary)
+    nb = declare_power_flow(m, net, devs, owned, set(owned + boundary))
+    if stability_limit is not None:
+        regulated = {idx[sv.bus] for sv in devs.svcs}
+        _declare_stability(m, net, owned, nb, stability_limit, regulated)
+    declare_objective(m, net, devs, owned, boundary, switch_envelope)
+    return m
 
-    m.BUS = pyo.Set(initialize=allb, ordered=True)
+
+def declare_sets(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned: list[int], boundary: list[int]) -> None:
+    """Buses (positions) modelled, owned and on the boundary; free-P and free-Q buses; banks; SVCs."""
+    m.BUS = pyo.Set(initialize=owned + boundary, ordered=True)
     m.OWN = pyo.Set(initialize=owned, ordered=True)
     m.BND = pyo.Set(initialize=boundary, ordered=True)
     types = net.bus_types
-    free_p = [i for i in owned if net.buses[i].free_p or types[i] == BusType.REF]
-    free_q = [i for i in owned if types[i] in (BusType.PV, BusType.REF)]
-    m.FREEP = pyo.Set(initialize=free_p, ordered=True)
-    m.FREEQ = pyo.Set(initialize=free_q, ordered=True)
+    m.FREEP = pyo.Set(initialize=[i for i in owned if net.buses[i].free_p or types[i] == BusType.REF], ordered=True)
+    m.FREEQ = pyo.Set(initialize=[i for i in owned if types[i] in (BusType.PV, BusType.REF)], ordered=True)
     m.K = pyo.RangeSet(0, len(devs.banks) - 1) if devs.banks else pyo.Set(initialize=[])
     m.S = pyo.RangeSet(0, len(devs.svcs) - 1) if devs.svcs else pyo.Set(initialize=[])
 
-    # Step data: variables held by equal bounds (set_step_data), not Params.  The NL a solver
-    # receives then keeps its structure from step to step and its casadi functions are reused;
-    # only bounds change.  Weights are mutable Params (they change rarely).
+
+def declare_step_data(m: pyo.ConcreteModel, devs: DeviceSet, weights: Weights) -> None:
+    """Scheduled injections (pu), previous bank outputs (device pu) and the weights.
+
+    Step data are variables held by equal bounds (:func:`set_step_data`), not Params: the NL a
+    solver receives then keeps its structure from step to step and its casadi functions are
+    reused; only bounds change.  Weights are mutable Params (they change rarely)."""
     m.p_sched = pyo.Var(m.OWN, bounds=(0.0, 0.0), initialize=0.0)
     m.q_sched = pyo.Var(m.OWN, bounds=(0.0, 0.0), initialize=0.0)
     m.q_prev = pyo.Var(m.K, initialize=0.0)
@@ -125,11 +135,13 @@ def build_model(
     hold(m.w_switch, weights.first_step_w_switch)
     m.structure_version = 0
 
-    # variables
-    def vm_init(_, i):
-        return net.buses[i].vm_pu
 
-    m.vm = pyo.Var(m.BUS, bounds=V_BOUNDS_PU, initialize=vm_init)
+def declare_variables(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned: list[int],
+                      boundary: list[int]) -> None:
+    """V (pu) and theta (rad) per bus, band slacks, integer bank steps, SVC outputs (pu), free P and Q."""
+    base = net.base_mva
+    types = net.bus_types
+    m.vm = pyo.Var(m.BUS, bounds=V_BOUNDS_PU, initialize=lambda _, i: net.buses[i].vm_pu)
     m.va = pyo.Var(m.BUS, bounds=(-np.pi, np.pi), initialize=0.0)
     for i in owned:
         if types[i] in (BusType.PV, BusType.REF):
@@ -154,8 +166,16 @@ def build_model(
     m.pfree = pyo.Var(m.FREEP, bounds=pfree_bounds, initialize=0.0)
     m.qgen = pyo.Var(m.FREEQ, initialize=0.0)
 
-    # network equations
+
+def declare_power_flow(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned: list[int],
+                       inside: set[int]) -> dict[int, list[tuple[int, float, float]]]:
+    """The AC power balance of every owned bus (polar form) and the soft voltage band.  Returns each
+    owned bus's admittance row as (neighbour, G, B) (pu)."""
+    ybus = net.admittance.ybus.tocsr()
+    base = net.base_mva
     g, bmat = ybus.real, ybus.imag
+    idx = net.bus_index
+    free_p, free_q = set(m.FREEP), set(m.FREEQ)
     bank_at: dict[int, list[int]] = {}
     for k, bk in enumerate(devs.banks):
         bank_at.setdefault(idx[bk.bus], []).append(k)
@@ -165,9 +185,8 @@ def build_model(
 
     def neighbours(i: int) -> list[tuple[int, float, float]]:
         row = slice(ybus.indptr[i], ybus.indptr[i + 1])
-        cols = ybus.indices[row]
         out = []
-        for j, gij, bij in zip(cols, g.data[row], bmat.data[row], strict=True):
+        for j, gij, bij in zip(ybus.indices[row], g.data[row], bmat.data[row], strict=True):
             if j not in inside:
                 raise ValueError(f"bus {net.buses[j].id} neighbours owned bus {net.buses[i].id} but is not in scope")
             out.append((int(j), float(gij), float(bij)))
@@ -175,24 +194,15 @@ def build_model(
 
     nb = {i: neighbours(i) for i in owned}
 
-    def p_calc(mm, i):
+    def flow(mm, i, reactive: bool):
         terms = []
         for j, gij, bij in nb[i]:
             if j == i:
-                terms.append(mm.vm[i] ** 2 * gij)
+                terms.append(-(mm.vm[i] ** 2) * bij if reactive else mm.vm[i] ** 2 * gij)
             else:
                 th = mm.va[i] - mm.va[j]
-                terms.append(mm.vm[i] * mm.vm[j] * (gij * pyo.cos(th) + bij * pyo.sin(th)))
-        return sum(terms)
-
-    def q_calc(mm, i):
-        terms = []
-        for j, gij, bij in nb[i]:
-            if j == i:
-                terms.append(-(mm.vm[i] ** 2) * bij)
-            else:
-                th = mm.va[i] - mm.va[j]
-                terms.append(mm.vm[i] * mm.vm[j] * (gij * pyo.sin(th) - bij * pyo.cos(th)))
+                terms.append(mm.vm[i] * mm.vm[j] * (gij * pyo.sin(th) - bij * pyo.cos(th) if reactive
+                                                    else gij * pyo.cos(th) + bij * pyo.sin(th)))
         return sum(terms)
 
     def q_devices(mm, i):
@@ -200,23 +210,23 @@ def build_model(
         return q + sum(mm.qsvc[s] for s in svc_at.get(i, []))
 
     def p_balance(mm, i):
-        inj = mm.p_sched[i] + (mm.pfree[i] if i in free_p else 0.0)
-        return p_calc(mm, i) == inj
+        return flow(mm, i, False) == mm.p_sched[i] + (mm.pfree[i] if i in free_p else 0.0)
 
     def q_balance(mm, i):
-        inj = mm.q_sched[i] + q_devices(mm, i) + (mm.qgen[i] if i in free_q else 0.0)
-        return q_calc(mm, i) == inj
+        return flow(mm, i, True) == mm.q_sched[i] + q_devices(mm, i) + (mm.qgen[i] if i in free_q else 0.0)
 
     m.p_balance = pyo.Constraint(m.OWN, rule=p_balance)
     m.q_balance = pyo.Constraint(m.OWN, rule=q_balance)
     m.v_low = pyo.Constraint(m.OWN, rule=lambda mm, i: mm.vm[i] >= net.vmin_pu[i] - mm.eps[i])
     m.v_high = pyo.Constraint(m.OWN, rule=lambda mm, i: mm.vm[i] <= net.vmax_pu[i] + mm.eps[i])
+    return nb
 
-    if stability_limit is not None:
-        regulated = {idx[sv.bus] for sv in devs.svcs}
-        _declare_stability(m, net, owned, nb, stability_limit, regulated)
 
-    # objective terms (each a named expression, so reports and agents can read and extend them)
+def declare_objective(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned: list[int], boundary: list[int],
+                      switch_envelope: bool) -> None:
+    """The weighted objective, each term a named expression (reports and agents read and extend them)."""
+    dscale = net.base_mva / devs.s_base_mva  # network pu -> device pu
+
     def q_bank_dev(mm, k):
         return mm.n[k] * devs.banks[k].step_mvar / devs.s_base_mva
 
@@ -240,7 +250,6 @@ def build_model(
         + m.coordination,
         sense=pyo.minimize,
     )
-    return m
 
 
 def _declare_switch_envelope(m: pyo.ConcreteModel, devs: DeviceSet):
