@@ -117,20 +117,11 @@ class AgentSettings:
                 raise InputError(source, name, getattr(self, name), f"known: {', '.join(known)}")
         if not isinstance(self.candidates, tuple) or set(self.candidates) - set(CANDIDATES):
             raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
-        for name in ("max_rounds", "relax_rounds", "integer_rounds", "integer_passes", "candidate_rounds",
-                     "decision_repeats"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "decision_repeats" else 1):
-                raise InputError(source, name, v, "must be a whole number >= 1")
-        for name in ("newton_decrease_tol", "relaxed_decrease_tol"):  # 0: that test is off
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < float("inf"):
-                raise InputError(source, name, v, "must be a number >= 0")
-        for name in ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
-                     "resend_s", "heartbeat_timeout_s", "candidate_margin", "alpha"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
-                raise InputError(source, name, v, "must be a positive number")
+        _whole(self, source, ("max_rounds", "relax_rounds", "integer_rounds", "integer_passes", "candidate_rounds"), 1)
+        _whole(self, source, ("decision_repeats", "overlap"), 0)
+        _positive(self, source, ("newton_decrease_tol", "relaxed_decrease_tol"), zero=True)  # 0: that test is off
+        _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
+                                 "resend_s", "heartbeat_timeout_s", "candidate_margin", "alpha"))
         if not 0 < self.deadline_share <= 1:
             raise InputError(source, "deadline_share", self.deadline_share, "must be in (0, 1]")
         if not 0 < self.alpha < 2:
@@ -138,8 +129,6 @@ class AgentSettings:
         if self.heartbeat_timeout_s <= self.heartbeat_s:
             raise InputError(source, "heartbeat_timeout_s", self.heartbeat_timeout_s,
                              f"must exceed heartbeat_s={self.heartbeat_s:g}")
-        if isinstance(self.overlap, bool) or not isinstance(self.overlap, int) or self.overlap < 0:
-            raise InputError(source, "overlap", self.overlap, "must be a whole number >= 0")
         if self.integer_rho is not None and not self.integer_rho > 0:
             raise InputError(source, "integer_rho", self.integer_rho, "must be positive (or null)")
         self.coordination.check(source)
@@ -151,3 +140,18 @@ class AgentSettings:
     def relax_limit(self) -> int:
         """Relaxed rounds allowed: ``relax_rounds``, but at most half of ``max_rounds``."""
         return max(1, min(self.relax_rounds, self.max_rounds // 2))
+
+
+def _whole(obj: object, source: str, names: tuple[str, ...], least: int) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            raise InputError(source, name, v, f"must be a whole number >= {least}")
+
+
+def _positive(obj: object, source: str, names: tuple[str, ...], zero: bool = False) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        number = not isinstance(v, bool) and isinstance(v, int | float)
+        if not number or not (0 <= v if zero else 0 < v) or v == float("inf"):
+            raise InputError(source, name, v, "must be a number >= 0" if zero else "must be a positive number")

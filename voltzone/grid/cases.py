@@ -95,104 +95,103 @@ def _get(d: Mapping[str, Any], key: str, source: str, where: str, kind: type | t
     return value
 
 
-def case_from_study_json(raw: Any, source: str) -> Case:
-    """Build a case from voltzone's JSON case format (buses, lines with lengths, one line type)."""
-    num = (int, float)
-    if not isinstance(raw, Mapping):
-        raise InputError(source, "<root>", type(raw).__name__, "expected a JSON object")
+_NUM = (int, float)
+
+
+@dataclass(frozen=True)
+class _Header:
+    """The scalar fields of a JSON case: bases, band, line type and slack."""
+
+    name: str
+    base_kv: float
+    base_mva: float
+    freq: float
+    vmin_kv: float
+    vmax_kv: float
+    line_km: tuple[float, float, float]
+    """r (ohm/km), x (ohm/km), c (nF/km)"""
+    ref_id: int
+    ref_v: float
+    ref_a: float
+    free: frozenset[int]
+    free_min: float
+
+
+def _header(raw: Mapping[str, Any], source: str) -> _Header:
     name = _get(raw, "name", source, "", str)
     base = _get(raw, "base", source, "", Mapping)
-    base_kv = float(_get(base, "v_kv", source, "base.", num))
-    base_mva = float(_get(base, "s_mva", source, "base.", num))
+    base_kv = float(_get(base, "v_kv", source, "base.", _NUM))
+    base_mva = float(_get(base, "s_mva", source, "base.", _NUM))
     if not 0.1 <= base_kv <= 2000:
         raise InputError(source, "base.v_kv", base_kv, "must be between 0.1 and 2000 kV (is it in V?)")
     if not 0.1 <= base_mva <= 1e6:
         raise InputError(source, "base.s_mva", base_mva, "must be between 0.1 and 1e6 MVA")
-    freq = float(_get(raw, "frequency_hz", source, "", num))
+    freq = float(_get(raw, "frequency_hz", source, "", _NUM))
     limits = _get(raw, "voltage_limits_kv", source, "", Mapping)
-    vmin_kv = float(_get(limits, "min", source, "voltage_limits_kv.", num))
-    vmax_kv = float(_get(limits, "max", source, "voltage_limits_kv.", num))
+    vmin_kv = float(_get(limits, "min", source, "voltage_limits_kv.", _NUM))
+    vmax_kv = float(_get(limits, "max", source, "voltage_limits_kv.", _NUM))
     if vmin_kv >= vmax_kv:
         raise InputError(source, "voltage_limits_kv.min", vmin_kv, f"not below max={vmax_kv}")
     lt = _get(raw, "line_type", source, "", Mapping)
-    r_km = float(_get(lt, "r_ohm_per_km", source, "line_type.", num))
-    x_km = float(_get(lt, "x_ohm_per_km", source, "line_type.", num))
-    c_km = float(_get(lt, "c_nf_per_km", source, "line_type.", num))
-    for fld, v, hi in (("r_ohm_per_km", r_km, 10.0), ("x_ohm_per_km", x_km, 10.0), ("c_nf_per_km", c_km, 1000.0)):
+    names = ("r_ohm_per_km", "x_ohm_per_km", "c_nf_per_km")
+    line = tuple(float(_get(lt, f, source, "line_type.", _NUM)) for f in names)
+    for fld, v, hi in zip(names, line, (10.0, 10.0, 1000.0), strict=True):
         if not 0 <= v <= hi:
             raise InputError(source, f"line_type.{fld}", v, f"must be between 0 and {hi:g} (check the units)")
     slack = _get(raw, "slack", source, "", Mapping)
     ref_id = _get(slack, "reference_bus", source, "slack.", int)
-    ref_v = float(_get(slack, "reference_v_pu", source, "slack.", num))
-    ref_a = float(_get(slack, "reference_angle_rad", source, "slack.", num))
+    ref_v = float(_get(slack, "reference_v_pu", source, "slack.", _NUM))
+    ref_a = float(_get(slack, "reference_angle_rad", source, "slack.", _NUM))
     free_list = _get(slack, "free_p_buses", source, "slack.", list)
     for k, f in enumerate(free_list):
         if isinstance(f, bool) or not isinstance(f, int):
             raise InputError(source, f"slack.free_p_buses[{k}]", f, "must be a bus id (integer)")
-    free = set(free_list)
-    free_min = float(_get(slack, "free_p_min_mw", source, "slack.", num)) if "free_p_min_mw" in slack else 0.0
+    free_min = float(_get(slack, "free_p_min_mw", source, "slack.", _NUM)) if "free_p_min_mw" in slack else 0.0
     if freq <= 0:
         raise InputError(source, "frequency_hz", freq, "must be positive")
-    provenance = raw.get("provenance", {})
-    if not isinstance(provenance, Mapping):
-        raise InputError(source, "provenance", type(provenance).__name__, "expected an object")
+    return _Header(name, base_kv, base_mva, freq, vmin_kv, vmax_kv, line, ref_id, ref_v, ref_a,
+                   frozenset(free_list), free_min)
 
+
+def _buses(raw: Mapping[str, Any], source: str, h: _Header) -> list[Bus]:
     buses = []
     for i, b in enumerate(_get(raw, "buses", source, "", list)):
         if not isinstance(b, Mapping):
             raise InputError(source, f"buses[{i}]", type(b).__name__, "expected an object")
         bid = _get(b, "id", source, f"buses[{i}].", int)
-        is_ref = bid == ref_id
-        buses.append(
-            Bus(
-                id=bid,
-                name=str(b.get("name", bid)),
-                base_kv=base_kv,
-                type=BusType.REF if is_ref else BusType.PQ,
-                vm_pu=ref_v if is_ref else 1.0,
-                va_deg=math.degrees(ref_a) if is_ref else 0.0,
-                vmin_pu=vmin_kv / base_kv,
-                vmax_pu=vmax_kv / base_kv,
-                free_p=bid in free or is_ref,
-                free_p_min_mw=free_min,
-                participation=1.0 if (bid in free or is_ref) else 0.0,
-            )
-        )
+        is_ref = bid == h.ref_id
+        free = bid in h.free or is_ref
+        buses.append(Bus(
+            id=bid, name=str(b.get("name", bid)), base_kv=h.base_kv, type=BusType.REF if is_ref else BusType.PQ,
+            vm_pu=h.ref_v if is_ref else 1.0, va_deg=math.degrees(h.ref_a) if is_ref else 0.0,
+            vmin_pu=h.vmin_kv / h.base_kv, vmax_pu=h.vmax_kv / h.base_kv, free_p=free, free_p_min_mw=h.free_min,
+            participation=1.0 if free else 0.0))
     ids = [b.id for b in buses]
-    for f in free:
+    for f in h.free:
         if f not in ids:
             raise InputError(source, "slack.free_p_buses", f, "unknown bus")
-    if ref_id not in ids:
-        raise InputError(source, "slack.reference_bus", ref_id, "unknown bus")
+    if h.ref_id not in ids:
+        raise InputError(source, "slack.reference_bus", h.ref_id, "unknown bus")
+    return buses
+
+
+def _lines(raw: Mapping[str, Any], source: str, h: _Header) -> list[Branch]:
     branches = []
     for i, ln in enumerate(_get(raw, "lines", source, "", list)):
         where = f"lines[{i}]."
-        length = float(_get(ln, "length_km", source, where, num))
+        length = float(_get(ln, "length_km", source, where, _NUM))
         if not 0 < length <= 5000:
             raise InputError(source, f"{where}length_km", length, "must be between 0 and 5000 km (is it in m?)")
-        r, x, bc = line_pu_from_km(length, r_km, x_km, c_km, base_kv=base_kv, base_mva=base_mva, frequency_hz=freq)
-        branches.append(
-            Branch(
-                id=_get(ln, "id", source, where, int),
-                from_bus=_get(ln, "from", source, where, int),
-                to_bus=_get(ln, "to", source, where, int),
-                r_pu=r,
-                x_pu=x,
-                b_pu=bc,
-                length_km=length,
-                name=f"l{ln['id']}",
-            )
-        )
-    net = Network(
-        name=name,
-        base_mva=base_mva,
-        buses=tuple(buses),
-        branches=tuple(branches),
-        frequency_hz=freq,
-        source=source,
-    )
-    validate_network(net, source)
+        r, x, bc = line_pu_from_km(length, *h.line_km, base_kv=h.base_kv, base_mva=h.base_mva, frequency_hz=h.freq)
+        branches.append(Branch(
+            id=_get(ln, "id", source, where, int), from_bus=_get(ln, "from", source, where, int),
+            to_bus=_get(ln, "to", source, where, int), r_pu=r, x_pu=x, b_pu=bc, length_km=length,
+            name=f"l{ln['id']}"))
+    return branches
 
+
+def _profiles(raw: Mapping[str, Any], source: str, buses: list[Bus]) -> dict[str, np.ndarray]:
+    """MW per bus and step (NaN where a free-P bus is left to the flow)."""
     profiles: dict[str, np.ndarray] = {}
     tables = raw.get("profiles_mw", {})
     if not isinstance(tables, Mapping):
@@ -213,10 +212,15 @@ def case_from_study_json(raw: Any, source: str) -> Case:
                     if not buses[j].free_p:
                         raise InputError(source, fld, None, f"null only allowed on free-P buses (bus {buses[j].id})")
                     continue
-                if isinstance(val, bool) or not isinstance(val, num) or not math.isfinite(val):
+                if isinstance(val, bool) or not isinstance(val, _NUM) or not math.isfinite(val):
                     raise InputError(source, fld, val, "must be a finite number in MW")
                 arr[k, j] = float(val)
         profiles[pname] = arr
+    return profiles
+
+
+def _case_data(raw: Mapping[str, Any], source: str) -> dict:
+    """The sections other modules read: devices, objective weights, termination, Monte Carlo."""
     data = {k: raw[k] for k in ("devices", "objective_weights", "termination", "monte_carlo") if k in raw}
     for k, v in data.items():
         if not isinstance(v, Mapping):
@@ -224,14 +228,23 @@ def case_from_study_json(raw: Any, source: str) -> Case:
     for k, v in data.get("devices", {}).items():
         if not isinstance(v, Mapping):
             raise InputError(source, f"devices.{k}", type(v).__name__, "expected an object (a device set)")
-    return Case(
-        name=name,
-        network=net,
-        description=str(raw.get("description", "")),
-        provenance=dict(provenance),
-        profiles=profiles,
-        data=data,
-    )
+    return data
+
+
+def case_from_study_json(raw: Any, source: str) -> Case:
+    """Build a case from voltzone's JSON case format (buses, lines with lengths, one line type)."""
+    if not isinstance(raw, Mapping):
+        raise InputError(source, "<root>", type(raw).__name__, "expected a JSON object")
+    h = _header(raw, source)
+    provenance = raw.get("provenance", {})
+    if not isinstance(provenance, Mapping):
+        raise InputError(source, "provenance", type(provenance).__name__, "expected an object")
+    buses = _buses(raw, source, h)
+    net = Network(name=h.name, base_mva=h.base_mva, buses=tuple(buses), branches=tuple(_lines(raw, source, h)),
+                  frequency_hz=h.freq, source=source)
+    validate_network(net, source)
+    return Case(name=h.name, network=net, description=str(raw.get("description", "")),
+                provenance=dict(provenance), profiles=_profiles(raw, source, buses), data=_case_data(raw, source))
 
 
 def load_study_json(path: str | Path) -> Case:

@@ -139,6 +139,21 @@ def run_pf(
     has ``free_p`` buses) the free-P buses and the reference bus share the
     balance by participation.  Raises :class:`PowerFlowError` with the reason.
     """
+    sbus = _checked_injections(net, p_mw, q_mvar)
+    types = net.bus_types
+    ref = np.flatnonzero(types == BusType.REF)
+    pvpq = np.r_[np.flatnonzero(types == BusType.PV), np.flatnonzero(types == BusType.PQ)]
+    if distributed_slack is None:
+        distributed_slack = bool(net.free_p_mask.any())
+    alpha = _participation(net, ref) if distributed_slack else np.zeros(net.n_bus)
+    p_rows = np.r_[ref, pvpq] if distributed_slack else pvpq
+    v = net.initial_voltage() if v0 is None else np.asarray(v0, dtype=complex).copy()
+    vm, va, it, err = _newton(net, sbus, v, p_rows, alpha if distributed_slack else None, tol, max_iter)
+    return _result(net, vm, va, it, err)
+
+
+def _checked_injections(net: Network, p_mw: np.ndarray | None, q_mvar: np.ndarray | None) -> np.ndarray:
+    """Scheduled complex injections (pu) of a network that has a solvable structure."""
     if not any(b.type == BusType.REF for b in net.buses):
         raise PowerFlowError(f"{net.name}: no reference bus")
     islands = islands_without_reference(net)
@@ -151,34 +166,34 @@ def run_pf(
     sbus = net.injections_pu(p_mw, q_mvar)
     if not np.all(np.isfinite(sbus)):
         raise PowerFlowError(f"{net.name}: scheduled injections contain NaN or infinite values")
+    return sbus
+
+
+def _participation(net: Network, ref: np.ndarray) -> np.ndarray:
+    """Shares of the free-P buses and the reference bus in the balance (summing to 1)."""
+    alpha = np.array([b.participation if (b.free_p or b.type == BusType.REF) else 0.0 for b in net.buses])
+    if alpha.sum() <= 0:
+        alpha[ref] = 1.0
+    return alpha / alpha.sum()
+
+
+def _newton(net: Network, sbus: np.ndarray, v: np.ndarray, p_rows: np.ndarray, alpha: np.ndarray | None,
+            tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """Newton-Raphson in polar form from ``v``; with ``alpha`` the distributed slack's variable too.
+    Returns V (pu) and theta (rad), the iterations and the largest mismatch (pu)."""
     ybus = net.admittance.ybus
     types = net.bus_types
-    ref = np.flatnonzero(types == BusType.REF)
-    pv = np.flatnonzero(types == BusType.PV)
     pq = np.flatnonzero(types == BusType.PQ)
-    pvpq = np.r_[pv, pq]
-    if distributed_slack is None:
-        distributed_slack = bool(net.free_p_mask.any())
-    alpha = np.zeros(net.n_bus)
-    if distributed_slack:
-        alpha = np.array([b.participation if (b.free_p or b.type == BusType.REF) else 0.0 for b in net.buses])
-        if alpha.sum() <= 0:
-            alpha[ref] = 1.0
-        alpha = alpha / alpha.sum()
-    p_rows = np.r_[ref, pvpq] if distributed_slack else pvpq
-
-    v = net.initial_voltage() if v0 is None else np.asarray(v0, dtype=complex).copy()
-    vm = np.abs(v)
-    va = np.angle(v)
+    pvpq = np.r_[np.flatnonzero(types == BusType.PV), pq]
+    share = np.zeros(net.n_bus) if alpha is None else alpha
+    vm, va = np.abs(v), np.angle(v)
     lam = 0.0
     n_va, n_vm = len(pvpq), len(pq)
-
-    jacobian = Jacobian(ybus, p_rows, pvpq, pq, alpha if distributed_slack else None)
+    jacobian = Jacobian(ybus, p_rows, pvpq, pq, alpha)
 
     def mismatch() -> np.ndarray:
         s = v * np.conj(ybus @ v) - sbus
-        dp = s.real - alpha * lam
-        return np.r_[dp[p_rows], s.imag[pq]]
+        return np.r_[(s.real - share * lam)[p_rows], s.imag[pq]]
 
     f = mismatch()
     it = 0
@@ -187,44 +202,37 @@ def run_pf(
         if not np.isfinite(err):
             raise PowerFlowError(f"{net.name}: power flow diverged (NaN mismatch) after {it} iterations")
         if err < tol:
-            break
+            return vm, va, it, err
         if it >= max_iter:
             worst = int(np.argmax(np.abs(f)))
-            raise PowerFlowError(
-                f"{net.name}: power flow did not converge in {max_iter} iterations "
-                f"(largest mismatch {err:.3g} pu, equation {worst})"
-            )
-        jac = jacobian(v, ybus @ v)
+            raise PowerFlowError(f"{net.name}: power flow did not converge in {max_iter} iterations "
+                                 f"(largest mismatch {err:.3g} pu, equation {worst})")
         try:
-            dx = spla.splu(jac).solve(-f)
+            dx = spla.splu(jacobian(v, ybus @ v)).solve(-f)
         except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
             raise PowerFlowError(f"{net.name}: singular Jacobian at iteration {it + 1} ({exc})") from None
         va[pvpq] += dx[:n_va]
         vm[pq] += dx[n_va : n_va + n_vm]
-        if distributed_slack:
+        if alpha is not None:
             lam += dx[-1]
         v = vm * np.exp(1j * va)
         it += 1
         f = mismatch()
 
+
+def _result(net: Network, vm: np.ndarray, va: np.ndarray, it: int, err: float) -> PowerFlowResult:
+    """Injections, branch flows (MW, MVAr) and losses at the solved voltages."""
+    v = vm * np.exp(1j * va)
+    ybus = net.admittance.ybus
     s_calc = v * np.conj(ybus @ v) * net.base_mva
     adm = net.admittance
     fb, tb = net.branch_ends
     sf = v[fb] * np.conj(adm.yf @ v) * net.base_mva
     st = v[tb] * np.conj(adm.yt @ v) * net.base_mva
     return PowerFlowResult(
-        network=net,
-        vm_pu=vm.copy(),
-        va_rad=va.copy(),
-        p_mw=s_calc.real,
-        q_mvar=s_calc.imag,
-        pf_mw=sf.real,
-        qf_mvar=sf.imag,
-        pt_mw=st.real,
-        qt_mvar=st.imag,
-        losses_mw=float(np.sum(sf.real + st.real)),
-        iterations=it,
-        max_mismatch_pu=err,
+        network=net, vm_pu=vm.copy(), va_rad=va.copy(), p_mw=s_calc.real, q_mvar=s_calc.imag,
+        pf_mw=sf.real, qf_mvar=sf.imag, pt_mw=st.real, qt_mvar=st.imag,
+        losses_mw=float(np.sum(sf.real + st.real)), iterations=it, max_mismatch_pu=err,
     )
 
 

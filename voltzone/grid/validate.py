@@ -40,6 +40,25 @@ def validate_network(net: Network, source: str, locate: Locator | None = None) -
         raise InputError(source, "baseMVA", net.base_mva, "must be a positive number")
     if not net.buses:
         raise InputError(source, "bus", 0, "the network has no buses")
+    seen = _check_buses(net, bad)
+    for k, br in enumerate(net.branches):
+        _check_branch(br, k, seen, bad)
+    for kind, items in (("shunt", net.shunts), ("gen", net.generators), ("load", net.loads)):
+        for k, item in enumerate(items):
+            _check_attached(kind, k, item, seen, bad)
+    refs = [i for i, b in enumerate(net.buses) if b.type == BusType.REF]
+    if not refs:
+        raise InputError(source, "bus.type", "no REF", "no reference bus (type 3)")
+    if len(refs) > 1:
+        raise bad("bus", refs[1], "type", 3, f"more than one reference bus (buses {[net.buses[i].id for i in refs]})")
+    islands = islands_without_reference(net)
+    if islands:
+        raise bad("bus", seen[islands[0][0]], "id", islands[0], "no path to the reference bus")
+    return net
+
+
+def _check_buses(net: Network, bad) -> dict[int, int]:
+    """Unique ids, finite values, positive base voltages, vmin <= vmax; returns id -> row."""
     seen: dict[int, int] = {}
     for i, b in enumerate(net.buses):
         if b.id in seen:
@@ -52,24 +71,16 @@ def validate_network(net: Network, source: str, locate: Locator | None = None) -
             raise bad("bus", i, "base_kv", b.base_kv, "must be positive")
         if b.vmin_pu > b.vmax_pu:
             raise bad("bus", i, "vmin_pu", b.vmin_pu, f"larger than vmax_pu={b.vmax_pu}")
-    for k, br in enumerate(net.branches):
-        _check_branch(br, k, seen, bad)
-    for kind, items in (("shunt", net.shunts), ("gen", net.generators), ("load", net.loads)):
-        for k, item in enumerate(items):
-            if item.bus not in seen:
-                raise bad(kind, k, "bus", item.bus, "unknown bus")
-            for name, value in vars(item).items():
-                if isinstance(value, float) and name not in ("qmin_mvar", "qmax_mvar") and not math.isfinite(value):
-                    raise bad(kind, k, name, value, "must be a finite number")
-    refs = [i for i, b in enumerate(net.buses) if b.type == BusType.REF]
-    if not refs:
-        raise InputError(source, "bus.type", "no REF", "no reference bus (type 3)")
-    if len(refs) > 1:
-        raise bad("bus", refs[1], "type", 3, f"more than one reference bus (buses {[net.buses[i].id for i in refs]})")
-    islands = islands_without_reference(net)
-    if islands:
-        raise bad("bus", seen[islands[0][0]], "id", islands[0], "no path to the reference bus")
-    return net
+    return seen
+
+
+def _check_attached(kind: str, k: int, item, buses: dict[int, int], bad) -> None:
+    """A shunt, generator or load: at a known bus, with finite values (Q limits may be infinite)."""
+    if item.bus not in buses:
+        raise bad(kind, k, "bus", item.bus, "unknown bus")
+    for name, value in vars(item).items():
+        if isinstance(value, float) and name not in ("qmin_mvar", "qmax_mvar") and not math.isfinite(value):
+            raise bad(kind, k, name, value, "must be a finite number")
 
 
 def _check_branch(br, k: int, buses: dict[int, int], bad) -> None:

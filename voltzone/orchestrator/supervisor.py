@@ -83,15 +83,7 @@ def parse_fault(text: str, net: Network, zone_ids: list[int], steps: int) -> Fau
     if kind not in FAULT_KINDS or not arg:
         raise bad(f"known: {SPEC_HELP}")
     if kind in NET_FAULTS:
-        try:
-            value = float(arg)
-        except ValueError:
-            raise bad("needs a number") from None
-        if kind == "delay" and not 0 <= value <= 60_000:
-            raise bad("delay must be between 0 and 60000 ms")
-        if kind != "delay" and not 0 <= value <= 1:
-            raise bad("rate must be between 0 and 1")
-        return Fault(kind, t, value=value)
+        return Fault(kind, t, value=_net_fault_value(kind, arg, bad))
     target, _, when = arg.partition("@")
     if not when:
         raise bad("needs @STEP")
@@ -107,6 +99,19 @@ def parse_fault(text: str, net: Network, zone_ids: list[int], steps: int) -> Fau
             raise bad(f"no branch {target} (branches {ids[0]}..{ids[-1]})")
         return Fault(kind, t, line=int(target), step=step_no(when), until=steps - 1)
     return Fault(kind, t, zone=zone_no(target), step=step_no(when))
+
+
+def _net_fault_value(kind: str, arg: str, bad) -> float:
+    """The delay (ms, 0 .. 60000) or the rate (0 .. 1) of a network fault."""
+    try:
+        value = float(arg)
+    except ValueError:
+        raise bad("needs a number") from None
+    if kind == "delay" and not 0 <= value <= 60_000:
+        raise bad("delay must be between 0 and 60000 ms")
+    if kind != "delay" and not 0 <= value <= 1:
+        raise bad("rate must be between 0 and 1")
+    return value
 
 
 def parse_faults(spec: str, net: Network, zone_ids: list[int], steps: int) -> list[Fault]:

@@ -140,6 +140,17 @@ def _movable(p: _Problem, zones: list[set[int]], v: int, here: int) -> bool:
     return p.connected(rest)
 
 
+def _leaving(p: _Problem, zone: set[int], v: int, cut_vertex: bool) -> set[int] | None:
+    """The buses that leave ``zone`` with its boundary bus ``v``: ``v`` alone, or for a cut vertex ``v``
+    and every pocket but the largest part; None where what stays would hold no device."""
+    if not cut_vertex:
+        return None if p.devices[v] and not p.has_device(zone - {v}) else {v}
+    parts = sorted(nx.connected_components(p.g.subgraph(zone - {v})), key=len)
+    if not parts or not p.has_device(parts[-1]):
+        return None
+    return zone - parts[-1]
+
+
 def _enforce_cap(p: _Problem, zones: list[set[int]]) -> list[set[int]]:
     """Move boundary buses out of zones above the size cap (with any pocket their move cuts off)."""
     for _ in range(4 * p.n):
@@ -157,25 +168,10 @@ def _enforce_cap(p: _Problem, zones: list[set[int]]) -> list[set[int]]:
         for v in boundary:
             if best is not None and v in arts:
                 break
-            targets = {zone_of[u] for u in p.g[v]} - {z}
-            if v not in arts:
-                moving = {v}
-                if p.devices[v] and not p.has_device(zones[z] - moving):
-                    continue
-                for t in targets:
-                    if len(zones[t]) + 1 <= p.max_size:
-                        gain = (-1, float(p.w[v, list(zones[t])].sum()), -v)
-                        if best is None or gain > best[0]:
-                            best = (gain, t, moving)
+            moving = _leaving(p, zones[z], v, v in arts)
+            if moving is None:
                 continue
-            parts = sorted(nx.connected_components(p.g.subgraph(zones[z] - {v})), key=len)
-            if not parts:
-                continue
-            keep = parts[-1]
-            moving = zones[z] - keep
-            if not p.has_device(keep):
-                continue
-            for t in targets:
+            for t in {zone_of[u] for u in p.g[v]} - {z}:
                 if len(zones[t]) + len(moving) <= p.max_size:
                     gain = (-len(moving), float(p.w[v, list(zones[t])].sum()), -v)
                     if best is None or gain > best[0]:
