@@ -297,6 +297,23 @@ def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = 
         sess.kkt = _KktParts(sess)
 
 
+def _status(plugin: str, ret: str, feasible: bool) -> Status:
+    """The status of a casadi solve from its return status and whether the point is feasible."""
+    if plugin == "bonmin":
+        ok = ret == "SUCCESS"
+        limited = ret in ("LIMIT_EXCEEDED", "USER_INTERRUPT")
+        infeasible = ret == "INFEASIBLE"
+    else:
+        ok = ret in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        limited = ret in ("Maximum_CpuTime_Exceeded", "Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded")
+        infeasible = ret in ("Infeasible_Problem_Detected", "Restoration_Failed")
+    if ok and feasible:
+        return Status.OPTIMAL
+    if (ok or limited) and feasible:
+        return Status.INTERRUPTED
+    return Status.INFEASIBLE if infeasible else Status.ERROR
+
+
 def _casadi_solve(
     model: pyo.ConcreteModel,
     plugin: str,
@@ -342,22 +359,7 @@ def _casadi_solve(
     feasible = worst <= opts.feas_tol
     if logger.isEnabledFor(logging.DEBUG):
         logger.debug(f"[{plugin}] {ret} violation {worst:.3g} in {seconds:.3f} s")
-    if plugin == "bonmin":
-        ok = ret == "SUCCESS"
-        limited = ret in ("LIMIT_EXCEEDED", "USER_INTERRUPT")
-        infeasible = ret == "INFEASIBLE"
-    else:
-        ok = ret in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-        limited = ret in ("Maximum_CpuTime_Exceeded", "Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded")
-        infeasible = ret in ("Infeasible_Problem_Detected", "Restoration_Failed")
-    if ok and feasible:
-        status = Status.OPTIMAL
-    elif (ok or limited) and feasible:
-        status = Status.INTERRUPTED
-    elif infeasible:
-        status = Status.INFEASIBLE
-    else:
-        status = Status.ERROR
+    status = _status(plugin, ret, feasible)
     objective = None
     if status in (Status.OPTIMAL, Status.INTERRUPTED):
         for var, val, disc in zip(sess.variables, xs, sess.discrete, strict=True):

@@ -530,10 +530,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="voltzone", description="Optimal voltage control of transmission grids.")
     parser.add_argument("--version", action="version", version=f"voltzone {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    out_help = f"output folder ({REPLACE_HELP})"
 
     _sub(sub, "cases", "list built-in and bundled cases", cmd_cases)
+    for add in (_grid_parsers, _run_parsers, _agent_parsers, _operation_parsers):
+        add(sub)
+    return parser
 
+
+def _grid_parsers(sub) -> None:
+    """pf, zones, devices: the grid and what it holds."""
     p = _sub(sub, "pf", "run an AC power flow and print bus voltages, flows and losses", cmd_pf)
     p.add_argument("--case", default="south_norway16", help="case name (see `voltzone cases`) or a .m/.json file")
     p.add_argument("--profile", help="load profile of the case (e.g. light, heavy; default: the case's own "
@@ -541,11 +546,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=int, help="profile step, 1-based (default 1)")
     p.add_argument("--csv", help="also write the bus table to this CSV file (an earlier voltzone bus table there "
                    "is replaced; any other file is refused)")
-
-    p = _sub(sub, "run", "simulate a controller over a load profile, verified by the plant flow", cmd_run)
-    _add_run_options(p)
-    p.add_argument("--controller", default="centralized", choices=CONTROLLERS, help="what decides the steps")
-    p.add_argument("--out", help=f"write steps.csv, summary.json and figures into this folder ({REPLACE_HELP})")
 
     p = _sub(sub, "zones", "partition a grid into weakly coupled voltage-control zones", cmd_zones)
     p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
@@ -560,6 +560,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zones", type=_zones_arg, help="load and check a zones.json instead of partitioning")
     p.add_argument("--out", help=f"write zones.json and zones.png into this folder ({REPLACE_HELP})")
 
+    p = _sub(sub, "devices", "a case's switchable banks and SVCs (default placement where it has none)",
+             cmd_devices)
+    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
+    p.add_argument("--devices", help="a device set of the case or a device file (default: the case's first set, "
+                   "or the default placement)")
+    p.add_argument("--out", help="write the device set as a .json device file (an earlier voltzone device file "
+                   "there is replaced; any other file is refused)")
+
+
+def _run_parsers(sub) -> None:
+    """run, compare, study, demo: simulations verified by the plant."""
+    p = _sub(sub, "run", "simulate a controller over a load profile, verified by the plant flow", cmd_run)
+    _add_run_options(p)
+    p.add_argument("--controller", default="centralized", choices=CONTROLLERS, help="what decides the steps")
+    p.add_argument("--out", help=f"write steps.csv, summary.json and figures into this folder ({REPLACE_HELP})")
+
     p = _sub(sub, "compare", "run several methods on the same steps and compare them", cmd_compare)
     _add_run_options(p)
     p.add_argument("--zones", type=_zones_arg, default="3", help="number of zones or a zones.json")
@@ -573,6 +589,16 @@ def build_parser() -> argparse.ArgumentParser:
                    f"this folder ({REPLACE_HELP})")
     _add_deployment_options(p)
 
+    _study_parser(_sub(sub, "study", "Monte Carlo study of several models (parallel, resumable) and its report",
+                       cmd_study))
+
+    p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
+    p.add_argument("--out", default="out/demo", help=f"output folder ({REPLACE_HELP})")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+
+
+def _agent_parsers(sub) -> None:
+    """agents, agent: zone agents over Zenoh."""
     p = _sub(sub, "agents", "launch one zone agent process per zone (each its own Zenoh peer)", cmd_agents)
     _agent_options(p)
     p.add_argument("--endpoint", action="append", help="the orchestrator's Zenoh endpoint, e.g. tcp/HOST:7447")
@@ -588,17 +614,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
     p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
 
-    p = _sub(sub, "devices", "a case's switchable banks and SVCs (default placement where it has none)",
-             cmd_devices)
-    p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
-    p.add_argument("--devices", help="a device set of the case or a device file (default: the case's first set, "
-                   "or the default placement)")
-    p.add_argument("--out", help="write the device set as a .json device file (an earlier voltzone device file "
-                   "there is replaced; any other file is refused)")
 
-    _study_parser(_sub(sub, "study", "Monte Carlo study of several models (parallel, resumable) and its report",
-                       cmd_study))
 
+def _operation_parsers(sub) -> None:
+    """supervise, faults: operation with the fail-safe."""
     p = _sub(sub, "supervise", "operate decentralized control with the fail-safe (agent processes over Zenoh), "
              "resumable from its append-only decision log", cmd_supervise)
     _add_supervise_options(p)
@@ -608,12 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(sub, "faults", "fault-injection campaign: the supervised run without and with each fault", cmd_faults)
     _add_supervise_options(p)
-    p.add_argument("--out", default="out/faults", help=f"faults.json and one decision log per run: {out_help}")
-
-    p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
-    p.add_argument("--out", default="out/demo", help=out_help)
-    p.add_argument("--quiet", action="store_true", help="no progress display")
-    return parser
+    p.add_argument("--out", default="out/faults",
+                   help=f"faults.json and one decision log per run: output folder ({REPLACE_HELP})")
 
 
 def _study_parser(p: argparse.ArgumentParser) -> None:

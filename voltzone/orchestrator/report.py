@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,93 +38,132 @@ def cost_level(cost: float | None, weights: Weights) -> str:
     return "high"
 
 
+PER_SIMULATION = ("switchings", "svc_use_mvar", "svc_generation_mvar", "svc_consumption_mvar", "losses_mw",
+                  "seconds", "mean_voltage_kv", "capacitors", "reactors", "grid_objective")
+
+
+@dataclass
+class _CaseSums:
+    """One simulation's sums over its steps."""
+
+    switchings: float = 0.0
+    svc_generation_mvar: float = 0.0
+    svc_consumption_mvar: float = 0.0
+    losses_mw: float = 0.0
+    seconds: float = 0.0
+    grid_objective: float = 0.0
+    capacitors: int = 0
+    reactors: int = 0
+    v_sum: float = 0.0
+    v_count: int = 0
+    collapsed: bool = False
+
+    def series(self) -> dict[str, float]:
+        nan = float("nan")  # a plant sum without a collapsed step would look cheapest: not given
+        gone = self.collapsed
+        return {"switchings": self.switchings, "svc_use_mvar": nan if gone else self.svc_generation_mvar
+                + self.svc_consumption_mvar, "svc_generation_mvar": self.svc_generation_mvar,
+                "svc_consumption_mvar": self.svc_consumption_mvar, "losses_mw": nan if gone else self.losses_mw,
+                "seconds": self.seconds, "capacitors": self.capacitors, "reactors": self.reactors,
+                "grid_objective": nan if gone else self.grid_objective,
+                "mean_voltage_kv": self.v_sum / self.v_count if self.v_count else nan}
+
+
+@dataclass
+class _Tally:
+    """The counts of every step of a model's simulations."""
+
+    net: Network
+    weights: Weights
+    viol: dict = field(default_factory=lambda: dict.fromkeys(VIOLATION_THRESHOLDS_KV, 0))
+    statuses: dict = field(default_factory=lambda: dict.fromkeys(STATUSES, 0))
+    stops: dict = field(default_factory=dict)
+    costs: dict = field(default_factory=lambda: dict.fromkeys(COST_LEVELS, 0))
+    max_cap: int = 0
+    max_reac: int = 0
+    both: int = 0
+    optimizations: int = 0
+    plant_failures: int = 0
+    voltages: list = field(default_factory=list)
+    largest_cap_bus: dict = field(default_factory=dict)
+    largest_reac_bus: dict = field(default_factory=dict)
+
+    def add(self, r: dict, case: _CaseSums) -> None:
+        """One step's record into the counts and into its simulation's sums."""
+        self.optimizations += 1
+        self.statuses[r["status"]] = self.statuses.get(r["status"], 0) + 1
+        if r.get("stop_reason"):
+            self.stops[r["stop_reason"]] = self.stops.get(r["stop_reason"], 0) + 1
+        steps = {int(b): int(n) for b, n in r["bank_steps"].items()}
+        pos = [n for n in steps.values() if n > 0]
+        neg = [-n for n in steps.values() if n < 0]
+        self.max_cap, self.max_reac = max(self.max_cap, max(pos, default=0)), max(self.max_reac, max(neg, default=0))
+        for b, n in steps.items():
+            self.largest_cap_bus[b] = max(self.largest_cap_bus.get(b, 0), max(n, 0))
+            self.largest_reac_bus[b] = max(self.largest_reac_bus.get(b, 0), max(-n, 0))
+        self.both += bool(pos) and bool(neg)
+        case.capacitors += sum(pos)
+        case.reactors += sum(neg)
+        case.switchings += r["switches"]
+        case.seconds += r["seconds"] + r["overhead_seconds"]
+        if not r["plant_ok"]:
+            self.plant_failures += 1
+            case.collapsed = True
+            for t in self.viol:
+                self.viol[t] += self.net.n_bus
+            self.costs["high"] += 1
+            return
+        v = np.array([r["plant_v_kv"][str(b.id)] for b in self.net.buses])
+        d = self.net.band_excess_kv(v)
+        for t in self.viol:
+            self.viol[t] += int(np.sum(d > t))
+        self.voltages.extend(v.tolist())
+        case.v_sum += float(v.sum())
+        case.v_count += len(v)
+        q = np.array(list(r["svc_mvar"].values()), dtype=float)
+        case.svc_generation_mvar += float(q[q > 0].sum())
+        case.svc_consumption_mvar += float(-q[q < 0].sum())
+        case.losses_mw += r["losses_mw"] or 0.0
+        case.grid_objective += r["grid_objective"] or 0.0
+        self.costs[cost_level(r["study_objective"], self.weights)] += 1
+
+
 def model_kpis(net: Network, weights: Weights, cases: Sequence[dict]) -> dict:
     """Every number of the key-number table, the distributions and the per-simulation series."""
     ok_cases = [c for c in cases if "records" in c]
-    vmin_kv, vmax_kv = net.vmin_pu * net.base_kv, net.vmax_pu * net.base_kv
-    ids = [b.id for b in net.buses]
-    viol = dict.fromkeys(VIOLATION_THRESHOLDS_KV, 0)
-    statuses = dict.fromkeys(STATUSES, 0)
-    stops: dict[str, int] = {}
-    costs = dict.fromkeys(COST_LEVELS, 0)
-    max_cap = max_reac = both = optimizations = plant_failures = 0
-    per_sim: dict[str, list[float]] = {k: [] for k in (
-        "switchings", "svc_use_mvar", "svc_generation_mvar", "svc_consumption_mvar", "losses_mw", "seconds",
-        "mean_voltage_kv", "capacitors", "reactors", "grid_objective")}
-    voltages: list[float] = []
-    largest_cap_bus: dict[int, int] = {}
-    largest_reac_bus: dict[int, int] = {}
+    tally = _Tally(net, weights)
+    per_sim: dict[str, list[float]] = {k: [] for k in PER_SIMULATION}
     for c in ok_cases:
-        sw = gen = cons = loss = secs = obj = 0.0
-        vsum, vcount, caps, reacs, collapsed = 0.0, 0, 0, 0, False
+        sums = _CaseSums()
         for r in c["records"]:
-            optimizations += 1
-            statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-            if r.get("stop_reason"):
-                stops[r["stop_reason"]] = stops.get(r["stop_reason"], 0) + 1
-            steps = {int(b): int(n) for b, n in r["bank_steps"].items()}
-            pos = [n for n in steps.values() if n > 0]
-            neg = [-n for n in steps.values() if n < 0]
-            max_cap = max(max_cap, max(pos, default=0))
-            max_reac = max(max_reac, max(neg, default=0))
-            for b, n in steps.items():
-                largest_cap_bus[b] = max(largest_cap_bus.get(b, 0), max(n, 0))
-                largest_reac_bus[b] = max(largest_reac_bus.get(b, 0), max(-n, 0))
-            both += bool(pos) and bool(neg)
-            caps += sum(pos)
-            reacs += sum(neg)
-            sw += r["switches"]
-            secs += r["seconds"] + r["overhead_seconds"]
-            if not r["plant_ok"]:
-                plant_failures += 1
-                collapsed = True
-                for t in viol:
-                    viol[t] += net.n_bus
-                costs["high"] += 1
-                continue
-            v = np.array([r["plant_v_kv"][str(b)] for b in ids])
-            d = np.maximum(0.0, np.maximum(vmin_kv - v, v - vmax_kv))
-            for t in viol:
-                viol[t] += int(np.sum(d > t))
-            voltages.extend(v.tolist())
-            vsum += float(v.sum())
-            vcount += len(v)
-            q = np.array(list(r["svc_mvar"].values()), dtype=float)
-            gen += float(q[q > 0].sum())
-            cons += float(-q[q < 0].sum())
-            loss += r["losses_mw"] or 0.0
-            obj += r["grid_objective"] or 0.0
-            costs[cost_level(r["study_objective"], weights)] += 1
-        nan = float("nan")  # a plant sum without a collapsed step would look cheapest: not given
-        for k, v in (("switchings", sw), ("svc_use_mvar", nan if collapsed else gen + cons),
-                     ("svc_generation_mvar", gen), ("svc_consumption_mvar", cons),
-                     ("losses_mw", nan if collapsed else loss), ("seconds", secs), ("capacitors", caps),
-                     ("reactors", reacs), ("grid_objective", nan if collapsed else obj)):
+            tally.add(r, sums)
+        for k, v in sums.series().items():
             per_sim[k].append(v)
-        per_sim["mean_voltage_kv"].append(vsum / vcount if vcount else float("nan"))
-    levels = optimizations * net.n_bus
+    t = tally
+    levels = t.optimizations * net.n_bus
     out = {
         "cases": len(cases),
         "cases_failed": len(cases) - len(ok_cases),
         "errors": [c["error"] for c in cases if "error" in c],
-        "total_optimizations": optimizations,
+        "total_optimizations": t.optimizations,
         "voltage_levels_controlled": levels,
-        "plant_failures": plant_failures,
-        "highest_capacitors_one_bus": max_cap,
-        "highest_reactors_one_bus": max_reac,
-        "both_coupled": both,
-        "both_coupled_rate": both / optimizations if optimizations else 0.0,
-        "statuses": {k: v for k, v in statuses.items() if v or k in STATUSES[:3]},
-        "stop_reasons": stops,
-        "cost_levels": costs,
+        "plant_failures": t.plant_failures,
+        "highest_capacitors_one_bus": t.max_cap,
+        "highest_reactors_one_bus": t.max_reac,
+        "both_coupled": t.both,
+        "both_coupled_rate": t.both / t.optimizations if t.optimizations else 0.0,
+        "statuses": {k: v for k, v in t.statuses.items() if v or k in STATUSES[:3]},
+        "stop_reasons": t.stops,
+        "cost_levels": t.costs,
         "per_simulation": per_sim,
-        "largest_capacitors_per_bus": {str(b): n for b, n in sorted(largest_cap_bus.items())},
-        "largest_reactors_per_bus": {str(b): n for b, n in sorted(largest_reac_bus.items())},
-        "voltage_histogram": _histogram(voltages, vmin_kv.min(), vmax_kv.max()),
+        "largest_capacitors_per_bus": {str(b): n for b, n in sorted(t.largest_cap_bus.items())},
+        "largest_reactors_per_bus": {str(b): n for b, n in sorted(t.largest_reac_bus.items())},
+        "voltage_histogram": _histogram(t.voltages, (net.vmin_pu * net.base_kv).min(),
+                                        (net.vmax_pu * net.base_kv).max()),
     }
-    for t in VIOLATION_THRESHOLDS_KV:
-        out[f"violations_above_{t}_kv"] = viol[t]
-        out[f"violation_rate_above_{t}_kv"] = viol[t] / levels if levels else 0.0
+    for th in VIOLATION_THRESHOLDS_KV:
+        out[f"violations_above_{th}_kv"] = t.viol[th]
+        out[f"violation_rate_above_{th}_kv"] = t.viol[th] / levels if levels else 0.0
     for k, series in per_sim.items():
         out[f"mean_{k}"] = float(np.mean(series)) if series and not np.isnan(series).any() else None
     return out
