@@ -87,7 +87,7 @@ def test_zone_model_takes_its_own_banks_previous_steps(setup) -> None:
 
 def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
     """With one ring of overlap a zone models its neighbours' devices, but decides only its own."""
-    from voltzone.agents.zone_agent import region, shared_buses
+    from voltzone.agents.zone_model import region, shared_buses
 
     prep, zoning = setup
     net = prep.case.network

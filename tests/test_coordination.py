@@ -20,7 +20,7 @@ from voltzone.agents.coordination import (
     shared_variables,
     target_variables,
 )
-from voltzone.agents.zone_agent import region, shared_buses
+from voltzone.agents.zone_model import region, shared_buses
 from voltzone.control import formulation as F
 from voltzone.control.backends import solve, value_curvature
 from voltzone.control.controllers import OptimalController

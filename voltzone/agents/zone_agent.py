@@ -23,7 +23,6 @@ phase and stop at the same round.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import time
@@ -33,28 +32,20 @@ from enum import StrEnum
 import numpy as np
 
 from voltzone.agents.coordination import (
-    ConsensusState,
     NewtonRounds,
-    add_consensus_terms,
     combined_curvature,
-    coordination_variables,
-    free_boundary,
-    load_consensus,
-    load_curvature,
-    shared_variables,
     spread,
-    target_variables,
     update,
 )
 from voltzone.agents.link import AgentLink, Mode
 from voltzone.agents.step_state import StepState
+from voltzone.agents.zone_model import ZoneModel
 from voltzone.bus.codec import Message
 from voltzone.bus.transport import Transport
-from voltzone.control import formulation as F
-from voltzone.control.backends import envelope, prepare_solvers, solve, unsmoothed, value_curvature
-from voltzone.control.controllers import OptimalController, StepInput, local_search
+from voltzone.control.backends import unsmoothed
+from voltzone.control.controllers import StepInput
 from voltzone.control.devices import DeviceSet
-from voltzone.control.status import Status, StopReason
+from voltzone.control.status import StopReason
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.settings import Settings
@@ -84,26 +75,6 @@ class Candidate(StrEnum):
     """the steps an integer pass decided"""
     FIXED = "fixed"
     """a fixed candidate: every zone's previous steps held, or the relaxed steps rounded"""
-
-
-def region(zone, net: Network, overlap: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """The buses a zone models with their power balance (its own plus ``overlap`` rings of neighbours)
-    and the ring beyond them, whose voltages it models without their balance (bus ids)."""
-    adj = net.graph
-    inside = set(zone.buses)
-    for _ in range(overlap):
-        inside |= {n for b in inside for n in adj[b]}
-    ring = {n for b in inside for n in adj[b]} - inside
-    return tuple(sorted(inside)), tuple(sorted(ring))
-
-
-def shared_buses(zoning: Zoning, net: Network, overlap: int = 0) -> dict[int, list[int]]:
-    """Per zone, the buses it models that another zone models too (its copies to agree on).
-
-    Without overlap: its boundary buses and its ends of tie lines.
-    """
-    scopes = {z.id: set().union(*region(z, net, overlap)) for z in zoning.zones}
-    return {z: sorted(sc & set().union(*(o for w, o in scopes.items() if w != z))) for z, sc in scopes.items()}
 
 
 class ZoneAgent:
@@ -136,26 +107,17 @@ class ZoneAgent:
         self.weights, self.options = settings.weights, settings.solver
 
     def _build(self, net: Network) -> None:
-        """The zone model on ``net`` (rebuilt when a line trips)."""
-        self.net = net
-        self.inside, self.ring = region(self.zone, net, self.settings.overlap)
-        scope = F.Scope(owned=self.inside, boundary=self.ring)
-        self.controller = OptimalController(net, self.devices, self.weights, self.options, scope,
-                                            name=f"zone{self.zone.id}", stability_limit=self.config.stability_limit,
-                                            switch_envelope=self.settings.switch_envelope, prepare=False)
-        self.model = self.controller.model
-        self.warm = False
+        """The zone model on ``net`` (rebuilt when a line trips or the settings change)."""
+        self.zm = ZoneModel(net, self.devices, self.zoning, self.zone, self.config)
         self.cold = True
-        self.shared_of = shared_buses(self.zoning, net, self.settings.overlap)
-        self.owned = {z.id: set(z.buses) for z in self.zoning.zones}
-        self.shared = self.shared_of[self.zone.id]
-        if self.settings.method == "exchange":
-            idx = net.bus_index
-            add_consensus_terms(self.model, [idx[b] for b in self.shared],
-                                curvature=self.settings.integer_coupling == "curvature", rho0=self.coord.rho0)
-            free_boundary(self.model)
-        exchange = self.settings.method == "exchange"
-        prepare_solvers(self.model, self.options, warm=exchange, sensitivity=exchange)
+
+    # the zone model's geometry, read throughout the coordination
+    net = property(lambda self: self.zm.net)
+    model = property(lambda self: self.zm.model)
+    controller = property(lambda self: self.zm.controller)
+    shared = property(lambda self: self.zm.shared)
+    shared_of = property(lambda self: self.zm.shared_of)
+    owned = property(lambda self: self.zm.owned)
 
     @property
     def rejected(self) -> int:
@@ -297,22 +259,10 @@ class ZoneAgent:
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in self.shared_of.items()},
             phase=Phase.RELAX if exchange else Phase.INTEGER, integer_left=self.settings.integer_passes,
             kind=Candidate.PASS)
-        if not exchange:
-            F.set_boundary(self.model, {b: vm[b] for b in self.ring}, {b: va[b] for b in self.ring})
-        else:
-            self.st.cons = ConsensusState(self.shared, {b: vm[b] for b in self.shared},
-                                          {b: va[b] for b in self.shared}, dict.fromkeys(self.shared, 0.0),
-                                          dict.fromkeys(self.shared, 0.0), rho=self.coord.rho0)
-            idx = self.net.bus_index
-            self.cold = not self.warm
-            # start from the measured state: the shared buses always, every bus of the zone when this
-            # model has not solved a step yet (a restarted agent, a rebuilt model)
-            for b in self.shared if self.warm else (*self.inside, *self.ring):
-                self.model.vm[idx[b]].set_value(vm[b], skip_validation=True)
-                self.model.va[idx[b]].set_value(va[b], skip_validation=True)
-            self.warm = True
-        F.set_step_data(self.model, inp.p_mw, inp.q_mvar, self.controller.local_steps(inp.prev_steps),
-                        self.controller.weights, first_step=inp.step == 0)
+        cold = self.zm.begin(inp, vm, va)
+        if exchange:
+            self.st.cons = self.zm.consensus(vm, va)
+            self.cold = cold
         if self.settings.method == "exchange" and self.settings.relax == "newton" and not self.cold:
             self.st.phase = Phase.NEWTON  # with no steps frozen: the relaxed problem
             self._start_newton(self.st.last_values)
@@ -331,59 +281,37 @@ class ZoneAgent:
     def _solve_round(self) -> None:
         """One round: relaxed (steps continuous), curvature, integer (the zonal MINLP), or Newton / ADMM
         polish (steps frozen)."""
-        m = self.model
         self.st.phase_round += 1
         if self.settings.method == "exchange" and self.st.phase != Phase.NEWTON:  # Newton rounds load their own
-            load_consensus(m, self.st.cons)
-            if self.st.phase == Phase.INTEGER and self.settings.integer_coupling == "curvature":
-                load_curvature(m, self.st.q_integer)
-            elif self.st.phase == Phase.INTEGER and self.settings.integer_rho is not None:
-                F.hold(m.rho, self.settings.integer_rho)
+            integer = self.st.phase == Phase.INTEGER
+            curv = integer and self.settings.integer_coupling == "curvature"
+            self.zm.load(self.st.cons, self.st.q_integer if curv else None,
+                         self.settings.integer_rho if integer and not curv else None)
         limit = self._limit()
         if self.st.phase == Phase.CURVATURE:
             self._curvature(limit)
         elif self.st.phase == Phase.NEWTON:
             self._newton_solve(limit)
         elif self.st.phase == Phase.RELAX:
-            solve(m, self.options, limit, "ipopt", warm=True)  # on failure the last point stays
+            self.zm.relaxed(limit)
         elif self.st.phase == Phase.INTEGER:
             self._solve_integer(limit)
         else:
-            r = solve(m, self.options, limit, fixed_steps=self.st.frozen)
-            if r.has_solution:
-                self.st.decision = self.controller.decision_from_model(self.st.inp, r)
+            self.st.decision = self.zm.fixed(self.st.inp, self.st.frozen, limit)
         self._send_round()
 
     def _solve_integer(self, limit: float) -> None:
-        """The integer round: the pruned descent over one-step bank moves, else the zonal MINLP; where
-        this round is also the pass's first Newton round, the envelope at the agreed targets too."""
-        m = self.model
-        opts = self.options
-        if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
-            opts = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
-        self.st.decision = None
+        """The integer round: the pruned descent over one-step bank moves (pass 1 from the relaxed steps
+        rounded, later passes from the last pass's steps), else the zonal MINLP; where this round is
+        also the pass's first Newton round, the envelope at the agreed targets too.  A warm step tests
+        the gap on the summed values (:meth:`_next_candidate`), a cold step's descents on the zone's
+        own relaxation."""
         passes = self.settings.cold_passes if self.st.admm_step else self.settings.warm_passes
-        if passes == "local" and self.options.solver == "bonmin":
-            # descend from the relaxed steps rounded (pass 1) or the last pass's steps
-            start = self.controller.rounded_steps() if self.st.frozen is None else self.st.frozen
-            # a warm step tests the gap on the summed values instead (:meth:`_next_candidate`), a
-            # cold step's descents on the zone's own relaxation (one NLP of each pass)
-            found = local_search(m, self.options, limit, start, gap_test=self.st.admm_step)
-            if found is not None:  # the model is at the descent's end
-                self.st.decision = self.controller.decision_from_model(self.st.inp, found[1])
-        if self.st.decision is None:  # the MINLP (also when the descent found no feasible start)
-            self.controller.options = opts
-            try:
-                self.st.decision = self.controller.decide(self.st.inp)
-            finally:
-                self.controller.options = self.options
-        if self.st.decision.status in (Status.ERROR, Status.INFEASIBLE):
-            self.st.decision = None  # nothing safe: the previous steps are held
+        self.st.decision = self.zm.integer(self.st.inp, limit, self.st.frozen, passes == "local", self.st.admm_step)
         self.st.my_envelope = None
         if self._merged_integer_round() and self.st.decision is not None:
             # the pass's first Newton round: the agreed targets, the steps just decided
-            decided = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
-            frozen, self.st.frozen = self.st.frozen, decided
+            frozen, self.st.frozen = self.st.frozen, self.zm.steps()
             self.st.newton.targets = dict(self.st.newton.base[0])
             self._newton_solve(limit)
             self.st.frozen = frozen
@@ -391,8 +319,7 @@ class ZoneAgent:
     def _send_round(self) -> None:
         """After a round's solve: this zone's steps and copies of the shared buses out to the others (or,
         ``independent``, its decision)."""
-        m = self.model
-        steps = np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
+        steps = self.zm.steps()
         frozen_phase = self.st.phase in (Phase.RELAX, Phase.CURVATURE)
         same = not frozen_phase and self.st.last_steps is not None and np.array_equal(steps, self.st.last_steps)
         self.st.stable = self.st.stable + 1 if same else 0
@@ -400,12 +327,11 @@ class ZoneAgent:
         if self.settings.method == "independent":
             self._publish_decision(rounds=1, mismatch=0.0)
             return
-        idx = self.net.bus_index
-        self.st.mine = {b: (float(m.vm[idx[b]].value), float(m.va[idx[b]].value)) for b in self.shared}
+        self.st.mine = self.zm.shared_values()
         payload = {
             "vm": {b: v for b, (v, _) in self.st.mine.items()},
             "va": {b: a for b, (_, a) in self.st.mine.items()},
-            "steps": {b.bus: int(n) for b, n in zip(m.device_set.banks, steps, strict=True)},
+            "steps": {b.bus: int(n) for b, n in zip(self.zm.banks, steps, strict=True)},
             "phase": str(self.st.phase),
             "residual": self.st.residual if np.isfinite(self.st.residual) else 1e9,
             "stable": self.st.stable,
@@ -427,17 +353,12 @@ class ZoneAgent:
                 and self.st.newton is not None and self.st.newton.base is not None)
 
     def _curvature(self, limit: float) -> None:
-        """This zone's value function in its shared V and theta near the agreed point (its own
-        objective, bank steps held at the relaxed values): its Hessian, for the neighbours' integer round."""
-        m = self.model
-        load_consensus(m, dataclasses.replace(self.st.cons, rho=self.coord.curvature_rho))
-        held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
-        self.st.my_curvature = value_curvature(m, self.options, limit, held, target_variables(m), shared_variables(m),
-                                            self.coord.curvature_rho)
+        """This zone's value-function curvature in its shared voltages, for the neighbours' integer round."""
+        self.st.my_curvature = self.zm.curvature(self.st.cons, limit)
         if logger.isEnabledFor(logging.DEBUG):
             diag = np.diag(self.st.my_curvature) if self.st.my_curvature is not None else np.zeros(0)
             logger.debug(f"[zone agents] zone {self.zone.id} step {self.step} curvature diag "
-                  f"{np.array2string(diag, precision=1)}")
+                         f"{np.array2string(diag, precision=1)}")
 
     def _their_curvature(self, msg: Message) -> np.ndarray | None:
         """The sender's curvature matrix, if its message has one of the right size."""
@@ -463,22 +384,11 @@ class ZoneAgent:
 
     def _newton_solve(self, limit: float) -> None:
         """Solve the zone pulled to the common targets and take the envelope's gradient and Hessian."""
-        m = self.model
-        z_vm = {b: self.st.newton.targets[b][0] for b in self.shared}
-        z_va = {b: self.st.newton.targets[b][1] for b in self.shared}
-        # the multipliers of the consensus rounds stay as the linear term: they carry most of the
-        # gradient, so the copies end close to the targets
-        lam_vm, lam_va = self.st.newton.lam
-        load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=self.coord.newton_rho))
-        held = [] if self.st.frozen is None else [(m.n[k], float(self.st.frozen[k])) for k in m.K]
-        env = envelope(m, self.options, limit, held, target_variables(m), shared_variables(m), self.coord.newton_rho)
-        self.st.my_envelope = None
-        if env is not None:
-            z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
-            lam = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
-            # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
-            self.st.my_envelope = (env.hessian, self.coord.newton_rho * (z - env.copies) - lam, env.result.objective)
-            self.st.decision = self.controller.decision_from_model(self.st.inp, env.result)
+        n = self.st.newton
+        env, decision = self.zm.envelope(self.st.inp, n.targets, n.lam, self.st.frozen, limit)
+        self.st.my_envelope = env
+        if decision is not None:
+            self.st.decision = decision
 
     def _fixed_candidates(self, got: dict[int, Message]) -> list[np.ndarray]:
         """The fixed step candidates of ``settings.candidates``, taken at the end of the relaxed phase
@@ -489,7 +399,7 @@ class ZoneAgent:
         self.st.candidate_configs = [None] * len(mine)
         if set(got) | {self.zone.id} == set(self.zone_ids):
             pos = self.devices.bank_position
-            banks = self.model.device_set.banks
+            banks = self.zm.banks
             for c, (name, steps) in enumerate(zip(self.settings.candidates, mine, strict=True)):
                 config = {z: tuple(sorted((b, int(self.st.inp.prev_steps[pos[b]]) if name == "held" else int(n))
                                           for b, n in msg.payload["steps"].items()))
@@ -699,7 +609,7 @@ class ZoneAgent:
         if set(got) | {self.zone.id} != set(self.zone_ids):
             return None
         steps = {z: tuple(sorted(msg.payload["steps"].items())) for z, msg in got.items()}
-        steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.model.device_set.banks,
+        steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.zm.banks,
                                                                              self.st.frozen, strict=True)))
         return tuple(sorted(steps.items()))
 
@@ -768,10 +678,9 @@ class ZoneAgent:
         """Publish this zone's decision: the best found so far, or (nothing safe) the previous steps held."""
         d = self.st.decision
         late = stop == StopReason.DEADLINE
-        m = self.model
         own = set(self.zone.buses)  # with overlap the model also holds the neighbours' devices
-        banks = [b.bus for b in m.device_set.banks if b.bus in own]
-        svcs = [sv.bus for sv in m.device_set.svcs if sv.bus in own]
+        banks = [b.bus for b in self.zm.banks if b.bus in own]
+        svcs = [sv.bus for sv in self.zm.svcs if sv.bus in own]
         full_pos, svc_pos = self.devices.bank_position, self.devices.svc_position
         if d is None:
             steps = {b: int(self.st.inp.prev_steps[full_pos[b]]) for b in banks}
@@ -819,4 +728,4 @@ def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float =
             time.sleep(0.001)
 
 
-__all__ = ["ZoneAgent", "drive", "region", "shared_buses"]
+__all__ = ["ZoneAgent", "Phase", "Candidate", "drive"]

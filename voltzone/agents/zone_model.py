@@ -1,0 +1,199 @@
+"""A zone's side of the maths: its MINLP (the centralized formulation on its buses) and the solves
+each kind of round needs; no messages, no clock, no step bookkeeping.
+
+The coordination (:class:`~voltzone.agents.zone_agent.ZoneAgent`) decides which solve a round
+runs and with what (targets, multipliers, held steps, a time limit); :class:`ZoneModel` runs it on
+the Pyomo model and returns what the zone sends: its values of the shared buses, its steps, its
+curvature or envelope, its decision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from voltzone.agents.coordination import (
+    ConsensusState,
+    add_consensus_terms,
+    coordination_variables,
+    free_boundary,
+    load_consensus,
+    load_curvature,
+    shared_variables,
+    target_variables,
+)
+from voltzone.control import formulation as F
+from voltzone.control.backends import envelope, prepare_solvers, solve, value_curvature
+from voltzone.control.controllers import Decision, OptimalController, StepInput, local_search
+from voltzone.control.devices import DeviceSet
+from voltzone.control.status import Status
+from voltzone.grid.network import Network
+from voltzone.settings import Settings
+from voltzone.zones.model import Zone, Zoning
+
+Values = dict[int, tuple[float, float]]
+"""bus id -> (V pu, theta rad)"""
+
+
+def region(zone: Zone, net: Network, overlap: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The buses a zone models with their power balance (its own plus ``overlap`` rings of neighbours)
+    and the ring beyond them, whose voltages it models without their balance (bus ids)."""
+    adj = net.graph
+    inside = set(zone.buses)
+    for _ in range(overlap):
+        inside |= {n for b in inside for n in adj[b]}
+    ring = {n for b in inside for n in adj[b]} - inside
+    return tuple(sorted(inside)), tuple(sorted(ring))
+
+
+def shared_buses(zoning: Zoning, net: Network, overlap: int = 0) -> dict[int, list[int]]:
+    """Per zone, the buses it models that another zone models too (its copies to agree on).
+
+    Without overlap: its boundary buses and its ends of tie lines.
+    """
+    scopes = {z.id: set().union(*region(z, net, overlap)) for z in zoning.zones}
+    return {z: sorted(sc & set().union(*(o for w, o in scopes.items() if w != z))) for z, sc in scopes.items()}
+
+
+class ZoneModel:
+    """The zonal MINLP of one zone on ``net`` (built again when a line trips), with the consensus
+    terms of ``exchange``."""
+
+    def __init__(self, net: Network, devices: DeviceSet, zoning: Zoning, zone: Zone, settings: Settings) -> None:
+        agent = settings.agent
+        self.net, self.devices, self.zone, self.settings = net, devices, zone, settings
+        self.inside, self.ring = region(zone, net, agent.overlap)
+        scope = F.Scope(owned=self.inside, boundary=self.ring)
+        self.controller = OptimalController(net, devices, settings.weights, settings.solver, scope,
+                                            name=f"zone{zone.id}", stability_limit=settings.stability_limit,
+                                            switch_envelope=agent.switch_envelope, prepare=False)
+        self.model = self.controller.model
+        self.warm = False
+        """the model has solved a step (its point is a warm start)"""
+        self.shared_of = shared_buses(zoning, net, agent.overlap)
+        self.owned = {z.id: set(z.buses) for z in zoning.zones}
+        self.shared = self.shared_of[zone.id]
+        exchange = agent.method == "exchange"
+        if exchange:
+            idx = net.bus_index
+            add_consensus_terms(self.model, [idx[b] for b in self.shared],
+                                curvature=agent.integer_coupling == "curvature", rho0=agent.coordination.rho0)
+            free_boundary(self.model)
+        prepare_solvers(self.model, settings.solver, warm=exchange, sensitivity=exchange)
+
+    # ------------------------------------------------------------------ a step
+    def begin(self, inp: StepInput, vm: dict[int, float], va: dict[int, float]) -> bool:
+        """Load a step: ``independent`` holds the ring at the measured voltages; ``exchange`` starts from
+        them (the shared buses always, every bus while the model has not solved a step).  Returns
+        whether the model was cold (nothing solved before)."""
+        m, idx = self.model, self.net.bus_index
+        cold = not self.warm
+        if self.settings.agent.method == "independent":
+            F.set_boundary(m, {b: vm[b] for b in self.ring}, {b: va[b] for b in self.ring})
+        else:
+            for b in self.shared if self.warm else (*self.inside, *self.ring):
+                m.vm[idx[b]].set_value(vm[b], skip_validation=True)
+                m.va[idx[b]].set_value(va[b], skip_validation=True)
+            self.warm = True
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.controller.local_steps(inp.prev_steps),
+                        self.controller.weights, first_step=inp.step == 0)
+        return cold
+
+    def consensus(self, vm: dict[int, float], va: dict[int, float]) -> ConsensusState:
+        """The consensus of a new step: targets at the measured voltages, zero multipliers."""
+        s = self.shared
+        return ConsensusState(s, {b: vm[b] for b in s}, {b: va[b] for b in s}, dict.fromkeys(s, 0.0),
+                              dict.fromkeys(s, 0.0), rho=self.settings.agent.coordination.rho0)
+
+    # ------------------------------------------------------------------ what a round solves
+    def load(self, cons: ConsensusState, q_integer: np.ndarray | None = None, integer_rho: float | None = None) -> None:
+        """The consensus targets, multipliers and penalty; for an integer round the neighbours'
+        curvature (``q_integer``) or a penalty of its own (``integer_rho``)."""
+        load_consensus(self.model, cons)
+        if q_integer is not None:
+            load_curvature(self.model, q_integer)
+        elif integer_rho is not None:
+            F.hold(self.model.rho, integer_rho)
+
+    def relaxed(self, limit: float) -> None:
+        """The steps continuous (Ipopt from the last point; on failure the last point stays)."""
+        solve(self.model, self.settings.solver, limit, "ipopt", warm=True)
+
+    def curvature(self, cons: ConsensusState, limit: float) -> np.ndarray | None:
+        """This zone's value function in its shared V and theta near the agreed point (its own
+        objective, the steps held at the relaxed values): its Hessian, for the neighbours' integer round."""
+        m, c = self.model, self.settings.agent.coordination
+        load_consensus(m, dataclasses.replace(cons, rho=c.curvature_rho))
+        held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
+        return value_curvature(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m),
+                               c.curvature_rho)
+
+    def envelope(self, inp: StepInput, targets: Values, lam: tuple[dict, dict], frozen: np.ndarray | None,
+                 limit: float) -> tuple[tuple[np.ndarray, np.ndarray, float] | None, Decision | None]:
+        """The zone pulled to the common ``targets`` (the multipliers ``lam`` as the linear term, the
+        steps ``frozen`` where given): the Hessian, gradient and value of its envelope in the targets,
+        and the decision there; (None, None) where the solve failed."""
+        m, rho = self.model, self.settings.agent.coordination.newton_rho
+        z_vm = {b: targets[b][0] for b in self.shared}
+        z_va = {b: targets[b][1] for b in self.shared}
+        lam_vm, lam_va = lam
+        load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=rho))
+        held = [] if frozen is None else [(m.n[k], float(frozen[k])) for k in m.K]
+        env = envelope(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m), rho)
+        if env is None:
+            return None, None
+        z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
+        lam_v = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
+        # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
+        out = (env.hessian, rho * (z - env.copies) - lam_v, env.result.objective)
+        return out, self.controller.decision_from_model(inp, env.result)
+
+    def integer(self, inp: StepInput, limit: float, start: np.ndarray | None, descend: bool,
+                gap_test: bool) -> Decision | None:
+        """The steps decided: with ``descend`` the pruned descent over one-step moves from ``start``
+        (the relaxed steps rounded where None), else (or where it finds no feasible start) the zonal
+        MINLP within ``limit``.  None where nothing safe was found."""
+        m, opts = self.model, self.settings.solver
+        decision = None
+        if descend and opts.solver == "bonmin":
+            first = self.controller.rounded_steps() if start is None else start
+            found = local_search(m, opts, limit, first, gap_test=gap_test)
+            if found is not None:  # the model is at the descent's end
+                decision = self.controller.decision_from_model(inp, found[1])
+        if decision is None:
+            run = opts
+            if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
+                run = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
+            self.controller.options = run
+            try:
+                decision = self.controller.decide(inp)
+            finally:
+                self.controller.options = opts
+        return None if decision.status in (Status.ERROR, Status.INFEASIBLE) else decision
+
+    def fixed(self, inp: StepInput, frozen: np.ndarray | None, limit: float) -> Decision | None:
+        """The continuous part with the steps ``frozen`` (the ADMM polish)."""
+        r = solve(self.model, self.settings.solver, limit, fixed_steps=frozen)
+        return self.controller.decision_from_model(inp, r) if r.has_solution else None
+
+    # ------------------------------------------------------------------ what a zone sends
+    def steps(self) -> np.ndarray:
+        m = self.model
+        return np.array([int(round(m.n[k].value)) for k in m.K], dtype=int)
+
+    def shared_values(self) -> Values:
+        m, idx = self.model, self.net.bus_index
+        return {b: (float(m.vm[idx[b]].value), float(m.va[idx[b]].value)) for b in self.shared}
+
+    @property
+    def banks(self) -> tuple:
+        """The banks this model holds (with overlap, also its neighbours')."""
+        return self.model.device_set.banks
+
+    @property
+    def svcs(self) -> tuple:
+        return self.model.device_set.svcs
+
+
+__all__ = ["ZoneModel", "region", "shared_buses", "Values"]
