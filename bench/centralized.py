@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import statistics
 
+from record import recorded
+
 from voltzone.orchestrator.runs import RunConfig, execute
 
 STUDY = "w_loss=0,w_flat=0"
@@ -57,4 +59,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("centralized"):
+        main()

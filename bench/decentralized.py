@@ -14,6 +14,8 @@ import argparse
 import statistics
 from dataclasses import replace
 
+from record import recorded
+
 from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
 from voltzone.orchestrator.compare import MethodResult, compare, controller_for, zoning_of
 from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
@@ -74,4 +76,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("decentralized"):
+        main()

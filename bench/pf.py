@@ -10,6 +10,7 @@ import time
 from dataclasses import replace
 
 from pypower.api import ppoption, runpf
+from record import recorded
 
 from voltzone.grid.cases import load_case
 from voltzone.grid.matpower import pypower_case
@@ -42,4 +43,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("pf"):
+        main()

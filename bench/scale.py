@@ -20,6 +20,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from record import recorded
+
 from voltzone.errors import InputError, VoltzoneError
 from voltzone.orchestrator.compare import run_method, zoning_of
 from voltzone.orchestrator.runs import RunConfig, prepare
@@ -144,4 +146,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("scale"):
+        main()

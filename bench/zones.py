@@ -10,6 +10,8 @@ from __future__ import annotations
 import statistics
 import time
 
+from record import recorded
+
 from voltzone.control.placement import case_device_set
 from voltzone.grid.cases import load_case
 from voltzone.grid.pegase import available
@@ -47,4 +49,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("zones"):
+        main()
