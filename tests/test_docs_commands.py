@@ -131,3 +131,12 @@ def test_the_readme_api_example_runs_as_written(tmp_path, monkeypatch, capsys):
     assert all(len(m.records) == 2 for m in result.results.values())
     # the agents of the with block were stopped when it ended
     assert all(a._beating.is_set() for a in scope["ctrl"].agents)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("doc", [d for d in DOCS if d.name != "README.md" and python_blocks(d)], ids=lambda p: p.name)
+def test_the_python_examples_of_the_docs_run(doc, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    for code in python_blocks(doc):
+        exec(compile(code, doc.name, "exec"), {})  # noqa: S102 - the project's own documentation
+    assert "optimal" in capsys.readouterr().out
