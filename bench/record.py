@@ -14,12 +14,15 @@ import io
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+SOLVER_LOG = re.compile(r"^\s*((NLP|Cbc|Clp|Coin|Cgl)\d{4}[IWE]\b|Num\s+Status\s+Obj\b)")
+"""lines the solvers print through casadi (BONMIN's NLP and CBC logs): not part of a bench's result"""
 RESULTS = ROOT / "bench" / "results"
 PAGE = ROOT / "docs" / "results.md"
 
@@ -76,7 +79,7 @@ def recorded(name: str) -> Iterator[None]:
     doc = {"bench": name, "command": " ".join(["python", *sys.argv]), "commit": _commit(), "machine": machine(),
            "started": started.isoformat(timespec="seconds"),
            "seconds": round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1),
-           "output": buf.getvalue()}
+           "output": "\n".join(x for x in buf.getvalue().splitlines() if not SOLVER_LOG.match(x)) + "\n"}
     tmp = RESULTS / f".{name}.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1))
     tmp.replace(RESULTS / f"{name}.json")
