@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import msgpack
@@ -9,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from voltzone.bus.codec import REJECTED, VERSION, DecodeError, Message, decode, encode, seal
+from voltzone.bus.codec import BODIES, REJECTED, VERSION, DecodeError, Message, decode, encode, seal
 from voltzone.bus.faults import FaultSpec, FaultyTransport
 from voltzone.bus.transport import (
     InProcessHub,
@@ -25,7 +26,7 @@ EXAMPLES = {
     "step": {"p_mw": [1.0, -2.5], "q_mvar": [0.0, 0.0], "prev_steps": [1, -2], "prev_svc_mvar": [0.0],
              "boundary_vm": {3: 1.01}, "boundary_va": {3: -0.1}, "deadline_s": 60.0,
              "out_branches": [], "solver_time_limit_s": {}, "settings": "{}"},
-    "boundary": {"vm": {3: 1.0}, "va": {3: 0.0}, "steps": {3: 2}, "residual": 1e-3, "stable": 1},
+    "boundary": {"vm": {3: 1.0}, "va": {3: 0.0}, "steps": {3: 2}, "phase": "newton", "residual": 1e-3, "stable": 1},
     "decision": {"bank_steps": {3: 1}, "svc_mvar": {5: 10.0}, "svc_setpoint_pu": {5: 1.0}, "p_free_mw": {},
                  "vm": {3: 1.0}, "status": "optimal", "objective": 1.5, "rounds": 4, "mismatch": 1e-5,
                  "seconds": 0.3, "degraded": 0, "silent": {}, "settings": "0123456789abcdef", "stop": "converged"},
@@ -183,3 +184,17 @@ def test_zenoh_peers_on_loopback() -> None:
     finally:
         b.close()
         a.close()
+
+
+@pytest.mark.parametrize("kind", sorted(BODIES))
+def test_each_kind_is_one_record_that_round_trips(kind):
+    body = BODIES[kind](**EXAMPLES[kind])
+    msg = Message.of("r", 2, 3, 0 if kind not in ("step", "stop") else -1, 9, body)
+    assert msg.kind == kind
+    back = decode(encode(msg))
+    assert back.body == body and type(back.body) is BODIES[kind]
+    # a payload missing one of the record's required fields is refused by name
+    for f in [f for f in dataclasses.fields(BODIES[kind]) if f.default is dataclasses.MISSING][:1]:
+        short = {k: v for k, v in EXAMPLES[kind].items() if k != f.name}
+        with pytest.raises(DecodeError, match=f"missing {f.name}"):
+            decode(encode(Message(kind, "r", 2, 3, 0, 9, short)))

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
-from voltzone.bus.codec import Message, encode
+from voltzone.bus.codec import BoundaryBody, HeartbeatBody, Message, StopBody, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
@@ -153,8 +153,9 @@ def test_guard_drops_and_counts_what_it_must():
     g = MessageGuard("run1", {0, 1, 2})
 
     def msg(kind="boundary", run="run1", step=3, sender=1, seq=10):
-        return encode(Message(kind, run, step, 1, sender, seq, {"vm": {}, "va": {}, "steps": {}, "residual": 0.0,
-                                                                 "stable": 0} if kind == "boundary" else {}))
+        body = {"boundary": BoundaryBody(vm={}, va={}, steps={}, phase="newton", residual=0.0, stable=0),
+                "stop": StopBody()}.get(kind, HeartbeatBody())
+        return encode(Message.of(run, step, 1, sender, seq, body))
 
     assert g.admit(msg(), 3) is not None
     assert g.admit(msg(seq=10), 3) is None  # replay

@@ -10,7 +10,7 @@ from importlib.resources import files
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from voltzone.bus.codec import Message, encode
+from voltzone.bus.codec import BoundaryBody, Message, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.errors import VoltzoneError
 from voltzone.grid.cases import load_case
@@ -97,8 +97,8 @@ def test_mutated_matpower_file(tmp_path, pos, insert):
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, 200), st.integers(0, 255))
 def test_guard_on_mutated_messages(pos, byte):
-    good = bytearray(encode(Message("boundary", "r", 1, 2, 0, 5, {"vm": {3: 1.0}, "va": {3: 0.1}, "steps": {},
-                                                                   "residual": 0.0, "stable": 1})))
+    body = BoundaryBody(vm={3: 1.0}, va={3: 0.1}, steps={}, phase="relax", residual=0.0, stable=1)
+    good = bytearray(encode(Message.of("r", 1, 2, 0, 5, body)))
     good[pos % len(good)] = byte
     g = MessageGuard("r", {0, 1})
     msg = g.admit(bytes(good), 1)

@@ -14,7 +14,7 @@ import threading
 from collections.abc import Callable
 from enum import StrEnum
 
-from voltzone.bus.codec import Message, encode
+from voltzone.bus.codec import BoundaryBody, DecisionBody, HeartbeatBody, Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
 from voltzone.bus.transport import Transport, key
 
@@ -41,9 +41,9 @@ class AgentLink:
         self.guard = MessageGuard(run, set(zones))
         self.mode = Mode.IDLE
         self._lock = threading.RLock()  # the heartbeat thread sends too
-        self._decision: dict | None = None
+        self._decision: DecisionBody | None = None
         self._repeats_left = 0
-        self._boundary: tuple[tuple[int, int], dict] | None = None
+        self._boundary: tuple[tuple[int, int], BoundaryBody] | None = None
         self._sent_at = 0.0
         self._stopping = threading.Event()
         self._beater: threading.Thread | None = None
@@ -69,14 +69,14 @@ class AgentLink:
         for sub in (self.steps, self.boundaries, self.heartbeats, self.alive):
             sub.close()
 
-    def send(self, kind: str, payload: dict, step: int, rnd: int) -> None:
-        """Publish one message of this zone on its key of ``kind``."""
+    def send(self, body: object, step: int, rnd: int) -> None:
+        """Publish one message of this zone (its kind from the record ``body``) on its key of that kind."""
         with self._lock:
             self.seq += 1
-            msg = Message(kind, self.run, step, rnd, self.zone, self.seq, payload)
+            msg = Message.of(self.run, step, rnd, self.zone, self.seq, body)
             if self.cut():
                 return
-            self.transport.publish(key(self.run, "zone", self.zone, kind), encode(msg))
+            self.transport.publish(key(self.run, "zone", self.zone, msg.kind), encode(msg))
 
     def drain(self, sub, step: int) -> list[Message]:
         """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted)."""
@@ -96,20 +96,20 @@ class AgentLink:
         with self._lock:
             self._repeats_left = 0
 
-    def offer_boundary(self, step: int, rnd: int, payload: dict) -> None:
+    def offer_boundary(self, step: int, rnd: int, body: BoundaryBody) -> None:
         """Send this zone's message of a round, and repeat it until the round ends."""
-        self.send("boundary", payload, step, rnd)
+        self.send(body, step, rnd)
         with self._lock:
-            self._boundary = ((step, rnd), payload)
+            self._boundary = ((step, rnd), body)
             self._sent_at = self.clock()
             self.mode = Mode.WAIT
 
-    def offer_decision(self, step: int, rnd: int, payload: dict, repeats: int) -> None:
+    def offer_decision(self, step: int, rnd: int, body: DecisionBody, repeats: int) -> None:
         """Send this zone's decision of the step, and repeat it ``repeats`` times (one per heartbeat)."""
-        self.send("decision", payload, step, rnd)
+        self.send(body, step, rnd)
         with self._lock:
             self.mode = Mode.IDLE
-            self._decision, self._repeats_left = payload, repeats
+            self._decision, self._repeats_left = body, repeats
 
     def _beat(self) -> None:
         tick = min(self.timing)
@@ -117,17 +117,17 @@ class AgentLink:
         while not self._stopping.wait(tick):
             now = self.clock()
             if now >= next_beat:
-                self.send("heartbeat", {}, *self.header())
+                self.send(HeartbeatBody(), *self.header())
                 next_beat = now + self.timing[0]
                 with self._lock:
                     again = self._decision if self._repeats_left > 0 and self.mode == Mode.IDLE else None
                     self._repeats_left -= again is not None
                 if again is not None:
-                    self.send("decision", again, *self.header())
+                    self.send(again, *self.header())
             with self._lock:
                 boundary = self._boundary if self.mode == Mode.WAIT and now - self._sent_at >= tick else None
             if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
-                self.send("boundary", boundary[1], *boundary[0])
+                self.send(boundary[1], *boundary[0])
 
 
 __all__ = ["AgentLink", "Mode"]

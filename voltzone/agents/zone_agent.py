@@ -40,7 +40,7 @@ from voltzone.agents.coordination import (
 from voltzone.agents.link import AgentLink, Mode
 from voltzone.agents.step_state import StepState
 from voltzone.agents.zone_model import ZoneModel
-from voltzone.bus.codec import Message
+from voltzone.bus.codec import BoundaryBody, DecisionBody, Message, StepBody
 from voltzone.bus.transport import Transport
 from voltzone.control.backends import unsmoothed
 from voltzone.control.controllers import StepInput
@@ -146,11 +146,11 @@ class ZoneAgent:
     # ------------------------------------------------------------------ messages
     def _valid_boundary(self, msg: Message) -> bool:
         """The sender's shared buses exactly, in V and theta, with values a voltage can have."""
-        p = msg.payload
+        b: BoundaryBody = msg.body
         want = set(self.shared_of.get(msg.sender, ()))
-        if set(p["vm"]) != want or set(p["va"]) != want:
+        if set(b.vm) != want or set(b.va) != want:
             return False
-        return all(0.3 <= v <= 2.0 for v in p["vm"].values()) and all(abs(a) <= 4.0 for a in p["va"].values())
+        return all(0.3 <= v <= 2.0 for v in b.vm.values()) and all(abs(a) <= 4.0 for a in b.va.values())
 
     def _fresh(self) -> set[int]:
         """Zones heard from (any message or heartbeat) within the heartbeat timeout."""
@@ -228,8 +228,8 @@ class ZoneAgent:
         return True
 
     def _begin(self, msg: Message) -> None:
-        p = msg.payload
-        if not self._adopt(p["settings"]):
+        p: StepBody = msg.body
+        if not self._adopt(p.settings):
             return
         self.link.new_step()
         now = self.clock()
@@ -238,19 +238,19 @@ class ZoneAgent:
         self.step = msg.step
         self.round = 0
         t0 = self.clock()
-        deadline = t0 + self.settings.deadline_share * float(p["deadline_s"])
-        time_limit = float(p["solver_time_limit_s"].get(self.zone.id, self.options.time_limit_s))
-        out = tuple(sorted(int(b) for b in p["out_branches"]))
+        deadline = t0 + self.settings.deadline_share * float(p.deadline_s)
+        time_limit = float(p.solver_time_limit_s.get(self.zone.id, self.options.time_limit_s))
+        out = tuple(sorted(int(b) for b in p.out_branches))
         if out != self.outages:
             net = self.base_net
             for b in out:
                 net = net.without_branch(b)
             self.outages = out
             self._build(net)
-        inp = StepInput(step=msg.step, p_mw=np.asarray(p["p_mw"]), q_mvar=np.asarray(p["q_mvar"]),
-                        prev_steps=np.asarray(p["prev_steps"], dtype=int),
-                        prev_svc_mvar=np.asarray(p["prev_svc_mvar"], dtype=float))
-        vm, va = p["boundary_vm"], p["boundary_va"]
+        inp = StepInput(step=msg.step, p_mw=np.asarray(p.p_mw), q_mvar=np.asarray(p.q_mvar),
+                        prev_steps=np.asarray(p.prev_steps, dtype=int),
+                        prev_svc_mvar=np.asarray(p.prev_svc_mvar, dtype=float))
+        vm, va = p.boundary_vm, p.boundary_va
         exchange = self.settings.method == "exchange"
         # until a zone is heard from, its values are the measured state: a zone silent from the start
         # of the step holds its side at the measured voltages (as in ``independent``)
@@ -328,22 +328,19 @@ class ZoneAgent:
             self._publish_decision(rounds=1, mismatch=0.0)
             return
         self.st.mine = self.zm.shared_values()
-        payload = {
-            "vm": {b: v for b, (v, _) in self.st.mine.items()},
-            "va": {b: a for b, (_, a) in self.st.mine.items()},
-            "steps": {b.bus: int(n) for b, n in zip(self.zm.banks, steps, strict=True)},
-            "phase": str(self.st.phase),
-            "residual": self.st.residual if np.isfinite(self.st.residual) else 1e9,
-            "stable": self.st.stable,
-        }
+        extra: dict = {}
         if self.st.phase == Phase.CURVATURE and self.st.my_curvature is not None:
-            payload["curvature"] = [float(x) for x in self.st.my_curvature.ravel()]
+            extra["curvature"] = [float(x) for x in self.st.my_curvature.ravel()]
         if (self.st.phase == Phase.NEWTON or self._merged_integer_round()) and self.st.my_envelope is not None:
             e, g, value = self.st.my_envelope
-            payload.update(curvature=[float(x) for x in e.ravel()], gradient=[float(x) for x in g],
-                           value=float(value))
+            extra = {"curvature": [float(x) for x in e.ravel()], "gradient": [float(x) for x in g],
+                     "value": float(value)}
+        body = BoundaryBody(
+            vm={b: v for b, (v, _) in self.st.mine.items()}, va={b: a for b, (_, a) in self.st.mine.items()},
+            steps={b.bus: int(n) for b, n in zip(self.zm.banks, steps, strict=True)}, phase=str(self.st.phase),
+            residual=self.st.residual if np.isfinite(self.st.residual) else 1e9, stable=self.st.stable, **extra)
         self.st.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.st.deadline)
-        self.link.offer_boundary(self.step, self.round, payload)
+        self.link.offer_boundary(self.step, self.round, body)
 
     def _merged_integer_round(self) -> bool:
         """This integer round is also the first Newton round of its pass (:attr:`AgentSettings.integer_envelope`):
@@ -362,7 +359,7 @@ class ZoneAgent:
 
     def _their_curvature(self, msg: Message) -> np.ndarray | None:
         """The sender's curvature matrix, if its message has one of the right size."""
-        flat = msg.payload.get("curvature")
+        flat = msg.body.curvature
         n = 2 * len(self.shared_of.get(msg.sender, ()))
         if not isinstance(flat, list) or len(flat) != n * n:
             return None
@@ -402,16 +399,16 @@ class ZoneAgent:
             banks = self.zm.banks
             for c, (name, steps) in enumerate(zip(self.settings.candidates, mine, strict=True)):
                 config = {z: tuple(sorted((b, int(self.st.inp.prev_steps[pos[b]]) if name == "held" else int(n))
-                                          for b, n in msg.payload["steps"].items()))
+                                          for b, n in msg.body.steps.items()))
                           for z, msg in got.items() if z != self.zone.id}
                 config[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(banks, steps, strict=True)))
                 self.st.candidate_configs[c] = tuple(sorted(config.items()))
         return mine
 
     def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
-        p = msg.payload
+        b: BoundaryBody = msg.body
         n = 2 * len(self.shared_of.get(msg.sender, ()))
-        e, g, value = p.get("curvature"), p.get("gradient"), p.get("value")
+        e, g, value = b.curvature, b.gradient, b.value
         if not (isinstance(e, list) and isinstance(g, list) and len(e) == n * n and len(g) == n
                 and isinstance(value, int | float)):
             return None
@@ -459,7 +456,8 @@ class ZoneAgent:
 
     def _end_round(self, got: dict[int, Message]) -> None:
         def values(msg: Message) -> dict[int, tuple[float, float]]:
-            return {b: (msg.payload["vm"][b], msg.payload["va"][b]) for b in msg.payload["vm"]}
+            body: BoundaryBody = msg.body
+            return {b: (body.vm[b], body.va[b]) for b in body.vm}
 
         for z, msg in got.items():
             self.st.last_values[z] = values(msg)
@@ -486,7 +484,7 @@ class ZoneAgent:
             logger.debug(f"[zone agents] step {self.step} round {self.round} {self.st.phase}: spread V {pv:.2e} pu, "
                   f"theta {pa:.2e} rad, rho {self.st.cons.rho:.0e}, dual {self.st.dual_residual:.2e}")
         if self.round == 1:  # the same messages in every zone
-            self.st.admm_step = any(msg.payload["phase"] == Phase.RELAX for msg in got.values())
+            self.st.admm_step = any(msg.body.phase == Phase.RELAX for msg in got.values())
         if self.round == 1 and self.st.phase == Phase.NEWTON and self.st.admm_step:
             # a zone with a cold model (restarted, rebuilt) relaxes with ADMM: so does every zone
             self.st.phase, self.st.phase_round = Phase.RELAX, 0
@@ -549,7 +547,7 @@ class ZoneAgent:
         pv, pa = self.st.spread_now
         heard = [msg for z, msg in got.items() if z not in self.st.silent]
         everyone_done = len(heard) == len(self.zone_ids) - len(self.st.silent) and all(
-            msg.payload["stable"] >= 2 for msg in heard)
+            msg.body.stable >= 2 for msg in heard)
         if everyone_done and pv <= s.tol_vm_pu and pa <= s.tol_va_rad:
             self._publish_decision(rounds=self.round, mismatch=mismatch)
             return True
@@ -608,7 +606,7 @@ class ZoneAgent:
         """Every zone's bank steps of this round (None if a zone's message is missing)."""
         if set(got) | {self.zone.id} != set(self.zone_ids):
             return None
-        steps = {z: tuple(sorted(msg.payload["steps"].items())) for z, msg in got.items()}
+        steps = {z: tuple(sorted(msg.body.steps.items())) for z, msg in got.items()}
         steps[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(self.zm.banks,
                                                                              self.st.frozen, strict=True)))
         return tuple(sorted(steps.items()))
@@ -698,14 +696,12 @@ class ZoneAgent:
             status, obj = str(d.status), float(d.objective if d.objective is not None else float("nan"))
             if late and status == "optimal":
                 status = "interrupted"
-        payload = {
-            "bank_steps": steps, "svc_mvar": svc, "svc_setpoint_pu": setp, "p_free_mw": pfree, "vm": vm,
-            "status": status, "objective": obj, "rounds": rounds,
-            "mismatch": mismatch if np.isfinite(mismatch) else 1e9,
-            "seconds": self.clock() - self.st.t0, "degraded": int(late or bool(self.st.silent)),
-            "silent": {z: 1 for z in sorted(self.st.silent)}, "settings": self.digest, "stop": str(stop),
-        }
-        self.link.offer_decision(self.step, self.round, payload, self.settings.decision_repeats)
+        body = DecisionBody(
+            bank_steps=steps, svc_mvar=svc, svc_setpoint_pu=setp, p_free_mw=pfree, vm=vm, status=status,
+            objective=obj, rounds=rounds, mismatch=mismatch if np.isfinite(mismatch) else 1e9,
+            seconds=self.clock() - self.st.t0, degraded=int(late or bool(self.st.silent)),
+            silent={z: 1 for z in sorted(self.st.silent)}, settings=self.digest, stop=str(stop))
+        self.link.offer_decision(self.step, self.round, body, self.settings.decision_repeats)
         self.decisions_sent += 1
 
 

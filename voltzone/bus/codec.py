@@ -2,27 +2,12 @@
 
 Every message carries ``v`` (format version), ``kind``, ``run`` (run id), ``step``,
 ``round``, ``sender`` (zone id, or -1 for the orchestrator), ``seq`` (the sender's
-application sequence number) and a ``payload`` map whose fields depend on the kind:
+application sequence number) and a ``payload`` map whose fields depend on the kind.
 
-Payload fields by kind:
-
-* ``step``: ``p_mw``, ``q_mvar`` (per bus), ``prev_steps`` (per bank), ``prev_svc_mvar``,
-  ``boundary_vm``, ``boundary_va`` (measured voltages, per bus id), ``deadline_s`` (the step's
-  deadline, s), ``out_branches`` (ids of tripped branches), ``solver_time_limit_s`` ({zone: s},
-  overrides of the solver time limit), ``settings`` (the run's :class:`voltzone.settings.Settings`
-  as JSON text: every agent solves with exactly these).
-* ``boundary``: ``vm``, ``va`` (this zone's values of the shared buses), ``steps`` (its bank
-  steps), ``residual`` (its consensus residual after the previous round), ``stable`` (rounds its
-  steps have not changed); optional ``curvature`` (row-major Hessian of the zone's value function
-  in its shared V then theta, sent once per step before the integer round, and in the Newton
-  rounds the Hessian of its optimal value in the targets), ``gradient`` and ``value`` (that
-  optimal value's gradient and value, Newton rounds).
-* ``decision``: ``bank_steps``, ``svc_mvar``, ``svc_setpoint_pu``, ``p_free_mw``, ``vm``
-  ({bus: value}), ``status``, ``objective``, ``rounds``, ``mismatch``, ``seconds``, ``degraded``
-  (1 if late or a neighbour was silent), ``silent`` ({zone: 1} of the zones not heard from),
-  ``settings`` (the digest of the settings the decision was made with), ``stop`` (why the zone
-  stopped: a :class:`voltzone.control.status.StopReason`).
-* ``heartbeat`` (the round counter is in the header), ``stop``: empty.
+The payload of each kind is one frozen record (:data:`BODIES`: :class:`StepBody`,
+:class:`BoundaryBody`, :class:`DecisionBody`, :class:`HeartbeatBody`, :class:`StopBody`); senders
+build the record (:meth:`Message.of`), the codec checks a received payload against the record's
+fields and their types, and receivers read :attr:`Message.body`.
 
 On the wire a record is its msgpack bytes followed by their CRC-32, so a corrupted message is
 rejected before it is unpacked.  Numbers inside lists and maps must be finite.  Malformed input
@@ -34,7 +19,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 import msgpack
@@ -44,20 +29,109 @@ KINDS = ("step", "boundary", "decision", "heartbeat", "stop")
 REJECTED: Counter[str] = Counter()
 """reason -> count of rejected messages in this process"""
 
-_PAYLOAD_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "step": {"p_mw": list, "q_mvar": list, "prev_steps": list, "prev_svc_mvar": list, "boundary_vm": dict,
-             "boundary_va": dict, "deadline_s": (int, float), "out_branches": list, "solver_time_limit_s": dict,
-             "settings": str},
-    "boundary": {"vm": dict, "va": dict, "steps": dict, "residual": (int, float), "stable": int},
-    "decision": {"bank_steps": dict, "svc_mvar": dict, "svc_setpoint_pu": dict, "p_free_mw": dict, "vm": dict,
-                 "status": str, "objective": (int, float), "rounds": int, "mismatch": (int, float),
-                 "seconds": (int, float), "degraded": int, "silent": dict, "settings": str,
-                 "stop": str},
-    "heartbeat": {},
-    "stop": {},
-}
-_OPTIONAL_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "boundary": {"curvature": list, "gradient": list, "value": (int, float)}}
+@dataclass(frozen=True)
+class StepBody:
+    """The orchestrator's start of a step: what every zone needs to decide it."""
+
+    p_mw: list
+    """scheduled real injection per bus (MW, network bus order)"""
+    q_mvar: list
+    prev_steps: list
+    """every bank's steps before this step (device set order)"""
+    prev_svc_mvar: list
+    boundary_vm: dict
+    """measured V per bus id (pu): where boundaries are held (``independent``) or start (``exchange``)"""
+    boundary_va: dict
+    """measured theta per bus id (rad)"""
+    deadline_s: float
+    out_branches: list
+    """ids of tripped branches"""
+    solver_time_limit_s: dict
+    """{zone: s} solver time limits of this step"""
+    settings: str
+    """the run's :class:`voltzone.settings.Settings` as JSON text"""
+
+
+@dataclass(frozen=True)
+class BoundaryBody:
+    """A zone's message of a round: its copies of the shared buses and what the phase needs."""
+
+    vm: dict
+    """V (pu) per shared bus id"""
+    va: dict
+    """theta (rad) per shared bus id"""
+    steps: dict
+    """the zone's bank steps, per bank bus id"""
+    phase: str
+    """the :class:`~voltzone.agents.zone_agent.Phase` of the round"""
+    residual: float
+    stable: int
+    """rounds its steps have not changed"""
+    curvature: list | None = None
+    """row-major Hessian of its value (curvature round) or of its envelope in the targets (Newton)"""
+    gradient: list | None = None
+    value: float | None = None
+
+
+@dataclass(frozen=True)
+class DecisionBody:
+    """A zone's decision of the step."""
+
+    bank_steps: dict
+    svc_mvar: dict
+    svc_setpoint_pu: dict
+    p_free_mw: dict
+    vm: dict
+    """V (pu) the zone's model predicts at its own buses"""
+    status: str
+    objective: float
+    rounds: int
+    mismatch: float
+    seconds: float
+    degraded: int
+    """1 if late or a neighbour was silent"""
+    silent: dict
+    """{zone: 1} of the zones not heard from"""
+    settings: str
+    """the digest of the settings the decision was made with"""
+    stop: str
+    """why the zone stopped (a :class:`~voltzone.control.status.StopReason`)"""
+
+
+@dataclass(frozen=True)
+class HeartbeatBody:
+    """A zone is alive (its step and round are in the header)."""
+
+
+@dataclass(frozen=True)
+class StopBody:
+    """The orchestrator ends the run: every agent leaves."""
+
+
+BODIES: dict[str, type] = {"step": StepBody, "boundary": BoundaryBody, "decision": DecisionBody,
+                           "heartbeat": HeartbeatBody, "stop": StopBody}
+"""the one record of each message kind: the codec validates a payload against its fields"""
+
+_WIRE = {"list": list, "dict": dict, "float": (int, float), "int": int, "str": str}
+
+
+def _field_types(body: type) -> tuple[dict, dict]:
+    """(required, optional) payload fields of a record and the types they take on the wire."""
+    required, optional = {}, {}
+    for f in fields(body):
+        kind = _WIRE[str(f.type).split(" |")[0]]
+        (required if f.default is MISSING else optional)[f.name] = kind
+    return required, optional
+
+
+_PAYLOAD_FIELDS = {kind: _field_types(body)[0] for kind, body in BODIES.items()}
+_OPTIONAL_FIELDS = {kind: _field_types(body)[1] for kind, body in BODIES.items()}
+
+
+def payload_of(body: object) -> dict[str, Any]:
+    """A record as the payload map of its message (optional fields left out where None)."""
+    return {f.name: getattr(body, f.name) for f in fields(body)
+            if not (f.default is not MISSING and getattr(body, f.name) is None)}
 
 
 class DecodeError(ValueError):
@@ -74,6 +148,17 @@ class Message:
     seq: int
     payload: dict[str, Any] = field(default_factory=dict)
     v: int = VERSION
+
+    @classmethod
+    def of(cls, run: str, step: int, rnd: int, sender: int, seq: int, body: object) -> Message:
+        """A message carrying ``body`` (its kind from the record's type)."""
+        kind = next(k for k, t in BODIES.items() if type(body) is t)
+        return cls(kind, run, step, rnd, sender, seq, payload_of(body))
+
+    @property
+    def body(self):
+        """The payload as its kind's record (:data:`BODIES`); decoded messages were checked against it."""
+        return BODIES[self.kind](**self.payload)
 
 
 def seal(body: bytes) -> bytes:

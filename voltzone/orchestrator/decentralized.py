@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from voltzone.agents.zone_agent import ZoneAgent, drive
-from voltzone.bus.codec import Message, encode
+from voltzone.bus.codec import DecisionBody, Message, StepBody, StopBody, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.controllers import Decision, RuleController, StepInput
@@ -93,16 +93,15 @@ class DecentralizedController:
         zone = set(self.zoning.zones[m.sender].buses)
         banks = {b.bus: b for b in self.devices.banks if b.bus in zone}
         svcs = {s.bus: s for s in self.devices.svcs if s.bus in zone}
-        p = m.payload
-        if p["settings"] != self.digest:  # made with other settings than this run's
+        d: DecisionBody = m.body
+        if d.settings != self.digest:  # made with other settings than this run's
             self.guard.refuse("settings")
             return False
-        ok = (set(p["bank_steps"]) == set(banks) and set(p["svc_mvar"]) <= set(svcs)
+        ok = (set(d.bank_steps) == set(banks) and set(d.svc_mvar) <= set(svcs)
               and all(isinstance(n, int) and banks[b].min_steps <= n <= banks[b].max_steps
-                      for b, n in p["bank_steps"].items())
-              and all(svcs[b].min_mvar - 1e-3 <= q <= svcs[b].max_mvar + 1e-3 for b, q in p["svc_mvar"].items())
-              and set(p["p_free_mw"]) <= zone and set(p["svc_setpoint_pu"]) <= set(svcs)
-              and p["stop"] in _STOPS)
+                      for b, n in d.bank_steps.items())
+              and all(svcs[b].min_mvar - 1e-3 <= q <= svcs[b].max_mvar + 1e-3 for b, q in d.svc_mvar.items())
+              and set(d.p_free_mw) <= zone and set(d.svc_setpoint_pu) <= set(svcs) and d.stop in _STOPS)
         if not ok:
             self.guard.refuse("content")
         return ok
@@ -126,14 +125,13 @@ class DecentralizedController:
         vm, va = measured if measured is not None else (np.ones(self.net.n_bus), np.zeros(self.net.n_bus))
         ids = self.net.bus_ids
         self.seq += 1
-        msg = Message("step", self.run, inp.step, 0, ORCHESTRATOR, self.seq, {
-            "p_mw": [float(x) for x in inp.p_mw], "q_mvar": [float(x) for x in inp.q_mvar],
-            "prev_steps": [int(x) for x in inp.prev_steps], "prev_svc_mvar": [float(x) for x in inp.prev_svc_mvar],
-            "boundary_vm": {int(b): float(v) for b, v in zip(ids, vm, strict=True)},
-            "boundary_va": {int(b): float(a) for b, a in zip(ids, va, strict=True)},
-            "deadline_s": self.failsafe.step_deadline_s, "out_branches": list(self.outages),
-            "solver_time_limit_s": self._limits(inp.step), "settings": self._settings_text,
-        })
+        msg = Message.of(self.run, inp.step, 0, ORCHESTRATOR, self.seq, StepBody(
+            p_mw=[float(x) for x in inp.p_mw], q_mvar=[float(x) for x in inp.q_mvar],
+            prev_steps=[int(x) for x in inp.prev_steps], prev_svc_mvar=[float(x) for x in inp.prev_svc_mvar],
+            boundary_vm={int(b): float(v) for b, v in zip(ids, vm, strict=True)},
+            boundary_va={int(b): float(a) for b, a in zip(ids, va, strict=True)},
+            deadline_s=self.failsafe.step_deadline_s, out_branches=list(self.outages),
+            solver_time_limit_s=self._limits(inp.step), settings=self._settings_text))
         self.transport.publish(key(self.run, "step"), encode(msg))
         got: dict[int, Message] = {}
         boundary_msgs = 0
@@ -188,22 +186,22 @@ class DecentralizedController:
         silent: set[int] = set()
         objectives = []
         for m in got.values():
-            p = m.payload
-            objectives.append(float(p["objective"]))
-            for b, n in p["bank_steps"].items():
+            d: DecisionBody = m.body
+            objectives.append(float(d.objective))
+            for b, n in d.bank_steps.items():
                 steps[bank_pos[b]] = n
-            for b, q in p["svc_mvar"].items():
+            for b, q in d.svc_mvar.items():
                 svc[svc_pos[b]] = q
-            for b, v in p["svc_setpoint_pu"].items():
+            for b, v in d.svc_setpoint_pu.items():
                 setp[svc_pos[b]] = v
-            p_free.update(p["p_free_mw"])
-            vm.update(p["vm"])
-            statuses.append(p["status"])
-            rounds = max(rounds, p["rounds"])
-            mismatch = max(mismatch, p["mismatch"])
-            degraded |= bool(p["degraded"])
-            silent |= set(p["silent"])
-            stops.append(StopReason(p["stop"]))
+            p_free.update(d.p_free_mw)
+            vm.update(d.vm)
+            statuses.append(d.status)
+            rounds = max(rounds, d.rounds)
+            mismatch = max(mismatch, d.mismatch)
+            degraded |= bool(d.degraded)
+            silent |= set(d.silent)
+            stops.append(StopReason(d.stop))
         missing = sorted({z.id for z in self.zoning.zones} - set(got))
         if missing:  # fail-safe: the local rule controller takes over the silent zones' banks
             degraded = True
@@ -328,8 +326,8 @@ class DecentralizedController:
             return
         self.closed = True
         self.seq += 1
-        self.transport.publish(key(self.run, "step"), encode(Message("stop", self.run, -1, 0, ORCHESTRATOR, self.seq,
-                                                                     {})))
+        self.transport.publish(key(self.run, "step"), encode(Message.of(self.run, -1, 0, ORCHESTRATOR, self.seq,
+                                                                        StopBody())))
         for agent in self.agents or ():
             agent.stop()
         self.sub_dec.close()
