@@ -31,14 +31,14 @@ def main() -> None:
                           stability_limit=prep.stability_limit)
     print(f"model build {c.build_seconds:.1f} s ({prep.case.network.n_bus} buses, {len(prep.devices.banks)} banks, "
           f"{len(prep.devices.svcs)} SVCs)")
-    original = B._NlSession.__init__
+    original = B.NlSession.__init__
 
     def timed(self, model) -> None:
         t = time.perf_counter()
         original(self, model)
         print(f"NL export + casadi build {time.perf_counter() - t:.1f} s", flush=True)
 
-    B._NlSession.__init__ = timed
+    B.NlSession.__init__ = timed
     prev, prev_svc = prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs))
     for k in range(args.steps):
         p, q = prep.injections[min(args.hour + k, len(prep.injections) - 1)]

@@ -156,7 +156,7 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
     without the skips: the same decisions in fewer rounds."""
     import numpy as np
 
-    from voltzone.agents.zone_agent import ZoneAgent
+    from voltzone.agents.candidates import CandidateSearch
 
     prep, zoning = setup
     net = prep.case.network
@@ -166,7 +166,7 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
             return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
 
     skipping = run()
-    monkeypatch.setattr(ZoneAgent, "_agreed_before", lambda self, config: False)
+    monkeypatch.setattr(CandidateSearch, "agreed_before", lambda self, config: False)
     running = run()
     for a, b in zip(skipping, running, strict=True):
         assert a.bank_steps == b.bank_steps
@@ -183,7 +183,7 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
     test: fewer rounds, and no candidate the longer search finds is cheaper by more than the gap."""
     from dataclasses import replace
 
-    from voltzone.agents.zone_agent import ZoneAgent
+    from voltzone.agents.candidates import CandidateSearch
     from voltzone.orchestrator.compare import zoning_of
 
     prep = prepare(RunConfig(case="case30", profile="heavy", progress=False))
@@ -191,10 +191,10 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
     net = prep.case.network
     zoning = zoning_of(prep, 2, 0.6)
     fired = []
-    within = ZoneAgent._within_gap
+    within = CandidateSearch.within_gap
 
-    def spy(self):
-        out = within(self)
+    def spy(self, options):
+        out = within(self, options)
         fired.append(out)
         return out
 
@@ -202,10 +202,10 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
         with decentralized(prep, zoning) as ctrl:
             return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
 
-    monkeypatch.setattr(ZoneAgent, "_within_gap", spy)
+    monkeypatch.setattr(CandidateSearch, "within_gap", spy)
     short = run()
     assert any(fired)
-    monkeypatch.setattr(ZoneAgent, "_within_gap", lambda self: False)
+    monkeypatch.setattr(CandidateSearch, "within_gap", lambda self, options: False)
     long = run()
     assert short[0].extra["rounds"] == long[0].extra["rounds"]  # the cold step has no relaxed value
     for a, b in zip(short[1:], long[1:], strict=True):

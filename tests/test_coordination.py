@@ -22,8 +22,9 @@ from voltzone.agents.coordination import (
 )
 from voltzone.agents.zone_model import region, shared_buses
 from voltzone.control import formulation as F
-from voltzone.control.backends import solve, value_curvature
+from voltzone.control.backends import solve
 from voltzone.control.controllers import OptimalController
+from voltzone.control.envelope import value_curvature
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.zones.model import make_zones
@@ -135,13 +136,13 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
 def test_warm_started_ipopt_reaches_the_cold_solution_on_moved_targets(heavy) -> None:
     """A warm start (the last solve's multipliers, a tiny barrier) must land on the same optimum as
     Ipopt's default start, solve after solve, as the targets move the way consensus rounds move them."""
-    from voltzone.control.backends import _session
+    from voltzone.control.backends import session
 
     prep, zoning = heavy
     m, state = _zone_model(prep, zoning, 1)
     load_consensus(m, state)
     assert solve(m, prep.options, 60.0, "ipopt").has_solution
-    sess, _ = _session(m)
+    sess, _ = session(m)
     assert sess.multipliers is not None
     targets, copies = target_variables(m), shared_variables(m)
     rng = np.random.default_rng(5)
@@ -329,3 +330,26 @@ def test_newton_rounds_settle_at_the_minimum_of_quadratic_zones_within_the_trust
     assert rounds.targets[7] == pytest.approx((1.75, 1.0 / 15.0), abs=1e-6)
     assert radii[0] == c.newton_max_step and max(radii) == c.newton_max_radius
     assert all(b <= 2 * a for a, b in zip(radii, radii[1:], strict=False))  # doubling at most
+
+
+def test_the_candidate_search_skips_what_was_agreed_and_keeps_the_cheapest() -> None:
+    """The bookkeeping every zone runs alike, with no messages: a fixed candidate whose steps were
+    agreed already takes no round, the cheapest agreed candidate wins, and one within the gap of the
+    relaxed value ends the search."""
+    from voltzone.agents.candidates import Candidate, CandidateSearch
+    from voltzone.control.options import SolverOptions
+
+    held, rounded = ((0, ((3, 1),)), (1, ((7, 0),))), ((0, ((3, 2),)), (1, ((7, 0),)))
+    search = CandidateSearch(integer_left=2, fixed=[np.array([1]), np.array([2])], configs=[held, rounded])
+    search.agreed(5.0, "pass 1", 1e-5, rounded)  # an integer pass found the rounded steps
+    assert search.next_fixed().tolist() == [1] and search.kind == Candidate.FIXED
+    assert search.next_fixed() is None  # "rounded" was agreed already
+    search.agreed(4.0, "held", 2e-5, held)
+    assert search.best() == ("held", 2e-5) and search.cheapest() == 4.0
+    opts = SolverOptions(absolute_gap=0.1)
+    search.relaxed_value = 3.8
+    assert not search.within_gap(opts)
+    search.relaxed_value = 3.95
+    assert search.within_gap(opts)
+    search.end()
+    assert search.integer_left == 0 and search.next_fixed() is None

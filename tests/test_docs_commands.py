@@ -130,7 +130,7 @@ def test_the_readme_api_example_runs_as_written(tmp_path, monkeypatch, capsys):
     assert set(result.results) == {"centralized", "exchange"}
     assert all(len(m.records) == 2 for m in result.results.values())
     # the agents of the with block were stopped when it ended
-    assert all(a._beating.is_set() for a in scope["ctrl"].agents)
+    assert all(a.link.closed for a in scope["ctrl"].agents)
 
 
 @pytest.mark.timeout(300)

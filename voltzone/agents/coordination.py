@@ -38,7 +38,7 @@ class Coordination:
     stall_rounds: int = 20
     """rounds over which the primal residual must shrink by 10 %, or rho doubles"""
     curvature_rho: float = 1e6
-    """penalty of the solves that measure a zone's curvature (voltzone.control.backends.value_curvature)"""
+    """penalty of the solves that measure a zone's curvature (voltzone.control.envelope.value_curvature)"""
     curvature_floor: float = 1.0
     """smallest eigenvalue kept in the integer round's penalty"""
     newton_rho: float = 1e6
@@ -255,7 +255,7 @@ class NewtonModel:
     buses, built once a round from the same messages in every zone (so all get the same numbers).
 
     Zone j's optimal value as a function of the targets of its copies, V_j(z), has gradient g_j and
-    Hessian E_j (:func:`voltzone.control.backends.envelope`; order: V of ``shared_of[j]``, then
+    Hessian E_j (:func:`voltzone.control.envelope.envelope`; order: V of ``shared_of[j]``, then
     theta).  The model of sum_j V_j has gradient g = sum_j P_j' g_j and Hessian K = sum_j P_j' E_j P_j,
     P_j picking zone j's copies out of z.
     """

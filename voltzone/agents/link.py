@@ -69,6 +69,11 @@ class AgentLink:
         for sub in (self.steps, self.boundaries, self.heartbeats, self.alive):
             sub.close()
 
+    @property
+    def closed(self) -> bool:
+        """:meth:`stop` was called: the heartbeat thread has ended and the subscriptions are closed."""
+        return self._stopping.is_set()
+
     def send(self, body: object, step: int, rnd: int) -> None:
         """Publish one message of this zone (its kind from the record ``body``) on its key of that kind."""
         with self._lock:

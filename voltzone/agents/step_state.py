@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from voltzone.agents.candidates import CandidateSearch
 from voltzone.agents.coordination import ConsensusState, NewtonRounds
 from voltzone.control.controllers import StepInput
 
@@ -31,10 +32,8 @@ class StepState:
     """per zone, its latest values of its shared buses (the measured state until heard from)"""
     phase: str
     """the :class:`~voltzone.agents.zone_agent.Phase` of the current round"""
-    integer_left: int
-    """integer passes still to run"""
-    kind: str
-    """what the current Newton rounds agree (a :class:`~voltzone.agents.zone_agent.Candidate`)"""
+    search: CandidateSearch
+    """the candidates agreed so far and those still to try"""
     cons: ConsensusState | None = None
     """targets, multipliers and penalty of the consensus (``exchange``)"""
     silent: set[int] = field(default_factory=set)
@@ -56,15 +55,6 @@ class StepState:
     my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
     newton: NewtonRounds | None = None
     """the Newton rounds under way (their targets, trust region and damping)"""
-    passes: list[tuple[float, object, float]] = field(default_factory=list)
-    """(summed objective, decision, spread) per agreed candidate"""
-    fixed_candidates: list[np.ndarray] = field(default_factory=list)
-    relaxed_value: float = float("-inf")
-    """summed value of the agreed relaxed problem (Newton rounds only)"""
-    candidate_configs: list[tuple | None] = field(default_factory=list)
-    """every zone's steps of each fixed candidate"""
-    evaluated: list[tuple] = field(default_factory=list)
-    """every zone's steps of each agreed candidate"""
     q_integer: np.ndarray | None = None
     """the integer round's penalty matrix from the neighbours' curvature"""
     admm_step: bool = False

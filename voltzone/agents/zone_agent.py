@@ -31,6 +31,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from voltzone.agents.candidates import Candidate, CandidateSearch
 from voltzone.agents.coordination import (
     NewtonRounds,
     combined_curvature,
@@ -42,9 +43,9 @@ from voltzone.agents.step_state import StepState
 from voltzone.agents.zone_model import ZoneModel
 from voltzone.bus.codec import BoundaryBody, DecisionBody, Message, StepBody
 from voltzone.bus.transport import Transport
-from voltzone.control.backends import unsmoothed
 from voltzone.control.controllers import StepInput
 from voltzone.control.devices import DeviceSet
+from voltzone.control.envelope import unsmoothed
 from voltzone.control.status import StopReason
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
@@ -66,15 +67,6 @@ class Phase(StrEnum):
     """steps frozen: Newton rounds on common targets of the shared voltages"""
     POLISH = "polish"
     """steps frozen: ADMM rounds (``polish="admm"``)"""
-
-
-class Candidate(StrEnum):
-    """What the current Newton rounds agree."""
-
-    PASS = "pass"
-    """the steps an integer pass decided"""
-    FIXED = "fixed"
-    """a fixed candidate: every zone's previous steps held, or the relaxed steps rounded"""
 
 
 class ZoneAgent:
@@ -257,8 +249,7 @@ class ZoneAgent:
         self.st = StepState(
             inp=inp, t0=t0, deadline=deadline, time_limit=time_limit,
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in self.shared_of.items()},
-            phase=Phase.RELAX if exchange else Phase.INTEGER, integer_left=self.settings.integer_passes,
-            kind=Candidate.PASS)
+            phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(self.settings.integer_passes))
         cold = self.zm.begin(inp, vm, va)
         if exchange:
             self.st.cons = self.zm.consensus(vm, va)
@@ -393,7 +384,7 @@ class ZoneAgent:
         mine = [self.controller.candidate_steps(c, self.st.inp.prev_steps) for c in self.settings.candidates]
         # the others' steps of each candidate: "held" their previous ones, "rounded" the relaxed steps
         # they sent this round (what their own candidate is); None if a zone's message is missing
-        self.st.candidate_configs = [None] * len(mine)
+        self.st.search.configs = [None] * len(mine)
         if set(got) | {self.zone.id} == set(self.zone_ids):
             pos = self.devices.bank_position
             banks = self.zm.banks
@@ -402,7 +393,7 @@ class ZoneAgent:
                                           for b, n in msg.body.steps.items()))
                           for z, msg in got.items() if z != self.zone.id}
                 config[self.zone.id] = tuple(sorted((b.bus, int(n)) for b, n in zip(banks, steps, strict=True)))
-                self.st.candidate_configs[c] = tuple(sorted(config.items()))
+                self.st.search.configs[c] = tuple(sorted(config.items()))
         return mine
 
     def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -504,19 +495,19 @@ class ZoneAgent:
         the curvature round (or the integer round) follows."""
         s = self.settings
         if mismatch <= s.relax_tol or self.st.phase_round >= s.relax_limit:
-            self.st.fixed_candidates = self._fixed_candidates(got)
+            self.st.search.fixed = self._fixed_candidates(got)
             self.st.phase = Phase.CURVATURE if s.integer_coupling == "curvature" else Phase.INTEGER
             self.st.phase_round = 0
             if self.st.phase == Phase.INTEGER:
-                self.st.kind, self.st.integer_left = Candidate.PASS, self.st.integer_left - 1
+                self.st.search.kind, self.st.search.integer_left = Candidate.PASS, self.st.search.integer_left - 1
         return False
 
     def _end_curvature(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
         """The neighbours' curvature in: the integer round's penalty matrix."""
         theirs = {z: self._their_curvature(msg) for z, msg in got.items() if z != self.zone.id}
         self.st.q_integer = combined_curvature(self.shared, self.shared_of, theirs, self.st.cons.rho, self.coord)
-        self.st.phase, self.st.phase_round, self.st.kind = Phase.INTEGER, 0, Candidate.PASS
-        self.st.integer_left -= 1
+        self.st.phase, self.st.phase_round, self.st.search.kind = Phase.INTEGER, 0, Candidate.PASS
+        self.st.search.integer_left -= 1
         return False
 
     def _end_integer(self, got: dict[int, Message], states: dict, mismatch: float) -> bool:
@@ -530,10 +521,11 @@ class ZoneAgent:
         self.st.phase = Phase.NEWTON if s.polish == "newton" else Phase.POLISH
         self.st.phase_round = 0
         self.st.frozen = self.st.last_steps
-        if self.st.phase == Phase.NEWTON and self.st.passes and self._agreed_before(self._configuration(got)):
+        search = self.st.search
+        if self.st.phase == Phase.NEWTON and search.passes and search.agreed_before(self._configuration(got)):
             # every zone decided steps agreed already (this round's messages carry them): the passes
             # have settled, with no Newton round to find it out
-            self.st.integer_left = 0
+            self.st.search.integer_left = 0
             return self._next_candidate(got, states, mismatch)
         self._start_newton(states, start)
         if merged:  # this round was also the pass's first Newton round: on with its envelopes
@@ -560,22 +552,23 @@ class ZoneAgent:
         pv, pa = self.st.spread_now
         config = self._configuration(got) if self.st.frozen is not None and self.st.phase_round == 1 else None
         settled = self._newton_round(got, states)
-        repeated = config is not None and config in self.st.evaluated
+        repeated = config is not None and config in self.st.search.evaluated
         # a candidate not agreed within its budget is dropped once another one has been agreed
         # (they are the same rounds in every zone)
-        over = (self.st.frozen is not None and self.st.passes and not settled
+        over = (self.st.frozen is not None and self.st.search.passes and not settled
                 and self.st.phase_round >= s.candidate_rounds)
         # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
         # an integer pass of a step that started with ADMM: the next pass starts from its agreed
         # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
-        hopeless = (self.st.frozen is not None and self.st.passes and not settled
-                    and (self.st.kind == Candidate.FIXED or not self.st.admm_step)
-                    and self.st.newton.expected > self._cheapest() + s.candidate_margin * abs(self._cheapest()))
+        hopeless = (self.st.frozen is not None and self.st.search.passes and not settled
+                    and (self.st.search.kind == Candidate.FIXED or not self.st.admm_step)
+                    and self.st.newton.expected > (cheapest := self.st.search.cheapest())
+                    + s.candidate_margin * abs(cheapest))
         if repeated or over or hopeless:
             # these steps (every zone's) were agreed already: a repeated integer pass means the
             # passes have settled, a repeated fixed candidate adds nothing
-            if self.st.kind == Candidate.PASS:
-                self.st.integer_left = 0
+            if self.st.search.kind == Candidate.PASS:
+                self.st.search.integer_left = 0
             if self._next_candidate(got, states, mismatch):
                 return True
         elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
@@ -590,14 +583,13 @@ class ZoneAgent:
             self.st.newton.restart()
         elif settled:
             if self.st.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
-                self.st.fixed_candidates = self._fixed_candidates(got)
+                self.st.search.fixed = self._fixed_candidates(got)
                 # the bound of the passes: the model's expected minimum, where it has one
                 value = self.st.newton.base[2]
                 expected = self.st.newton.expected
-                self.st.relaxed_value = min(value, expected) if np.isfinite(expected) else value
+                self.st.search.relaxed_value = min(value, expected) if np.isfinite(expected) else value
             else:
-                self.st.passes.append((self.st.newton.base[2], self.st.decision, mismatch))
-                self.st.evaluated.append(self._configuration(got))
+                self.st.search.agreed(self.st.newton.base[2], self.st.decision, mismatch, self._configuration(got))
             if self._next_candidate(got, states, mismatch):
                 return True
         return False
@@ -617,10 +609,11 @@ class ZoneAgent:
 
         A pass agreed within ``options.absolute_gap`` of the agreed relaxed value ends the search, as
         the centralized controller's shortcut: no other steps can be cheaper by more than the gap."""
-        if self._within_gap():
-            self.st.integer_left, self.st.fixed_candidates, self.st.candidate_configs = 0, [], []
-        if self.st.integer_left > 0:
-            self.st.integer_left -= 1
+        search = self.st.search
+        if search.within_gap(self.options):
+            search.end()
+        if search.integer_left > 0:
+            search.integer_left -= 1
             theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
             self.st.q_integer = combined_curvature(
                 self.shared, self.shared_of,
@@ -633,42 +626,27 @@ class ZoneAgent:
             self.st.cons.z_va.update({b: z[b][1] for b in self.shared})
             self.st.cons.lam_vm.update(self.st.newton.lam[0])
             self.st.cons.lam_va.update(self.st.newton.lam[1])
-            self.st.phase, self.st.phase_round, self.st.kind = Phase.INTEGER, 0, Candidate.PASS
+            self.st.phase, self.st.phase_round, self.st.search.kind = Phase.INTEGER, 0, Candidate.PASS
             return False
-        while self.st.fixed_candidates:
-            steps, config = self.st.fixed_candidates.pop(0), self.st.candidate_configs.pop(0)
-            if self._agreed_before(config):
-                continue  # every zone's steps of this candidate were agreed already: not a round more
+        steps = search.next_fixed()  # those agreed already (every zone's steps) take no round
+        if steps is not None:
             self.st.frozen = steps
-            self.st.phase, self.st.phase_round, self.st.kind = Phase.NEWTON, 0, Candidate.FIXED
+            self.st.phase, self.st.phase_round = Phase.NEWTON, 0
             self._start_newton(states)
             return False
-        if self.st.passes:
-            _, self.st.decision, mismatch = min(self.st.passes, key=lambda p: p[0])
+        best = search.best()
+        if best is not None:
+            self.st.decision, mismatch = best
         self._publish_decision(rounds=self.round, mismatch=mismatch)
         return True
-
-    def _within_gap(self) -> bool:
-        """The cheapest agreed pass is within ``options.absolute_gap`` of the agreed relaxed value."""
-        return bool(self.st.passes) and np.isfinite(self.st.relaxed_value) and self.options.within_gap(
-            self._cheapest(), self.st.relaxed_value)
-
-    def _agreed_before(self, config: tuple | None) -> bool:
-        """Every zone's steps ``config`` (None: unknown) were agreed already this step, known before a
-        Newton round: an integer pass that repeats one, or a fixed candidate equal to one, is skipped
-        (the Newton rounds would find it repeated in their first round)."""
-        return config is not None and config in self.st.evaluated
-
-    def _cheapest(self) -> float:
-        """The lowest summed objective of the candidates agreed so far (inf: none)."""
-        return min((p[0] for p in self.st.passes), default=float("inf"))
 
     def _settle(self) -> None:
         """Out of rounds or time: the cheapest candidate agreed so far, else the decision of the round
         with the smallest spread (every zone saw the same sums and spreads, so the zones' decisions
         come from the same candidate or round)."""
-        if self.st.passes:
-            _, self.st.decision, self.st.last_mismatch = min(self.st.passes, key=lambda p: p[0])
+        best = self.st.search.best()
+        if best is not None:
+            self.st.decision, self.st.last_mismatch = best
         elif self.st.most_agreed[1] is not None:
             self.st.decision = self.st.most_agreed[1]
 
@@ -724,4 +702,4 @@ def drive(agents: list[ZoneAgent], until: Callable[[], bool], timeout_s: float =
             time.sleep(0.001)
 
 
-__all__ = ["ZoneAgent", "Phase", "Candidate", "drive"]
+__all__ = ["ZoneAgent", "Phase", "drive"]

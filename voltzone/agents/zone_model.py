@@ -24,9 +24,10 @@ from voltzone.agents.coordination import (
     target_variables,
 )
 from voltzone.control import formulation as F
-from voltzone.control.backends import envelope, prepare_solvers, solve, value_curvature
+from voltzone.control.backends import prepare_solvers, solve
 from voltzone.control.controllers import Decision, OptimalController, StepInput, local_search
 from voltzone.control.devices import DeviceSet
+from voltzone.control.envelope import envelope, prepare_sensitivity, value_curvature
 from voltzone.control.status import Status
 from voltzone.grid.network import Network
 from voltzone.settings import Settings
@@ -80,7 +81,9 @@ class ZoneModel:
             add_consensus_terms(self.model, [idx[b] for b in self.shared],
                                 curvature=agent.integer_coupling == "curvature", rho0=agent.coordination.rho0)
             free_boundary(self.model)
-        prepare_solvers(self.model, settings.solver, warm=exchange, sensitivity=exchange)
+        prepare_solvers(self.model, settings.solver, warm=exchange)
+        if exchange:
+            prepare_sensitivity(self.model)
 
     # ------------------------------------------------------------------ a step
     def begin(self, inp: StepInput, vm: dict[int, float], va: dict[int, float]) -> bool:

@@ -28,8 +28,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pyomo.environ as pyo
-from scipy import sparse
-from scipy.sparse.linalg import splu
 
 from voltzone import interrupts
 from voltzone.control.options import SolverOptions
@@ -50,7 +48,7 @@ WARM_IPOPT = {
 """Ipopt started from the primal-dual point of the model's last solve (its targets moved a little):
 a few iterations a solve instead of a cold barrier start"""
 
-_IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 @dataclass(frozen=True)
 class SolveResult:
@@ -110,7 +108,7 @@ _CBC_DONE = re.compile(r"took \d+ iterations and (\d+) nodes")
 _CBC_BOUND = re.compile(r"best possible (-?[0-9.eE+-]+)")
 
 
-class _NlSession:
+class NlSession:
     """A model exported once through NL and kept as casadi functions; solves only change bounds.
 
     Valid while :func:`~voltzone.control.formulation.weight_key` of the model is unchanged:
@@ -255,18 +253,18 @@ class _NlSession:
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.multipliers[0], lam_g0=self.multipliers[1])
             ret = str(solver.stats().get("return_status", ""))
-            self.warm_fallbacks += ret not in _IPOPT_DONE
-        if ret not in _IPOPT_DONE:
+            self.warm_fallbacks += ret not in IPOPT_DONE
+        if ret not in IPOPT_DONE:
             solver = self.solver("ipopt", opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
             ret = str(solver.stats().get("return_status", ""))
-        if ret in _IPOPT_DONE:
+        if ret in IPOPT_DONE:
             self.multipliers = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
         return out, ret, solver
 
 
-def _session(model: pyo.ConcreteModel) -> tuple[_NlSession, float]:
+def session(model: pyo.ConcreteModel) -> tuple[NlSession, float]:
     """The model's NL session for its current structure (built on first use); seconds spent building."""
     from voltzone.control.formulation import weight_key
 
@@ -275,26 +273,22 @@ def _session(model: pyo.ConcreteModel) -> tuple[_NlSession, float]:
     if key not in cache:
         if len(cache) > 4:
             cache.clear()
-        cache[key] = _NlSession(model)
+        cache[key] = NlSession(model)
         return cache[key], cache[key].build_seconds
     return cache[key], 0.0
 
 
-def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False,
-                    sensitivity: bool = False) -> None:
+def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False) -> None:
     """Build the model's NL session and its Ipopt solvers for both step limits of ``opts`` (the first
-    step's and the others'; with ``warm`` also the warm-start ones), and with ``sensitivity`` the KKT
-    functions of :func:`envelope`, before the first step.  A solver is built per time limit, which
-    costs a first warm step noticeably when left to first use.
+    step's and the others'; with ``warm`` also the warm-start ones) before the first step.  A solver
+    is built per time limit, which costs a first warm step noticeably when left to first use.
     Only for the casadi backends; the model's structure must be final."""
     if opts.solver not in ("bonmin", "ipopt"):
         return
-    sess, _ = _session(model)
+    sess, _ = session(model)
     for limit in sorted({opts.time_limit_s, opts.first_step_time_limit_s}):
         for plugin in ("ipopt", "ipopt-warm") if warm else ("ipopt",):
             sess.solver(plugin, opts, limit)
-    if sensitivity and not hasattr(sess, "kkt"):
-        sess.kkt = _KktParts(sess)
 
 
 def _status(plugin: str, ret: str, feasible: bool) -> Status:
@@ -324,9 +318,9 @@ def _casadi_solve(
     warm: bool = False,
 ) -> SolveResult:
     """Solve through the cached NL session.  ``fixed``: NL position -> value (integer steps held);
-    ``warm``: Ipopt starts from the session's last multipliers (:meth:`_NlSession.ipopt`)."""
+    ``warm``: Ipopt starts from the session's last multipliers (:meth:`NlSession.ipopt`)."""
     t0 = time.perf_counter()
-    sess, build = _session(model)
+    sess, build = session(model)
     lbx, ubx = sess.bounds()
     if fixed:
         pos = np.fromiter(fixed.keys(), dtype=int)
@@ -381,195 +375,6 @@ def _casadi_solve(
         bound = float(bounds[-1]) if bounds else None
     overhead = prep + build + time.perf_counter() - t2
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret, held_grad, held_curv)
-
-
-class _KktParts:
-    """The Hessian of the Lagrangian and the constraint Jacobian of a session as casadi functions of
-    (x, multipliers) that return their structural nonzeros, with the (row, column) of each."""
-
-    def __init__(self, sess: _NlSession) -> None:
-        import casadi
-
-        lam = casadi.SX.sym("lam", sess.g.shape[0])
-        hess = casadi.hessian(sess.f + casadi.dot(lam, sess.g), sess.x)[0]
-        jac = casadi.jacobian(sess.g, sess.x)
-        self.h_row, self.h_col = (np.asarray(a, dtype=int) for a in hess.sparsity().get_triplet())
-        self.j_row, self.j_col = (np.asarray(a, dtype=int) for a in jac.sparsity().get_triplet())
-        self.fun = casadi.Function("kkt_nz", [sess.x, lam],
-                                   [casadi.vertcat(*hess.nonzeros()), casadi.vertcat(*jac.nonzeros())])
-
-    def values(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h, j = self.fun(x, lam)
-        return np.asarray(h).ravel(), np.asarray(j).ravel()
-
-
-def _kkt_solve(parts: _KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tuple[int, int], free: np.ndarray,
-               rows_g: np.ndarray, tpos: list[int], dense_max: int) -> np.ndarray:
-    """Solve [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] = -[H_ft; A_t] (see :func:`envelope`): H the
-    Hessian of the Lagrangian and A the active constraint rows ``rows_g`` (nonzeros ``h_val``, ``j_val``),
-    f the ``free`` variables, t the targets ``tpos``.  Active rows without a free variable constrain
-    nothing that moves and are left out; a tiny regularisation keeps the system regular where active
-    rows repeat each other."""
-    nx, ng = shape
-    reg = 1e-10
-    if nx <= dense_max:
-        hess = np.zeros((nx, nx))
-        hess[parts.h_row, parts.h_col] = h_val
-        jac = np.zeros((ng, nx))
-        jac[parts.j_row, parts.j_col] = j_val
-        act = jac[rows_g]
-        act = act[np.any(act[:, free] != 0.0, axis=1)]
-        nf, na = len(free), len(act)
-        kkt = np.zeros((nf + na, nf + na))
-        kkt[:nf, :nf] = hess[np.ix_(free, free)] + reg * np.eye(nf)
-        kkt[nf:, :nf] = act[:, free]
-        kkt[:nf, nf:] = act[:, free].T
-        kkt[nf:, nf:] = -reg * np.eye(na)
-        return np.linalg.solve(kkt, -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]]))
-    # sparse: the system's triplets picked out of H's and A's by index arithmetic, one sparse LU
-    col = np.full(nx, -1)
-    col[free] = np.arange(len(free))
-    tcol = np.full(nx, -1)
-    tcol[tpos] = np.arange(len(tpos))
-    active = np.zeros(ng, dtype=bool)
-    active[rows_g] = True
-    jr, jc = parts.j_row, parts.j_col
-    in_act = active[jr]
-    moving_rows = np.unique(jr[in_act & (col[jc] >= 0) & (j_val != 0.0)])  # as the dense path: by value
-    row = np.full(ng, -1)
-    row[moving_rows] = np.arange(len(moving_rows))
-    nf, na = len(free), len(moving_rows)
-    hr, hc = col[parts.h_row], col[parts.h_col]
-    hh = (hr >= 0) & (hc >= 0)
-    ja = (row[jr] >= 0) & (col[jc] >= 0)
-    a_r, a_c, a_v = row[jr[ja]] + nf, col[jc[ja]], j_val[ja]
-    diag = np.arange(nf + na)
-    kkt = sparse.csc_array((np.concatenate([h_val[hh], a_v, a_v, np.r_[np.full(nf, reg), np.full(na, -reg)]]),
-                            (np.concatenate([hr[hh], a_r, a_c, diag]), np.concatenate([hc[hh], a_c, a_r, diag]))),
-                           shape=(nf + na, nf + na))
-    rhs = np.zeros((nf + na, len(tpos)))
-    ht = (hr >= 0) & (tcol[parts.h_col] >= 0)
-    np.add.at(rhs, (hr[ht], tcol[parts.h_col][ht]), -h_val[ht])
-    jt = (row[jr] >= 0) & (tcol[jc] >= 0)
-    np.add.at(rhs, (row[jr[jt]] + nf, tcol[jc[jt]]), -j_val[jt])
-    return splu(kkt).solve(rhs)
-
-
-@dataclass(frozen=True)
-class Envelope:
-    """One solve of a model pulled to targets z by rho/2 |copies - z|^2, and its sensitivity."""
-
-    result: SolveResult
-    copies: np.ndarray
-    """s*(z): the copies at the solution"""
-    hessian: np.ndarray
-    """E = rho (I - ds*/dz): the Hessian of the optimal value in z (objective units per unit^2)"""
-
-
-def envelope(
-    model: pyo.ConcreteModel,
-    opts: SolverOptions,
-    time_limit_s: float,
-    held: list[tuple[pyo.Var, float]],
-    targets: list[pyo.Var],
-    copies: list[pyo.Var],
-    rho: float,
-) -> Envelope | None:
-    """Solve a model whose objective pulls its ``copies`` to ``targets`` with rho/2 |copies - targets|^2
-    (continuous, Ipopt) and differentiate the solution in the targets.
-
-    ``held``: (Pyomo variable, value) pairs held for this solve besides the model's own held
-    variables (``rho`` and the targets are held by the model).  The optimal value as a function of
-    the targets z is the Moreau envelope of the value function V(s) of the copies; its gradient is
-    rho (z - s*) and its Hessian E = rho (I - ds*/dz).  ds*/dz comes from the KKT system at the
-    solution with its active set: [H A'; A 0] [dx; dmu] = [0; e_z], H the Hessian of the Lagrangian,
-    A the active constraints and bounds.  On success the solution is loaded into the model.  None
-    if the solve fails or the KKT matrix is singular.
-    """
-
-    t0 = time.perf_counter()
-    sess, build = _session(model)
-    lbx, ubx = sess.bounds()
-    for var, val in held:
-        if id(var) in sess.position:
-            lbx[sess.position[id(var)]] = ubx[sess.position[id(var)]] = val
-    tpos = [sess.position[id(v)] for v in targets]
-    cpos = [sess.position.get(id(v)) for v in copies]
-    t1 = time.perf_counter()
-    out, ret, _ = sess.ipopt(opts, time_limit_s, lbx, ubx, warm=True)
-    seconds = time.perf_counter() - t1
-    if ret not in _IPOPT_DONE:
-        if logger.isEnabledFor(logging.DEBUG):
-            logger.debug(f"[envelope] {ret}")
-        return None
-    x = np.asarray(out["x"]).ravel()
-    lam_g = np.asarray(out["lam_g"]).ravel()
-    if not hasattr(sess, "kkt"):
-        sess.kkt = _KktParts(sess)
-    parts = sess.kkt
-    h_val, j_val = parts.values(x, lam_g)
-    # the active set from the primal slacks: Ipopt's barrier leaves multipliers of ~1e-7 on
-    # constraints far from their bounds, so their size would mark inactive rows as active
-    g = np.asarray(out["g"]).ravel()
-    near = 1e-6
-    rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
-    rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
-    # the held variables and those at an active bound do not move (dx = 0), except the targets (dx = e_z):
-    # the system is solved for the free variables only (:func:`_kkt_solve`)
-    nx = len(x)
-    fixed = np.zeros(nx, dtype=bool)
-    fixed[rows_x] = True
-    free = np.flatnonzero(~fixed)
-    try:
-        with np.errstate(all="raise"):
-            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos, opts.dense_kkt_max)
-        if not np.all(np.isfinite(sol_f)):
-            raise FloatingPointError("non-finite sensitivity")
-    except (np.linalg.LinAlgError, RuntimeError, FloatingPointError) as exc:
-        if logger.isEnabledFor(logging.DEBUG):
-            logger.debug(f"[envelope] KKT: {exc}")
-        return None
-    nf = len(free)
-    n = len(tpos)
-    dx = np.zeros((nx, n))
-    dx[free] = sol_f[:nf]
-    dx[tpos, np.arange(n)] = 1.0
-    ds = np.array([dx[p] if p is not None else np.zeros(n) for p in cpos])
-    for var, val in zip(sess.variables, x, strict=True):
-        var.set_value(float(val), skip_validation=True)
-    s_star = np.array([float(v.value) for v in copies])
-    result = SolveResult(Status.OPTIMAL, float(out["f"]), None, seconds,
-                         build + time.perf_counter() - t0 - seconds, None, "ipopt", ret)
-    return Envelope(result, s_star, rho * (np.eye(n) - ds))
-
-
-def value_curvature(
-    model: pyo.ConcreteModel,
-    opts: SolverOptions,
-    time_limit_s: float,
-    held: list[tuple[pyo.Var, float]],
-    targets: list[pyo.Var],
-    copies: list[pyo.Var],
-    rho: float,
-) -> np.ndarray | None:
-    """Hessian of the value function V(s) of a model's ``copies`` (see :func:`envelope`).
-
-    From the envelope's E by :func:`unsmoothed` (a copy that cannot move gets 99 rho).  The
-    solution is left in the model.  None if :func:`envelope` fails.
-    """
-    env = envelope(model, opts, time_limit_s, held, targets, copies, rho)
-    return None if env is None else unsmoothed(env.hessian, rho)
-
-
-def unsmoothed(e: np.ndarray, rho: float) -> np.ndarray:
-    """The Hessian of a value function from that of its Moreau envelope with penalty ``rho``:
-    E (I - E / rho)^-1, through E's eigenvalues clipped to [0, 0.99 rho]."""
-    w, v = np.linalg.eigh(0.5 * (e + e.T))
-    w = np.clip(w, 0.0, 0.99 * rho)
-    return (v * (w / (1.0 - w / rho))) @ v.T
-
-
-# ---------------------------------------------------------------------------- SCIP (Pyomo scip_direct)
 
 
 def _scip_solve(model: pyo.ConcreteModel, opts: SolverOptions, time_limit_s: float) -> SolveResult:
@@ -636,7 +441,7 @@ def solve(
     if name in ("bonmin", "ipopt"):
         fixed = None
         if fixed_steps is not None:
-            sess, _ = _session(model)
+            sess, _ = session(model)
             held = [k for k in model.K if id(model.n[k]) in sess.position]
             fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in held}
             name = "ipopt"

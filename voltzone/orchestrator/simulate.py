@@ -158,6 +158,33 @@ def record_step(
     )
 
 
+@dataclass(frozen=True)
+class PlantState:
+    """What a step starts from: the devices as the previous step left them in the plant."""
+
+    steps: np.ndarray
+    """every bank's steps"""
+    svc_mvar: np.ndarray
+    """every SVC's output (MVAr), as the plant gave it"""
+    setpoints: np.ndarray | None
+    """the SVCs' voltage set points (pu); None: idle"""
+
+    @classmethod
+    def initial(cls, devices: DeviceSet) -> PlantState:
+        return cls(devices.initial_steps(), np.zeros(len(devices.svcs)), devices.initial_setpoints())
+
+    def step_input(self, k: int, net: Network, devices: DeviceSet, p: np.ndarray, q: np.ndarray) -> StepInput:
+        """Step ``k`` (0-based) with loads ``p``, ``q`` from this state, measured on ``net``."""
+        return StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=self.steps, prev_svc_mvar=self.svc_mvar,
+                         prev_svc_setpoint_pu=self.setpoints, measure=plant_voltmeter(net, devices, p, q))
+
+    @staticmethod
+    def after(decision: Decision, rec: StepRecord, devices: DeviceSet) -> PlantState:
+        """The state a decision leaves (the SVCs' outputs from the plant, or as decided where it failed)."""
+        svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else decision.svc_mvar
+        return PlantState(decision.bank_steps.copy(), svc, decision.svc_setpoint_pu)
+
+
 def simulate(
     net: Network,
     devices: DeviceSet,
@@ -168,22 +195,17 @@ def simulate(
     on_step: Callable[[StepRecord], None] | None = None,
 ) -> list[StepRecord]:
     """Run ``controller`` over the steps; every decision is verified by the plant flow."""
-    prev = devices.initial_steps()
-    prev_svc = np.zeros(len(devices.svcs))
-    prev_set: np.ndarray | None = devices.initial_setpoints()
+    state = PlantState.initial(devices)
     bar = Progress(len(injections), controller.name, progress)
     records = []
     for k, (p, q) in enumerate(injections):
-        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
-                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+        inp = state.step_input(k, net, devices, p, q)
         decision = controller.decide(inp)
         rec = record_step(net, devices, weights, inp, decision)
         records.append(rec)
         if on_step:
             on_step(rec)
-        prev = decision.bank_steps.copy()
-        prev_set = decision.svc_setpoint_pu
-        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else decision.svc_mvar
+        state = PlantState.after(decision, rec, devices)
         bar.update(k + 1, f"{rec.status:<11} {rec.seconds:6.2f} s")
     return records
 
@@ -201,22 +223,17 @@ def side_by_side(
     lead to.  Per-step objectives are then those of one problem (in :func:`simulate` each
     controller's own earlier decisions set its next starting state).  Returns the records of the
     reference, then of each other controller; every decision is verified by the plant flow."""
-    prev = devices.initial_steps()
-    prev_svc = np.zeros(len(devices.svcs))
-    prev_set: np.ndarray | None = devices.initial_setpoints()
+    state = PlantState.initial(devices)
     bar = Progress(len(injections), f"{reference.name} side by side", progress)
     out: list[list[StepRecord]] = [[] for _ in range(1 + len(others))]
     for k, (p, q) in enumerate(injections):
-        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
-                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+        inp = state.step_input(k, net, devices, p, q)
         ref = reference.decide(inp)
         rec = record_step(net, devices, weights, inp, ref)
         out[0].append(rec)
         for records, ctrl in zip(out[1:], others, strict=True):
             records.append(record_step(net, devices, weights, inp, ctrl.decide(inp)))
-        prev = ref.bank_steps.copy()
-        prev_set = ref.svc_setpoint_pu
-        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else ref.svc_mvar
+        state = PlantState.after(ref, rec, devices)
         bar.update(k + 1, f"{rec.status:<11} {rec.seconds:6.2f} s")
     return out
 

@@ -24,13 +24,13 @@ import numpy as np
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
 from voltzone.agents.settings import AgentSettings
 from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
-from voltzone.control.controllers import Decision, OptimalController, StepInput
+from voltzone.control.controllers import Decision, OptimalController
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
 from voltzone.orchestrator.decision_log import DecisionLog
 from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
-from voltzone.orchestrator.simulate import plant_voltmeter, record_step
+from voltzone.orchestrator.simulate import PlantState, record_step
 from voltzone.outputs import atomic_file
 from voltzone.zones.model import zoning_for
 
@@ -162,14 +162,14 @@ def prepare_supervised(cfg: SuperviseConfig) -> Prepared:
                              weights=cfg.weights, progress=False))
 
 
-def _state(log: DecisionLog, prep: Prepared) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[int, ...]]:
-    """Previous steps, SVC outputs, set points and outages after the log's last complete step."""
+def _state(log: DecisionLog, prep: Prepared) -> tuple[PlantState, tuple[int, ...]]:
+    """The plant's device state and the outages after the log's last complete step."""
     if not log.entries:
-        return prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs)), prep.devices.initial_setpoints(), ()
+        return PlantState.initial(prep.devices), ()
     e = log.entries[-1]
     setp = None if e["svc_setpoint_pu"] is None else np.asarray(e["svc_setpoint_pu"], dtype=float)
-    return (np.asarray(e["bank_steps"], dtype=int), np.asarray(e["svc_mvar"], dtype=float), setp,
-            tuple(e["outages"]))
+    state = PlantState(np.asarray(e["bank_steps"], dtype=int), np.asarray(e["svc_mvar"], dtype=float), setp)
+    return state, tuple(e["outages"])
 
 
 def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
@@ -207,32 +207,27 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
             ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints)
-            prev, prev_svc, prev_set, outages = _state(log, prep)
+            state, outages = _state(log, prep)
             ctrl.set_outages(outages)
             for k in range(log.next_step, n):
                 _step_faults(k, faults, ctrl, agents, cuts)
-                p, q = prep.injections[k]
                 net = ctrl.net
-                inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
-                                prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(net, devices, p, q))
+                inp = state.step_input(k, net, devices, *prep.injections[k])
                 t = time.monotonic()
                 decision = ctrl.decide(inp)
                 wall = time.monotonic() - t
                 rec = record_step(net, devices, weights, inp, decision)
                 rec.extra.update(wall_seconds=wall, faults=[f.text for f in faults if f.at(k)],
                                  rejected=ctrl.rejected)
-                svc_now = (np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok
-                           else decision.svc_mvar)
-                log.append({"step": k, "bank_steps": [int(x) for x in decision.bank_steps],
-                            "svc_mvar": [float(x) for x in svc_now],
-                            "svc_setpoint_pu": None if decision.svc_setpoint_pu is None
-                            else [float(x) for x in decision.svc_setpoint_pu],
+                state = PlantState.after(decision, rec, devices)
+                log.append({"step": k, "bank_steps": [int(x) for x in state.steps],
+                            "svc_mvar": [float(x) for x in state.svc_mvar],
+                            "svc_setpoint_pu": None if state.setpoints is None else [float(x) for x in state.setpoints],
                             "outages": list(ctrl.outages), "record": rec.to_json()})
                 if cfg.progress:
                     print(f"step {k + 1}/{n}: {rec.status}, {wall:.1f} s, fallback zones "
                           f"{decision.extra['fallback_zones']}, max violation {rec.max_violation_kv:.3f} kV",
                           flush=True)
-                prev, prev_svc, prev_set = decision.bank_steps.copy(), svc_now, decision.svc_setpoint_pu
                 _after_step(k, faults, ctrl, agents, cuts, cfg)
         finally:
             if ctrl is not None:
@@ -288,7 +283,7 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
     """The centralized yardstick of a line-out: branch ``id`` trips at step ``outages[id]`` (0-based)."""
     net0 = prep.case.network
     devices, weights = prep.devices, prep.weights
-    prev, prev_svc, prev_set = devices.initial_steps(), np.zeros(len(devices.svcs)), devices.initial_setpoints()
+    state = PlantState.initial(devices)
     records, key, ctrl = [], None, None
     for k, (p, q) in enumerate(prep.injections):
         out = tuple(sorted(b for b, s in outages.items() if s <= k))
@@ -298,13 +293,11 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
                 net = net.without_branch(b)
             ctrl = OptimalController(net, devices, weights, prep.options, stability_limit=prep.stability_limit)
             key = out
-        inp = StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=prev, prev_svc_mvar=prev_svc,
-                        prev_svc_setpoint_pu=prev_set, measure=plant_voltmeter(ctrl.net, devices, p, q))
+        inp = state.step_input(k, ctrl.net, devices, p, q)
         d: Decision = ctrl.decide(inp)
         rec = record_step(ctrl.net, devices, weights, inp, d)
         records.append(rec.to_json())
-        prev, prev_set = d.bank_steps.copy(), d.svc_setpoint_pu
-        prev_svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else d.svc_mvar
+        state = PlantState.after(d, rec, devices)
     return records
 
 

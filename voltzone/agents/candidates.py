@@ -1,0 +1,89 @@
+"""The candidates the zones of a step agree one after the other, and which one wins.
+
+Pure bookkeeping, the same in every zone (every zone sees the same summed values): the integer
+passes still to run, the fixed candidates still to try (``held``: every zone keeps its previous
+steps; ``rounded``: the relaxed steps rounded), every candidate agreed so far with its summed
+objective, and the agreed relaxed value that bounds them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from voltzone.control.options import SolverOptions
+
+
+class Candidate(StrEnum):
+    """What the current Newton rounds agree."""
+
+    PASS = "pass"
+    """the steps an integer pass decided"""
+    FIXED = "fixed"
+    """a fixed candidate: every zone's previous steps held, or the relaxed steps rounded"""
+
+
+Config = tuple
+"""every zone's bank steps: ((zone, ((bus, steps), ...)), ...), the same in every zone"""
+
+
+@dataclass
+class CandidateSearch:
+    integer_left: int
+    """integer passes still to run"""
+    kind: Candidate = Candidate.PASS
+    """what the current Newton rounds agree"""
+    passes: list[tuple[float, object, float]] = field(default_factory=list)
+    """(summed objective, decision, spread) of every agreed candidate"""
+    fixed: list[np.ndarray] = field(default_factory=list)
+    """this zone's steps of each fixed candidate still to try"""
+    configs: list[Config | None] = field(default_factory=list)
+    """every zone's steps of each fixed candidate (None: a zone's message was missing)"""
+    evaluated: list[Config | None] = field(default_factory=list)
+    """every zone's steps of each agreed candidate"""
+    relaxed_value: float = float("-inf")
+    """summed value of the agreed relaxed problem (Newton rounds only)"""
+
+    def cheapest(self) -> float:
+        """The lowest summed objective of the candidates agreed so far (inf: none)."""
+        return min((p[0] for p in self.passes), default=float("inf"))
+
+    def within_gap(self, options: SolverOptions) -> bool:
+        """The cheapest agreed candidate is within the absolute gap of the agreed relaxed value: no
+        other steps can be cheaper by more than the gap (the centralized controller's shortcut)."""
+        return bool(self.passes) and np.isfinite(self.relaxed_value) and options.within_gap(
+            self.cheapest(), self.relaxed_value)
+
+    def agreed_before(self, config: Config | None) -> bool:
+        """Every zone's steps ``config`` (None: unknown) were agreed already this step."""
+        return config is not None and config in self.evaluated
+
+    def agreed(self, value: float, decision: object, spread: float, config: Config | None) -> None:
+        """A candidate agreed at summed objective ``value``."""
+        self.passes.append((value, decision, spread))
+        self.evaluated.append(config)
+
+    def best(self) -> tuple[object, float] | None:
+        """(decision, spread) of the cheapest agreed candidate, None if none was agreed."""
+        if not self.passes:
+            return None
+        _, decision, spread = min(self.passes, key=lambda p: p[0])
+        return decision, spread
+
+    def end(self) -> None:
+        """Nothing more to try (the gap test held, or the passes repeat)."""
+        self.integer_left, self.fixed, self.configs = 0, [], []
+
+    def next_fixed(self) -> np.ndarray | None:
+        """This zone's steps of the next fixed candidate not agreed already (None: none is left)."""
+        while self.fixed:
+            steps, config = self.fixed.pop(0), self.configs.pop(0)
+            if not self.agreed_before(config):
+                self.kind = Candidate.FIXED
+                return steps
+        return None
+
+
+__all__ = ["Candidate", "CandidateSearch", "Config"]
