@@ -252,3 +252,40 @@ def test_the_round_savers_cost_no_more_than_the_gap(case118_evening, off: dict) 
         assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
                                                                                           b.grid_objective)
     assert sum(a.extra["rounds"] for a in short[1:]) < sum(b.extra["rounds"] for b in long[1:])
+
+
+def test_the_rounds_of_a_step_driven_by_hand_decide_as_the_agents_do(setup) -> None:
+    """ZoneRounds without agents, threads, transport or clock: each zone's round solved, every zone's
+    message handed to every zone, until all have decided; the same steps as the agents in process."""
+    import numpy as np
+
+    from voltzone.agents.rounds import ZoneRounds
+    from voltzone.agents.zone_model import ZoneModel
+    from voltzone.bus.codec import Message, StepBody
+    from voltzone.control.plant import plant_flow
+
+    prep, zoning = setup
+    net, devices = prep.case.network, prep.devices
+    settings = prep.settings(AgentSettings())
+    p, q = prep.injections[0]
+    prev, prev_svc = devices.initial_steps(), np.zeros(len(devices.svcs))
+    pf = plant_flow(net, p, q, devices, prev, prev_svc, None, devices.initial_setpoints()).pf
+    body = StepBody(p_mw=list(p), q_mvar=list(q), prev_steps=[int(x) for x in prev], prev_svc_mvar=list(prev_svc),
+                    boundary_vm={b.id: float(v) for b, v in zip(net.buses, pf.vm_pu, strict=True)},
+                    boundary_va={b.id: float(a) for b, a in zip(net.buses, pf.va_rad, strict=True)},
+                    deadline_s=900.0, out_branches=[], solver_time_limit_s={}, settings="{}")
+    ids = [z.id for z in zoning.zones]
+    zones = {z.id: ZoneRounds.begin(ZoneModel(net, devices, zoning, z, settings), body, 0, settings.agent,
+                                    settings.solver, z, ids, devices, t0=0.0) for z in zoning.zones}
+    for _ in range(settings.agent.max_rounds):
+        got = {z: Message.of("hand", 0, r.round, z, r.round, r.solve(60.0)) for z, r in zones.items()}
+        for r in zones.values():
+            r.end(got)
+        if all(r.decided is not None for r in zones.values()):
+            break
+    decided = {z: r.decided for z, r in zones.items()}
+    assert len({d.rounds for d in decided.values()}) == 1 and all(d.stop == "converged" for d in decided.values())
+    by_hand = {b: n for r in zones.values() for b, n in r.decision_body(0.0, "-").bank_steps.items()}
+    with decentralized(prep, zoning) as ctrl:
+        agents = simulate(net, devices, prep.weights, ctrl, prep.injections[:1], progress=False)[0]
+    assert by_hand == agents.bank_steps and agents.extra["rounds"] == decided[ids[0]].rounds
