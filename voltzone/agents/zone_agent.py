@@ -61,20 +61,16 @@ class ZoneAgent:
         """Hold ``settings`` (the model is built, or rebuilt, by :meth:`_build`)."""
         self.config = settings
         self.digest = settings.digest()
-        self.settings, self.coord = settings.agent, settings.agent.coordination
-        self.weights, self.options = settings.weights, settings.solver
+        self.settings, self.options = settings.agent, settings.solver
 
     def _build(self, net: Network) -> None:
         """The zone model on ``net`` (rebuilt when a line trips or the settings change)."""
         self.zm = ZoneModel(net, self.devices, self.zoning, self.zone, self.config)
 
-    # the zone model's geometry, read throughout the coordination
-    net = property(lambda self: self.zm.net)
-    model = property(lambda self: self.zm.model)
-    controller = property(lambda self: self.zm.controller)
-    shared = property(lambda self: self.zm.shared)
-    shared_of = property(lambda self: self.zm.shared_of)
-    owned = property(lambda self: self.zm.owned)
+    @property
+    def model(self):
+        """The zone's Pyomo model."""
+        return self.zm.model
 
     @property
     def round(self) -> int:
@@ -113,7 +109,7 @@ class ZoneAgent:
     def _valid_boundary(self, msg: Message) -> bool:
         """The sender's shared buses exactly, in V and theta, with values a voltage can have."""
         b: BoundaryBody = msg.body
-        want = set(self.shared_of.get(msg.sender, ()))
+        want = set(self.zm.shared_of.get(msg.sender, ()))
         if set(b.vm) != want or set(b.va) != want:
             return False
         return all(0.3 <= v <= 2.0 for v in b.vm.values()) and all(abs(a) <= 4.0 for a in b.va.values())
@@ -190,7 +186,8 @@ class ZoneAgent:
         self._settings_text = text
         if settings.digest() != self.digest:
             self._configure(settings)
-            self._build(self.net)
+            self._build(self.zm.net)
+            self.link.timing = (self.settings.heartbeat_s, self.settings.resend_s)
         return True
 
     def _begin(self, msg: Message) -> None:
