@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from voltzone.agents.settings import AgentSettings
+from voltzone.control.backends import sessions
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.decentralized import in_process
 from voltzone.orchestrator.runs import RunConfig, prepare
@@ -142,7 +143,7 @@ def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
         records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert all(r.extra["missing_zones"] == [] for r in records)
     for a in ctrl.agents:
-        limits = {k[1] for sess in a.model.__dict__["_nl_sessions"].values() for k in sess.solvers
+        limits = {k[1] for sess in sessions(a.model).values() for k in sess.solvers
                   if k[0].startswith("ipopt")}
         halvings = {prep.options.time_limit_s / 2**j for j in range(12)}
         # the two prepared limits, and halvings of the configured one

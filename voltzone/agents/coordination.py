@@ -18,6 +18,7 @@ residual stalls.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,6 +128,10 @@ def free_boundary(m: pyo.ConcreteModel) -> None:
         m.va[i].setub(np.pi)
 
 
+_Q_LOADED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""model -> the rho its penalty matrix holds as rho I (None: a curvature matrix)"""
+
+
 def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
     """Targets, multipliers and the penalty rho I of the ADMM rounds."""
     idx = m.grid.bus_index
@@ -139,17 +144,17 @@ def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
     hold(m.rho, state.rho)
     # the matrix penalty rho I (only these two functions hold its entries): a 20-bus boundary has
     # 820 of them, held again every Newton round at the same rho before
-    if hasattr(m, "q_diag") and m.__dict__.get("_q_loaded") != state.rho:
+    if hasattr(m, "q_diag") and _Q_LOADED.get(m) != state.rho:
         for a in m.q_diag:
             hold(m.q_diag[a], state.rho)
         for ab in m.QP:
             hold(m.q_off[ab], 0.0)
-        m.__dict__["_q_loaded"] = state.rho
+        _Q_LOADED[m] = state.rho
 
 
 def load_curvature(m: pyo.ConcreteModel, q: np.ndarray) -> None:
     """Put the matrix ``q`` (symmetric, in the order of :func:`add_consensus_terms`) in the penalty."""
-    m.__dict__["_q_loaded"] = None
+    _Q_LOADED[m] = None
     for a in m.q_diag:
         hold(m.q_diag[a], float(q[a, a]))
     for a, b in m.QP:

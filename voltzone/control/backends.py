@@ -22,6 +22,7 @@ import re
 import sys
 import tempfile
 import time
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -264,11 +265,20 @@ class NlSession:
         return out, ret, solver
 
 
+_SESSIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""model -> {structure key: its NL session}; an entry goes with its model"""
+
+
+def sessions(model: pyo.ConcreteModel) -> dict:
+    """The NL sessions built for ``model`` so far, by structure key."""
+    return _SESSIONS.setdefault(model, {})
+
+
 def session(model: pyo.ConcreteModel) -> tuple[NlSession, float]:
     """The model's NL session for its current structure (built on first use); seconds spent building."""
     from voltzone.control.formulation import weight_key
 
-    cache = model.__dict__.setdefault("_nl_sessions", {})
+    cache = sessions(model)
     key = weight_key(model)
     if key not in cache:
         if len(cache) > 4:
