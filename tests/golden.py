@@ -22,8 +22,9 @@ def folders() -> list[Path]:
     return sorted(p for p in ROOT.iterdir() if (p / "case.json").exists())
 
 
-def run(folder: Path) -> dict:
-    """Run the folder's compare and return its per-method, per-step decisions."""
+def run(folder: Path, reasons: dict | None = None) -> dict:
+    """Run the folder's compare and return its per-method, per-step decisions (and, into ``reasons``,
+    each method's stop reason per step: a failure names them)."""
     from voltzone.orchestrator.cli import main
 
     spec = json.loads((folder / "case.json").read_text())
@@ -33,6 +34,8 @@ def run(folder: Path) -> dict:
         if code != 0:
             raise RuntimeError(f"{folder.name}: voltzone compare exited {code}")
         doc = json.loads((out / "compare.json").read_text())
+    if reasons is not None:
+        reasons.update({m: [s["stop_reason"] for s in res["steps"]] for m, res in doc["methods"].items()})
     return {m: [_decision(s) for s in res["steps"]] for m, res in doc["methods"].items()}
 
 

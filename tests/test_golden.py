@@ -12,9 +12,10 @@ import pytest
 @pytest.mark.parametrize("folder", golden.folders(), ids=lambda f: f.name)
 def test_decisions_match_the_golden_results(folder):
     expected = json.loads((folder / "expected.json").read_text())
-    got = golden.run(folder)
+    reasons: dict = {}
+    got = golden.run(folder, reasons)
     diffs = golden.differences(expected, got, golden.tolerances(folder))
-    assert not diffs, f"{len(diffs)} departures, first: " + "; ".join(diffs[:8])
+    assert not diffs, f"{len(diffs)} departures, first: " + "; ".join(diffs[:8]) + f"; stop reasons: {reasons}"
 
 
 def test_the_comparison_sees_a_changed_bank_and_a_moved_svc():

@@ -266,7 +266,11 @@ class ZoneRounds:
 
     def end(self, got: dict[int, Message]) -> None:
         """Every zone's message of the round in (``got``, this zone's own included where it arrived): the
-        consensus update, the phase's ending, and the next round (or :attr:`decided`)."""
+        consensus update, the phase's ending, and the next round (or :attr:`decided`).  The messages are
+        taken in zone order, not in the order they arrived: sums over them (the neighbours' curvature)
+        come out the same to the last bit in every run, over Zenoh as in process."""
+        got = dict(sorted(got.items()))
+
         def values(msg: Message) -> dict[int, tuple[float, float]]:
             body: BoundaryBody = msg.body
             return {b: (body.vm[b], body.va[b]) for b in body.vm}

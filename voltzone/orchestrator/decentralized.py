@@ -185,7 +185,7 @@ class DecentralizedController:
         statuses, rounds, mismatch, degraded, stops = [], 0, 0.0, False, []
         silent: set[int] = set()
         objectives = []
-        for m in got.values():
+        for _, m in sorted(got.items()):  # zone order: the sums come out the same in every run
             d: DecisionBody = m.body
             objectives.append(float(d.objective))
             for b, n in d.bank_steps.items():
