@@ -47,8 +47,8 @@ class AgentLink:
         self._sent_at = 0.0
         self._stopping = threading.Event()
         self._beater: threading.Thread | None = None
-        self.timing = (0.5, 0.05)
-        """(heartbeat period, resend period), s: read by the heartbeat thread as it goes"""
+        self.timing: tuple[float, float] | None = None
+        """(heartbeat period, resend period), s: set by :meth:`start`, read by the heartbeat thread as it goes"""
 
     def start(self, heartbeat_s: float | None, resend_s: float) -> None:
         """Subscribe, declare the liveliness token, and (``heartbeat_s`` given) start the heartbeat thread."""

@@ -387,6 +387,9 @@ def _casadi_solve(
     return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret, held_grad, held_curv)
 
 
+# ---------------------------------------------------------------------------- SCIP (Pyomo scip_direct)
+
+
 def _scip_solve(model: pyo.ConcreteModel, opts: SolverOptions, time_limit_s: float) -> SolveResult:
     from pyomo.contrib.solver.common.factory import SolverFactory
     from pyomo.contrib.solver.common.results import SolutionStatus, TerminationCondition

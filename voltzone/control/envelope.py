@@ -217,7 +217,5 @@ def unsmoothed(e: np.ndarray, rho: float) -> np.ndarray:
     return (v * (w / (1.0 - w / rho))) @ v.T
 
 
-# ---------------------------------------------------------------------------- SCIP (Pyomo scip_direct)
-
 
 __all__ = ["Envelope", "envelope", "value_curvature", "unsmoothed", "prepare_sensitivity"]
