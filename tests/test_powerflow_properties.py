@@ -93,3 +93,41 @@ def test_island_without_reference_is_a_project_error() -> None:
     )
     with pytest.raises(PowerFlowError, match=r"buses \[3, 4\] form an island"):
         run_pf(net)
+
+
+def _case9_with_shift(deg: float) -> Network:
+    from dataclasses import replace
+
+    from voltzone.grid.cases import load_case
+
+    net = load_case("case9").network  # branch 1 joins the reference bus 1 to bus 4, radially
+    return replace(net, branches=tuple(replace(b, shift_deg=deg) if b.id == 1 else b for b in net.branches))
+
+
+def test_dc_start_solves_a_grid_the_stored_start_cannot() -> None:
+    """An 80 degree phase shifter on the reference bus's only branch: the stored (flat) start diverges,
+    the DC start converges, and the result is the unshifted grid's rotated by -80 degrees (invariant)."""
+    shifted = _case9_with_shift(80.0)
+    with pytest.raises(PowerFlowError):
+        run_pf(shifted, dc_fallback=False)
+    res = run_pf(shifted)
+    base = run_pf(_case9_with_shift(0.0))
+    assert res.start == "dc" and base.start == "stored"
+    assert np.allclose(res.vm_pu, base.vm_pu, atol=1e-8)
+    rotated = base.va_deg - 80.0
+    rotated[0] = base.va_deg[0]
+    assert np.allclose((res.va_deg - rotated + 180) % 360 - 180, 0.0, atol=1e-6)
+    assert abs(res.losses_mw - base.losses_mw) < 1e-6
+
+
+def test_dc_start_angles_are_the_dc_power_flow() -> None:
+    """Two buses, x = 0.1 pu, 0.5 pu drawn at bus 2: theta_2 = -P x = -0.05 rad (by hand)."""
+    from voltzone.grid.powerflow import dc_start
+
+    net = Network(
+        name="two", base_mva=100.0,
+        buses=(Bus(1, "1", 400.0, BusType.REF, vm_pu=1.02), Bus(2, "2", 400.0)),
+        branches=(Branch(1, 1, 2, 0.0, 0.1),), loads=(Load(2, 50.0),),
+    )
+    v = dc_start(net, net.injections_pu(*net.scheduled_mw_mvar()))
+    assert np.allclose(np.angle(v), [0.0, -0.05]) and np.allclose(np.abs(v), [1.02, 1.0])

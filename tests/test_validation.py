@@ -33,7 +33,7 @@ M_CASES = [
     ("\t2\t3\t0.02\t0.10", "\t2\t9\t0.02\t0.10", ":22: mpc.branch(2,2)=9: unknown bus"),
     ("\t2\t1\t150\t40", "\t1\t1\t150\t40", ":9: mpc.bus(2,1)=1: duplicate bus id"),
     ("0.02\t0.10\t0.05", "0\t0\t0.05", ":22: mpc.branch(2,4)=0.0: zero impedance"),
-    ("0.02\t0.10\t0.05", "-0.02\t0.10\t0.05", ":22: mpc.branch(2,3)=-0.02: negative resistance"),
+    ("0.98\t0\t1\t-360", "-0.98\t0\t1\t-360", ":23: mpc.branch(3,9)=-0.98: negative tap ratio"),
     ("0.02\t0.10\t0.05", "NaN\t0.10\t0.05", ":22: mpc.branch(2,3)=nan: must be a finite number"),
     ("0.02\t0.10\t0.05", "Inf\t0.10\t0.05", ":22: mpc.branch(2,3)=inf: must be a finite number"),
     ("\t1\t3\t0\t0\t0\t0\t1\t1.02", "\t1\t1\t0\t0\t0\t0\t1\t1.02", "no reference bus"),

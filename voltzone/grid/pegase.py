@@ -1,4 +1,5 @@
-"""Large test grids from the optional ``pandapower`` package (extra ``pegase``), e.g. case1354pegase."""
+"""Large test grids from the optional ``pandapower`` package (extra ``pegase``): the PEGASE European
+grids (e.g. case1354pegase) and the French RTE grids (e.g. case1888rte)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,13 @@ from voltzone.errors import InputError
 from voltzone.grid.matpower import network_from_ppc
 from voltzone.grid.network import Network
 
-PANDAPOWER_CASES = ("case1354pegase", "case2869pegase", "case9241pegase")
-SIZES = {"case1354pegase": (1354, 1991), "case2869pegase": (2869, 4582), "case9241pegase": (9241, 16049)}
+SIZES = {
+    "case89pegase": (89, 210), "case1354pegase": (1354, 1991), "case1888rte": (1888, 2531),
+    "case2848rte": (2848, 3776), "case2869pegase": (2869, 4582), "case6470rte": (6470, 9005),
+    "case6495rte": (6495, 9019), "case6515rte": (6515, 9037), "case9241pegase": (9241, 16049),
+}
 """buses and branches of each grid, for the case listing (loading the largest takes a while)"""
+PANDAPOWER_CASES = tuple(SIZES)
 EXTRA_HINT = "pip install 'voltzone[pegase]'"
 
 

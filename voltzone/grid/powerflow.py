@@ -4,6 +4,12 @@ Bus types: PQ, PV and one reference bus.  Optionally the buses flagged
 ``free_p`` (and the reference bus) share the real-power balance in proportion
 to their ``participation`` (distributed slack); otherwise the reference bus
 takes all of it.
+
+Starts, tried in order until one converges (:data:`STARTS`): the given voltages or else the
+case's stored ones (``"stored"``: the buses' magnitudes and angles, flat where a case has none),
+then a DC start (``"dc"``: the angles of the DC power flow, with the phase shifters' injections,
+and the stored magnitudes).  Large grids with phase shifters and long angle spreads (the RTE
+grids) need the DC start, as in MATPOWER and pandapower.  The result says which start converged.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ class PowerFlowResult:
     losses_mw: float
     iterations: int
     max_mismatch_pu: float
+    start: str = "stored"
+    """the start that converged: "given" (``v0``), "stored" or "dc" """
 
     @property
     def v_kv(self) -> np.ndarray:
@@ -130,6 +138,7 @@ def run_pf(
     v0: np.ndarray | None = None,
     tol: float = 1e-10,
     max_iter: int = 30,
+    dc_fallback: bool = True,
 ) -> PowerFlowResult:
     """Solve the AC power flow.
 
@@ -137,7 +146,8 @@ def run_pf(
     network's generators minus loads).  On PV and REF buses Q is free, on the
     REF bus P is free; with ``distributed_slack`` (default: when the network
     has ``free_p`` buses) the free-P buses and the reference bus share the
-    balance by participation.  Raises :class:`PowerFlowError` with the reason.
+    balance by participation.  Starts from ``v0`` (pu, complex) or the stored voltages, then, with
+    ``dc_fallback``, from a DC start.  Raises :class:`PowerFlowError` with the first start's reason.
     """
     sbus = _checked_injections(net, p_mw, q_mvar)
     types = net.bus_types
@@ -147,9 +157,54 @@ def run_pf(
         distributed_slack = bool(net.free_p_mask.any())
     alpha = _participation(net, ref) if distributed_slack else np.zeros(net.n_bus)
     p_rows = np.r_[ref, pvpq] if distributed_slack else pvpq
-    v = net.initial_voltage() if v0 is None else np.asarray(v0, dtype=complex).copy()
-    vm, va, it, err = _newton(net, sbus, v, p_rows, alpha if distributed_slack else None, tol, max_iter)
-    return _result(net, vm, va, it, err)
+    starts = [("stored", net.initial_voltage)] if v0 is None else [("given", lambda: np.asarray(v0, complex).copy())]
+    if dc_fallback:
+        starts.append(("dc", lambda: dc_start(net, sbus)))
+    first: PowerFlowError | None = None
+    for label, make in starts:
+        try:
+            vm, va, it, err = _newton(net, sbus, make(), p_rows, alpha if distributed_slack else None, tol, max_iter)
+        except PowerFlowError as exc:
+            first = first or exc
+            continue
+        return _result(net, vm, va, it, err, label)
+    assert first is not None
+    raise first
+
+
+def dc_start(net: Network, sbus: np.ndarray) -> np.ndarray:
+    """Start voltages (pu, complex): DC power-flow angles, the stored magnitudes.
+
+    B_ij = 1/(x tap) per in-service branch; a phase shifter of angle phi adds the injections
+    -/+ phi/(x tap) at its ends; the reference angle is held; the net injections are ``sbus``'s
+    real parts less the shunt conductances (as MATPOWER's DC flow).
+    """
+    brs = net.in_service_branches
+    f, t = net.branch_ends
+    x = np.array([br.x_pu for br in brs])
+    x = np.where(np.abs(x) < 1e-6, np.copysign(1e-6, x + 1e-300), x)
+    b = 1.0 / (x * np.array([br.tap if br.tap else 1.0 for br in brs]))
+    shift = np.deg2rad([br.shift_deg for br in brs])
+    n, nl = net.n_bus, len(brs)
+    inc = sp.csr_matrix((np.r_[np.ones(nl), -np.ones(nl)], (np.r_[np.arange(nl), np.arange(nl)], np.r_[f, t])),
+                        shape=(nl, n))
+    bbus = (inc.T @ sp.diags(b) @ inc).tocsc()
+    p_shift = inc.T @ (b * -shift)
+    gsh = np.zeros(n)
+    for sh in net.shunts:
+        gsh[net.bus_index[sh.bus]] += sh.g_mw / net.base_mva
+    ref = net.ref_index
+    va = np.full(n, np.deg2rad(net.buses[ref].va_deg))
+    rest = np.flatnonzero(np.arange(n) != ref)
+    rhs = (sbus.real - p_shift - gsh)[rest] - bbus[rest][:, [ref]].toarray().ravel() * va[ref]
+    try:
+        va[rest] = spla.spsolve(bbus[rest][:, rest].tocsc(), rhs)
+    except RuntimeError as exc:
+        raise PowerFlowError(f"{net.name}: the DC start has a singular B matrix ({exc})") from None
+    if not np.all(np.isfinite(va)):
+        raise PowerFlowError(f"{net.name}: the DC start has a singular B matrix")
+    vm = np.abs(net.initial_voltage())
+    return vm * np.exp(1j * va)
 
 
 def _checked_injections(net: Network, p_mw: np.ndarray | None, q_mvar: np.ndarray | None) -> np.ndarray:
@@ -220,7 +275,7 @@ def _newton(net: Network, sbus: np.ndarray, v: np.ndarray, p_rows: np.ndarray, a
         f = mismatch()
 
 
-def _result(net: Network, vm: np.ndarray, va: np.ndarray, it: int, err: float) -> PowerFlowResult:
+def _result(net: Network, vm: np.ndarray, va: np.ndarray, it: int, err: float, start: str) -> PowerFlowResult:
     """Injections, branch flows (MW, MVAr) and losses at the solved voltages."""
     v = vm * np.exp(1j * va)
     ybus = net.admittance.ybus
@@ -232,7 +287,7 @@ def _result(net: Network, vm: np.ndarray, va: np.ndarray, it: int, err: float) -
     return PowerFlowResult(
         network=net, vm_pu=vm.copy(), va_rad=va.copy(), p_mw=s_calc.real, q_mvar=s_calc.imag,
         pf_mw=sf.real, qf_mvar=sf.imag, pt_mw=st.real, qt_mvar=st.imag,
-        losses_mw=float(np.sum(sf.real + st.real)), iterations=it, max_mismatch_pu=err,
+        losses_mw=float(np.sum(sf.real + st.real)), iterations=it, max_mismatch_pu=err, start=start,
     )
 
 

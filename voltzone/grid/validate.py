@@ -92,8 +92,8 @@ def _check_branch(br, k: int, buses: dict[int, int], bad) -> None:
     for name in ("r_pu", "x_pu", "b_pu", "tap", "shift_deg"):
         if not math.isfinite(getattr(br, name)):
             raise bad("branch", k, name, getattr(br, name), "must be a finite number")
-    if br.r_pu < 0:
-        raise bad("branch", k, "r_pu", br.r_pu, "negative resistance")
+    # negative r (and x) are accepted: network-equivalent branches of reduced grids carry them
+    # (case9241pegase has 8), and the power flow and the formulation use Ybus as it is
     if br.r_pu == 0 and br.x_pu == 0:
         raise bad("branch", k, "x_pu", br.x_pu, "zero impedance (r = x = 0)")
     if br.tap < 0:

@@ -54,6 +54,10 @@ def _step_arg(value: int | None) -> int | None:
     return None if value is None else value - 1
 
 
+START_LABEL = {"stored": "case's stored voltages", "given": "given voltages",
+               "dc": "DC start (the stored start diverged)"}
+
+
 def cmd_pf(args: argparse.Namespace) -> int:
     if args.csv:
         claim_file("--csv", args.csv, lambda p: first_line(p) == ",".join(BUS_CSV_HEADER), "a voltzone bus table")
@@ -78,7 +82,8 @@ def cmd_pf(args: argparse.Namespace) -> int:
         for i, b in enumerate(net.buses)
     ]
     title = f"{net.name}" + (f", profile {args.profile} step {step + 1}" if args.profile else "")
-    print(f"AC power flow: {title}: converged in {res.iterations} iterations")
+    print(f"AC power flow: {title}: converged in {res.iterations} iterations "
+          f"from the {START_LABEL[res.start]}")
     print(format_table(BUS_CSV_HEADER, bus_rows))
     br_rows = [
         (
