@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pyomo.environ as pyo
 import pytest
 
 from voltzone.control import formulation as F
@@ -50,7 +51,7 @@ def test_optimal_step_matches_hand_calculation(solver: str) -> None:
     n_star = expected_steps()
     assert 1 <= n_star < 30
     # the step below leaves a violation whose cost dwarfs the extra bank's w_comp cost
-    w = Weights(w_loss=0.0)
+    w = Weights(w_loss=0.0, first_step_w_switch=0.0)  # the study's free first step
     short = VMIN3 - receiving_voltage((n_star - 1) * STEP_MVAR / 100)
     assert w.w_v * short**2 > 10 * w.w_comp * (2 * n_star - 1) * (STEP_MVAR / 100) ** 2
     devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
@@ -65,11 +66,16 @@ def test_optimal_step_matches_hand_calculation(solver: str) -> None:
     assert sol.bank_steps[0] == n_star
     assert sol.vm_pu[3] == pytest.approx(receiving_voltage(n_star * STEP_MVAR / 100), abs=1e-6)
     expected_obj = w.w_comp * (n_star * STEP_MVAR / 100) ** 2
-    assert res.objective == pytest.approx(expected_obj, abs=1e-7)  # solver tolerance on eps
+    # the stability margin is far from binding: its slack is zero up to the solver's tolerance (1e-8)
+    stab = pyo.value(m.cost_stability)
+    assert abs(stab) < 1e-8
+    # the solver's feasibility tolerance (Ipopt 1e-8; SCIP 1e-6 on each row, eps up to 2e-6) bounds w_v eps^2
+    tol = 1e-7 if solver == "bonmin" else 5e-6
+    assert res.objective - w.w_stability * stab == pytest.approx(expected_obj, abs=tol)
 
 
 def test_bonmin_and_scip_agree_within_gap() -> None:
-    w = Weights(w_loss=0.0)
+    w = Weights(w_loss=0.0, first_step_w_switch=0.0)  # the study's free first step
     devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
     objs = []
     for solver in ("bonmin", "scip"):
@@ -86,7 +92,7 @@ def test_warm_step_within_the_gap_of_its_relaxation_skips_bonmin_with_its_answer
     from voltzone.control.controllers import OptimalController, StepInput
 
     n_star = expected_steps()
-    w = Weights(w_loss=0.0)
+    w = Weights(w_loss=0.0, first_step_w_switch=0.0)  # the study's free first step
     devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
     net = network()
     p, q = net.scheduled_mw_mvar()
@@ -108,10 +114,10 @@ def test_warm_step_within_the_gap_of_its_relaxation_skips_bonmin_with_its_answer
 def test_local_search_descends_to_the_hand_step_from_either_end(start: int) -> None:
     """One bank: the objective falls step by step to n* (violation shrinking) and rises above it
     (compensation cost), so single-step descent from either end of the range stops at n*."""
-    from voltzone.control.controllers import local_search
+    from voltzone.control.descent import local_search
 
     n_star = expected_steps()
-    w = Weights(w_loss=0.0)
+    w = Weights(w_loss=0.0, first_step_w_switch=0.0)  # the study's free first step
     devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
     net = network()
     m = F.build_model(net, devices, w)

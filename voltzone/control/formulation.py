@@ -19,7 +19,8 @@ integers; reactive powers in the objective are in pu of the device set's base.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pyomo.environ as pyo
@@ -31,7 +32,8 @@ from voltzone.grid.ybus import branch_admittances
 
 V_BOUNDS_PU = (0.5, 1.5)
 DEFAULT_STABILITY_LIMIT = 10.0
-"""largest voltage rise (pu) allowed for 1 pu of extra reactive injection at every PQ bus"""
+"""largest voltage rise (pu) allowed for 1 pu of extra reactive injection at every PQ bus, at least
+(:func:`stability_margin` raises it to the grid's own response with a margin)"""
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,7 @@ def build_model(
     nb = declare_power_flow(m, net, devs, owned, set(owned + boundary))
     if stability_limit is not None:
         regulated = {idx[sv.bus] for sv in devs.svcs}
-        _declare_stability(m, net, owned, nb, stability_limit, regulated)
+        _declare_stability(m, net, owned, nb, stability_margin(net, devices, stability_limit), regulated)
     declare_objective(m, net, devs, owned, boundary, switch_envelope)
     return m
 
@@ -128,11 +130,11 @@ def declare_step_data(m: pyo.ConcreteModel, devs: DeviceSet, weights: Weights) -
     m.q_prev = pyo.Var(m.K, initialize=0.0)
     for k, b in enumerate(devs.banks):
         hold(m.q_prev[k], b.initial_steps * b.step_mvar / devs.s_base_mva)
-    for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
+    for name in Weights.MODEL_WEIGHTS:
         setattr(m, name, pyo.Param(initialize=getattr(weights, name), mutable=True))
     # w_switch changes between the first step and the others: held by bounds like the step data
-    m.w_switch = pyo.Var(initialize=weights.first_step_w_switch)
-    hold(m.w_switch, weights.first_step_w_switch)
+    m.w_switch = pyo.Var(initialize=weights.switch_weight(True))
+    hold(m.w_switch, weights.switch_weight(True))
     m.structure_version = 0
 
 
@@ -240,6 +242,8 @@ def declare_objective(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned
     m.cost_flat = pyo.Expression(expr=sum((m.vm[i] - 1.0) ** 2 for i in owned))
     m.loss_pu = pyo.Expression(expr=_loss_expression(m, net, owned, boundary))
     m.coordination = pyo.Expression(expr=0.0)  # zone agents set their consensus term here
+    if not hasattr(m, "cost_stability"):
+        m.cost_stability = pyo.Expression(expr=0.0)
     m.objective = pyo.Objective(
         expr=m.w_v * m.cost_voltage
         + m.w_switch * m.cost_switch
@@ -247,6 +251,7 @@ def declare_objective(m: pyo.ConcreteModel, net: Network, devs: DeviceSet, owned
         + m.w_svc * m.cost_svc
         + m.w_loss * m.loss_pu
         + m.w_flat * m.cost_flat
+        + m.w_stability * m.cost_stability
         + m.coordination,
         sense=pyo.minimize,
     )
@@ -276,8 +281,59 @@ def _declare_switch_envelope(m: pyo.ConcreteModel, devs: DeviceSet):
     return sum(step_pu[k] ** 2 * (2 * j - 1) * (m.sw_up[k, j] + m.sw_down[k, j]) for k, j in m.SEG)
 
 
+@dataclass(frozen=True)
+class StabilityMargin:
+    """Where the stability block's sensitivities may lie: ``lower`` per bus position, ``upper`` one
+    value (pu V per pu Q at every PQ bus)."""
+
+    lower: np.ndarray
+    upper: float
+
+
+_MARGINS: dict[tuple, StabilityMargin] = {}
+
+
+def stability_margin(net: Network, devices: DeviceSet, limit: float) -> StabilityMargin:
+    """The stability block's bounds, derived from the grid's own sensitivities.
+
+    At the case's own operating point (its base injections, banks at their initial steps, SVCs
+    holding their initial set points: the state the grid is run in) the response s of J s = e
+    is measured.  The upper bound is the larger of ``limit`` and twice that point's largest s: a
+    large grid's summed response is large because it has many buses, not because it is near
+    collapse.  The lower bound is 0, or twice s at the few buses where the grid itself responds
+    negatively (series capacitors, negative-reactance equivalents).  Where the case's own flow does
+    not converge, the bounds are 0 and ``limit``.  Computed once per network and device set.
+    """
+    key = (id(net), tuple(devices.svc_buses), tuple(devices.initial_steps()), limit)
+    if key in _MARGINS:
+        return _MARGINS[key]
+    from voltzone.control.plant import plant_flow  # the plant imports the controllers, which import this
+    from voltzone.errors import PowerFlowError
+    from voltzone.grid.powerflow import qv_sensitivity
+
+    lower, upper = np.zeros(net.n_bus), float(limit)
+    p, q = net.scheduled_mw_mvar()
+    try:
+        plant = plant_flow(net, p, q, devices, devices.initial_steps(), np.zeros(len(devices.svcs)), None,
+                           devices.initial_setpoints() if devices.svcs else None)
+        held = set(devices.svc_buses)
+        flow_net = plant.pf.network
+        buses = tuple(replace(b, type=BusType.PV) if b.id in held and b.type == BusType.PQ else b
+                      for b in flow_net.buses)
+        sens = qv_sensitivity(replace(plant.pf, network=replace(flow_net, buses=buses)))
+        if np.all(np.isfinite(sens)):
+            upper = max(upper, 2.0 * float(sens.max()))
+            lower = np.minimum(0.0, 2.0 * sens)
+    except PowerFlowError:
+        pass
+    margin = StabilityMargin(lower, upper)
+    _MARGINS[key] = margin
+    weakref.finalize(net, _MARGINS.pop, key, None)
+    return margin
+
+
 def _declare_stability(
-    m: pyo.ConcreteModel, net: Network, owned: list[int], nb: dict, limit: float, regulated: set[int]
+    m: pyo.ConcreteModel, net: Network, owned: list[int], nb: dict, margin: StabilityMargin, regulated: set[int]
 ) -> None:
     """Keep the operating point on the stable branch of the power-flow solutions.
 
@@ -286,10 +342,14 @@ def _declare_stability(
     buses) and e = 1 on every PQ bus's Q row: s_V is the voltage response to
     1 pu of extra reactive injection at every PQ bus.  On the stable branch
     s_V > 0; it grows without bound at the voltage-collapse point and changes
-    sign beyond it.  Requiring 0 <= s_V <= ``limit`` excludes the unstable
-    branch, which a soft voltage band would otherwise prefer on a stressed
-    grid, and keeps a margin to collapse.  SVC buses (``regulated``) count as
-    voltage-controlled: in the plant an SVC holds its bus voltage.
+    sign beyond it.  Requiring ``margin.lower`` <= s_V <= ``margin.upper`` excludes
+    the unstable branch, which a soft voltage band would otherwise prefer on a
+    stressed grid, and keeps a margin to collapse.  The bounds are soft: a slack
+    sigma_i >= 0 widens both, at the linear cost ``w_stability`` sigma_i in the
+    objective (an exact penalty: where the hard bounds can be met and their
+    multipliers are below ``w_stability``, the solution is the hard one's), so a
+    stressed step is decided rather than declared infeasible.  SVC buses
+    (``regulated``) count as voltage-controlled: in the plant an SVC holds its bus voltage.
     """
     types = net.bus_types
     theta_free = [i for i in owned if types[i] != BusType.REF]
@@ -299,7 +359,11 @@ def _declare_stability(
     m.SA = pyo.Set(initialize=theta_free, ordered=True)
     m.SV = pyo.Set(initialize=v_free, ordered=True)
     m.s_va = pyo.Var(m.SA, initialize=0.0)
-    m.s_vm = pyo.Var(m.SV, bounds=(0.0, limit), initialize=0.2)
+    m.s_vm = pyo.Var(m.SV, initialize=lambda _, i: max(0.2, float(margin.lower[i])))
+    m.s_slack = pyo.Var(m.SV, bounds=(0.0, None), initialize=0.0)
+    m.s_low = pyo.Constraint(m.SV, rule=lambda mm, i: mm.s_vm[i] >= float(margin.lower[i]) - mm.s_slack[i])
+    m.s_high = pyo.Constraint(m.SV, rule=lambda mm, i: mm.s_vm[i] <= margin.upper + mm.s_slack[i])
+    m.cost_stability = pyo.Expression(expr=sum(m.s_slack[i] for i in v_free))
     sa = set(theta_free)
     sv = set(v_free)
 
@@ -379,9 +443,9 @@ def set_step_data(
         hold(m.q_sched[i], float(q_mvar[i]) / net.base_mva)
     for k in m.K:
         hold(m.q_prev[k], float(prev_steps[k]) * devs.banks[k].step_mvar / devs.s_base_mva)
-    for name in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat"):
+    for name in Weights.MODEL_WEIGHTS:
         getattr(m, name).set_value(getattr(weights, name))
-    hold(m.w_switch, weights.first_step_w_switch if first_step else weights.w_switch)
+    hold(m.w_switch, weights.switch_weight(first_step))
 
 
 def set_boundary(m: pyo.ConcreteModel, vm: dict[int, float], va: dict[int, float]) -> None:
@@ -411,6 +475,17 @@ def extract(m: pyo.ConcreteModel, objective: float | None = None) -> ModelSoluti
     )
 
 
+class ModelSnapshot:
+    """Values of every variable of a model, to restore a known good point."""
+
+    def __init__(self, m: pyo.ConcreteModel) -> None:
+        self.values = [(v, v.value) for v in m.component_data_objects(pyo.Var, descend_into=True)]
+
+    def restore(self) -> None:
+        for v, x in self.values:
+            v.set_value(x, skip_validation=True)
+
+
 def hold(var: pyo.Var, value: float) -> None:
     """Hold a step-data variable at ``value`` through equal bounds (it stays in the NL structure)."""
     var.setlb(value)
@@ -437,7 +512,7 @@ def fix_steps(m: pyo.ConcreteModel, steps: np.ndarray | None) -> None:
 
 def weight_key(m: pyo.ConcreteModel) -> tuple:
     """What, besides bounds, the NL of ``m`` depends on: the weights and the fixed-variable pattern."""
-    return tuple(pyo.value(getattr(m, w)) for w in ("w_v", "w_comp", "w_svc", "w_loss", "w_flat")) + (
+    return tuple(pyo.value(getattr(m, w)) for w in Weights.MODEL_WEIGHTS) + (
         m.structure_version,
     )
 
@@ -464,7 +539,7 @@ def study_objective(
     step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
     q = steps * step_pu if len(steps) else np.zeros(0)
     qp = prev_steps * step_pu if len(steps) else np.zeros(0)
-    w_sw = weights.first_step_w_switch if first_step else weights.w_switch
+    w_sw = weights.switch_weight(first_step)
     qs = np.asarray(svc_mvar) / devices.s_base_mva
     value = (
         weights.w_v * np.sum(eps**2)

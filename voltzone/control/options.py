@@ -38,15 +38,29 @@ class Weights:
     """real-power loss of the grid, per network-pu"""
     w_flat: float = 0.0
     """flat voltage profile (V - 1)^2, per pu^2 (the study's section 11.2.1)"""
-    first_step_w_switch: float = 0.0
-    """w_switch on the first step, where no previous decision exists"""
+    w_stability: float = 1e3
+    """voltage-stability margin exceeded, per pu/pu (linear: an exact penalty, see the formulation)"""
+    first_step_w_switch: float | None = None
+    """w_switch on the first step; None: the same as every later step's (the banks start from the
+    case's own state).  The study's case sets 0: its first step settles the banks freely."""
+
+    MODEL_WEIGHTS = ("w_v", "w_comp", "w_svc", "w_loss", "w_flat", "w_stability")
+    """the weights a model holds as parameters (w_switch differs between steps: see switch_weight)"""
 
     def __post_init__(self) -> None:
         self.validate("settings")
 
+    def switch_weight(self, first_step: bool) -> float:
+        """The switching weight of a step."""
+        if first_step and self.first_step_w_switch is not None:
+            return self.first_step_w_switch
+        return self.w_switch
+
     def validate(self, source: str = "--weights") -> Weights:
         for f in fields(self):
             v = getattr(self, f.name)
+            if v is None and f.name == "first_step_w_switch":
+                continue
             if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 raise InputError(source, f.name, v, "must be a finite number >= 0")
         return self
@@ -112,12 +126,38 @@ class SolverOptions:
     """largest model (variables) whose sensitivity (KKT) system is assembled and solved dense; above,
     by sparse LU (bench/profile_step.py times both)"""
 
+    path: str = "auto"
+    """how the centralized controller decides a step: ``descent`` (relaxation, rounding, re-solve,
+    descent over single and swap moves, then BONMIN as an improver until the time limit), ``tree``
+    (BONMIN's branch and bound from bounding points, the earlier path), or ``auto``: the tree for
+    models of up to ``tree_max_banks`` banks, where it is fast and finds cheaper steps than the
+    descent, else the descent"""
+    tree_max_banks: int = 50
+
+    relative_gap: float = 1e-3
+    """the descent path stops, and skips the improver, within this share of its objective above the
+    relaxation's (or within ``absolute_gap``, whichever is wider)"""
+    improve_time_s: float | None = None
+    """the descent path's BONMIN improver: its time per step (s); None: up to the step's time limit,
+    0: no improver"""
+
     SOLVERS = ("bonmin", "scip", "ipopt")
+    PATHS = ("auto", "descent", "tree")
     MINLP_SOLVERS = ("bonmin", "scip")
     """the backends that decide integer steps (Ipopt solves only the continuous relaxation)"""
 
     def __post_init__(self) -> None:
         self.validate("settings")
+
+    def centralized_path(self, n_banks: int) -> str:
+        """The path a centralized controller of ``n_banks`` banks takes (``descent`` or ``tree``)."""
+        if self.path != "auto":
+            return self.path
+        return "tree" if n_banks <= self.tree_max_banks else "descent"
+
+    def within_descent_gap(self, upper: float, lower: float) -> bool:
+        """``upper`` is within the absolute or the relative gap of ``lower`` (the descent path's test)."""
+        return upper - lower <= max(self.absolute_gap, self.relative_gap * abs(upper))
 
     def within_gap(self, upper: float, lower: float) -> bool:
         """``upper`` (a feasible objective) is within the absolute gap of ``lower`` (a bound): nothing
@@ -131,10 +171,20 @@ class SolverOptions:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (name != "absolute_gap" and v == 0):
                 raise InputError(source, name, v, "must be a positive number")
+        v = self.improve_time_s
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf):
+            raise InputError(source, "improve_time_s", v, "must be a number >= 0 (or null: up to the time limit)")
+        if isinstance(self.tree_max_banks, bool) or not isinstance(self.tree_max_banks, int) or self.tree_max_banks < 0:
+            raise InputError(source, "tree_max_banks", self.tree_max_banks, "must be a whole number >= 0")
+        if self.path not in self.PATHS:
+            raise InputError(source, "path", self.path, f"unknown centralized path (known: {', '.join(self.PATHS)})")
         if self.num_resolve_at_root < 0:
             raise InputError(source, "num_resolve_at_root", self.num_resolve_at_root, "must be >= 0")
         if self.node_comparison not in ("best-bound", "depth-first", "breadth-first", "dynamic", "best-guess"):
             raise InputError(source, "node_comparison", self.node_comparison, "unknown BONMIN node comparison")
+        if isinstance(self.relative_gap, bool) or not isinstance(self.relative_gap, int | float) or not (
+                0 <= self.relative_gap < 1):
+            raise InputError(source, "relative_gap", self.relative_gap, "must be a number in [0, 1)")
         for name in ("feas_tol", "random_point_radius"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < math.inf:
