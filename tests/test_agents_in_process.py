@@ -187,7 +187,7 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
     from voltzone.agents.candidates import CandidateSearch
     from voltzone.orchestrator.compare import zoning_of
 
-    prep = prepare(RunConfig(case="case30", profile="heavy", progress=False))
+    prep = prepare(RunConfig(case="case30", profile="heavy", free_q=False, progress=False))
     prep = replace(prep, injections=prep.injections[17:20])
     net = prep.case.network
     zoning = zoning_of(prep, 2, 0.6)
@@ -223,7 +223,7 @@ def case118_evening():
 
     from voltzone.orchestrator.compare import zoning_of
 
-    prep = prepare(RunConfig(case="case118", profile="heavy", progress=False))
+    prep = prepare(RunConfig(case="case118", profile="heavy", free_q=False, progress=False))
     prep = replace(prep, injections=prep.injections[18:22])
     net = prep.case.network
     zoning = zoning_of(prep, 3, 0.6)

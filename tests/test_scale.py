@@ -25,10 +25,15 @@ def test_placement_is_deterministic_and_within_limits(name):
     pq = {bus.id for bus in net.buses if bus.type == BusType.PQ}
     shunts = {sh.bus for sh in net.shunts if sh.b_mvar}
     gens = {g.bus for g in net.generators}
+    b_of = {sh.bus: sh.b_mvar for sh in net.shunts}
     for bank in a.banks:
         assert bank.bus in pq | shunts
         assert bank.min_steps <= 0 <= bank.max_steps and bank.min_steps < bank.max_steps
-        assert 5.0 <= bank.step_mvar <= max(100.0, max((abs(sh.b_mvar) / 2 for sh in net.shunts), default=0))
+        if bank.replaces_shunt:  # the case's own shunt, switchable in halves, starting full
+            assert bank.step_mvar == pytest.approx(abs(b_of[bank.bus]) / 2)
+            assert bank.initial_steps * bank.step_mvar == pytest.approx(b_of[bank.bus])
+        else:
+            assert 5.0 <= bank.step_mvar <= 100.0 and bank.initial_steps == 0
     for svc in a.svcs:
         assert svc.bus in pq and svc.bus not in gens and svc.bus not in {bk.bus for bk in a.banks}
         assert -300.0 <= svc.min_mvar < 0 < svc.max_mvar <= 300.0
@@ -81,7 +86,7 @@ def test_free_q_generators_bring_their_buses_into_the_band():
     move their set points, and the optimiser brings every bus into the band."""
     from voltzone.orchestrator.runs import execute
 
-    held, s_held = execute(RunConfig(case="case14", profile="day", steps=2, progress=False))
+    held, s_held = execute(RunConfig(case="case14", profile="day", steps=2, progress=False, free_q=False))
     free, s_free = execute(RunConfig(case="case14", profile="day", steps=2, progress=False, free_q=True))
     assert s_held["violations_above_0.1_kv"] > 0 and s_free["violations_above_0.1_kv"] == 0
     assert s_free["plant_failures"] == 0 and s_free["grid_objective"] < s_held["grid_objective"]
@@ -100,7 +105,8 @@ def test_bonmin_keeps_to_its_time_limit_through_the_root_resolves():
     from voltzone.control.controllers import OptimalController, StepInput
 
     limit = 4.0
-    prep = prepare(RunConfig(case="case118", progress=False, first_step_time_limit_s=limit, time_limit_s=limit))
+    prep = prepare(RunConfig(case="case118", progress=False, free_q=False, first_step_time_limit_s=limit,
+                             time_limit_s=limit))
     assert prep.options.num_resolve_at_root == 10
     c = OptimalController(prep.case.network, prep.devices, prep.weights, prep.options,
                           stability_limit=prep.stability_limit)
@@ -110,3 +116,22 @@ def test_bonmin_keeps_to_its_time_limit_through_the_root_resolves():
                            prev_svc_mvar=np.zeros(len(prep.devices.svcs))))
     assert time.perf_counter() - t < 10 * limit
     assert d.status in ("optimal", "interrupted") and d.objective is not None
+
+
+def test_banks_that_replace_shunts_leave_the_grid_as_the_case_has_it():
+    """case118's shunt buses: the controlled grid (shunt B out, banks at their initial steps in) has the
+    power flow of the case itself (an invariant: the same admittance at every bus)."""
+    from voltzone.control.placement import controlled_case
+    from voltzone.control.plant import plant_flow
+    from voltzone.grid.powerflow import run_pf
+
+    case = load_case("case118")
+    ctrl, devs = controlled_case(case, free_q=False)
+    assert any(b.replaces_shunt for b in devs.banks)
+    assert sum(abs(sh.b_mvar) for sh in ctrl.network.shunts) < sum(abs(sh.b_mvar) for sh in case.network.shunts)
+    own = run_pf(case.network)
+    p, q = case.network.scheduled_mw_mvar()
+    plant = plant_flow(ctrl.network, p, q, devs, devs.initial_steps(), np.zeros(len(devs.svcs)))
+    # a bank is a constant injection, the shunt it replaced a constant admittance: equal where V = 1 pu,
+    # close elsewhere (case118's shunt buses sit within 5 % of 1 pu)
+    assert np.max(np.abs(plant.pf.vm_pu - own.vm_pu)) < 5e-3

@@ -32,7 +32,7 @@ Problem = Prepared
 def problem(case: str = "south_norway16", profile: str | None = None, start: int = 1, steps: int | None = None,
             devices: str | None = None, weights: str | None = None, solver: str = "bonmin",
             stability_limit: float | None = DEFAULT_STABILITY_LIMIT, no_svc: bool = False,
-            free_q: bool = False) -> Problem:
+            free_q: bool | None = None) -> Problem:
     """Load and check a case (a name of ``voltzone cases`` or a .m/.json file) and its profile's steps
     ``start`` .. ``start + steps - 1`` (1-based; the case's own profile where ``profile`` is None)."""
     cfg = RunConfig(case=case, profile=profile or "heavy", start=start, steps=steps, devices=devices,

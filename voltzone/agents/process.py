@@ -7,7 +7,6 @@ orchestrator publishes ``stop`` or its parent process is gone.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import re
 import subprocess
@@ -21,9 +20,8 @@ from voltzone.agents.settings import AgentSettings
 from voltzone.agents.zone_agent import ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
 from voltzone.bus.transport import ENDPOINT, ZenohSettings, ZenohTransport, free_loopback_port
-from voltzone.control.devices import with_free_q
 from voltzone.control.options import SolverOptions, Weights
-from voltzone.control.placement import case_device_set
+from voltzone.control.placement import controlled_case
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
 from voltzone.settings import Settings
@@ -90,7 +88,8 @@ class AgentConfig:
     zenoh_config: str | None = None
     devices: str | None = None
     no_svc: bool = False
-    free_q: bool = False
+    free_q: bool | None = None
+    """as RunConfig.free_q (None: the case's default)"""
     net_faults: str = ""
     """fault injection on this agent's publications, e.g. "drop=0.2,delay=50" (see voltzone.bus.faults)"""
     cut_dir: str | None = None
@@ -109,14 +108,9 @@ class AgentConfig:
 
 
 def run_agent(cfg: AgentConfig) -> int:
-    case = load_case(cfg.case)
-    devices = case_device_set(case, cfg.devices)
-    if cfg.no_svc:
-        devices = devices.without_svcs()
+    # the same transformation as the orchestrator's, before the zoning
+    case, devices = controlled_case(load_case(cfg.case), cfg.devices, no_svc=cfg.no_svc, free_q=cfg.free_q)
     net = case.network
-    if cfg.free_q:  # the same transformation as the orchestrator's, before the zoning
-        net, devices = with_free_q(net, devices)
-        case = dataclasses.replace(case, network=net)
     settings = cfg.solve_settings(case)
     zoning = zoning_for(case, devices, cfg.zones)
     zenoh = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
@@ -198,7 +192,9 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
             argv += ["--net-faults", cfg.net_faults]
         if cfg.cut_dir:
             argv += ["--cut-dir", cfg.cut_dir]
-        argv += ["--no-svc"] * cfg.no_svc + ["--free-q"] * cfg.free_q
+        argv += ["--no-svc"] * cfg.no_svc
+        if cfg.free_q is not None:
+            argv += ["--free-q" if cfg.free_q else "--no-free-q"]
         procs.append(subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=env))
     return procs
 

@@ -32,6 +32,9 @@ class Bank:
     min_steps: int
     max_steps: int
     initial_steps: int = 0
+    replaces_shunt: bool = False
+    """the bank is the bus's fixed shunt made switchable: ``initial_steps`` x ``step_mvar`` of the
+    shunt's B leave the network's fixed shunts (:func:`absorb_shunts`), so the grid starts as the case has it"""
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,32 @@ def with_free_q(net: Network, devs: DeviceSet) -> tuple[Network, DeviceSet]:
     return _replace(net, buses=buses, generators=generators), _replace(devs, name=f"{devs.name}+free-q", svcs=svcs)
 
 
+def absorb_shunts(net: Network, devs: DeviceSet, source: str = "devices") -> Network:
+    """``net`` without the fixed shunt susceptance that banks marked ``replaces_shunt`` now switch.
+
+    The bank's initial output (``initial_steps`` x ``step_mvar``, MVAr at 1 pu) leaves the bus's
+    fixed shunt; a shunt left with neither G nor B is dropped.  Raises :class:`InputError` where
+    a bus has no fixed shunt of that size and sign to replace."""
+    from dataclasses import replace as _replace
+
+    taken = {b.bus: b.initial_steps * b.step_mvar for b in devs.banks if b.replaces_shunt}
+    if not taken:
+        return net
+    shunts = []
+    for sh in net.shunts:
+        q = taken.pop(sh.bus, 0.0)
+        if q and (q * sh.b_mvar <= 0 or abs(q) > abs(sh.b_mvar) + 1e-6):
+            raise InputError(source, f"banks[bus {sh.bus}].replaces_shunt", q,
+                             f"the bus's fixed shunt has B = {sh.b_mvar:g} MVAr")
+        left = _replace(sh, b_mvar=sh.b_mvar - q)
+        if abs(left.b_mvar) > 1e-9 or left.g_mw != 0:
+            shunts.append(left)
+    if taken:
+        bus, q = next(iter(taken.items()))
+        raise InputError(source, f"banks[bus {bus}].replaces_shunt", q, "the bus has no fixed shunt")
+    return _replace(net, shunts=tuple(shunts))
+
+
 def validate_devices(devs: DeviceSet, net: Network, source: str) -> DeviceSet:
     """Raise :class:`InputError` on a device at an unknown bus, inverted limits, NaN or duplicates."""
     if not (math.isfinite(devs.s_base_mva) and devs.s_base_mva > 0):
@@ -231,6 +260,7 @@ def device_set_from_dict(raw: Any, net: Network, name: str, source: str) -> Devi
                 min_steps=_num(b, "min_steps", source, w, integer=True),
                 max_steps=_num(b, "max_steps", source, w, integer=True),
                 initial_steps=_num(b, "initial_steps", source, w, default=0, integer=True),
+                replaces_shunt=bool(b.get("replaces_shunt", False)),
             )
         )
     svcs = []
@@ -260,7 +290,8 @@ def device_file_dict(devs: DeviceSet) -> dict:
         "name": devs.name,
         "s_base_mva": devs.s_base_mva,
         "banks": [{"bus": b.bus, "step_mvar": b.step_mvar, "min_steps": b.min_steps, "max_steps": b.max_steps,
-                   "initial_steps": b.initial_steps} for b in devs.banks],
+                   "initial_steps": b.initial_steps} | ({"replaces_shunt": True} if b.replaces_shunt else {})
+                  for b in devs.banks],
         "svcs": [{"bus": s.bus, "min_mvar": s.min_mvar, "max_mvar": s.max_mvar}
                  | ({"cost": s.cost} if s.cost != 1.0 else {}) for s in devs.svcs],
     }

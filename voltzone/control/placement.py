@@ -2,9 +2,11 @@
 
 Rule:
 
-1. A bank at every bus with a fixed MATPOWER shunt: step = half the shunt's
-   |B| (at least 5 MVAr), 0..2 steps of its own kind (capacitor for B > 0,
-   reactor for B < 0), so the existing shunt becomes switchable in halves.
+1. A bank at every bus with a fixed MATPOWER shunt: the shunt itself made
+   switchable in halves (step = half its |B|, 0..2 steps of its own kind:
+   capacitor for B > 0, reactor for B < 0), starting at the full shunt.  The
+   bank replaces the shunt (:func:`~voltzone.control.devices.absorb_shunts`),
+   so the grid starts in the case's own state.
 2. A bank at the PQ buses with the largest voltage sensitivity dV_i/dQ_i (the
    weakest buses; one for every ten buses, at least one): step sized for about
    1 % voltage change (0.01 / S_ii pu, rounded to 5 MVAr, 5 to 100 MVAr),
@@ -32,9 +34,11 @@ from voltzone.control.devices import (
     Bank,
     DeviceSet,
     Svc,
+    absorb_shunts,
     device_set_from_case_spec,
     load_device_file,
     validate_devices,
+    with_free_q,
 )
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case
@@ -47,9 +51,9 @@ def default_devices(net: Network) -> DeviceSet:
     for sh in net.shunts:
         if sh.b_mvar == 0:
             continue
-        step = max(5.0, abs(sh.b_mvar) / 2)
         lo, hi = (0, 2) if sh.b_mvar > 0 else (-2, 0)
-        banks[sh.bus] = Bank(bus=sh.bus, step_mvar=round(step, 1), min_steps=lo, max_steps=hi)
+        banks[sh.bus] = Bank(bus=sh.bus, step_mvar=abs(sh.b_mvar) / 2, min_steps=lo, max_steps=hi,
+                             initial_steps=2 if sh.b_mvar > 0 else -2, replaces_shunt=True)
     cp = sensitivity(net, method="bpp")
     diag = np.diag(cp.s)
     pq = [k for k, i in enumerate(cp.index) if net.bus_types[i] == BusType.PQ]
@@ -92,3 +96,24 @@ def case_device_set(case: Case, name: str | None = None) -> DeviceSet:
         return load_device_file(name, case.network)
     known = ", ".join(sets) or "none"
     raise InputError("--devices", "devices", name, f"unknown device set (case sets: {known}; or a .json/.toml file)")
+
+
+def controlled_case(case: Case, devices: str | None = None, *, no_svc: bool = False,
+                    free_q: bool | None = None) -> tuple[Case, DeviceSet]:
+    """The case as the controllers see it, and its device set: the one transformation every process
+    (orchestrator, agents, tools) applies, so all of them hold the same grid.
+
+    ``devices`` as :func:`case_device_set`; ``no_svc`` drops the SVCs; banks that replace a fixed
+    shunt take it out of the network; ``free_q`` (default: not for the study's own cases, see
+    :attr:`Case.study_model`) makes the generators' voltage set points decisions within their
+    reactive limits (:func:`~voltzone.control.devices.with_free_q`).
+    """
+    from dataclasses import replace
+
+    devs = case_device_set(case, devices)
+    if no_svc:
+        devs = devs.without_svcs()
+    net = absorb_shunts(case.network, devs, f"{case.name}:devices")
+    if (not case.study_model) if free_q is None else free_q:
+        net, devs = with_free_q(net, devs)
+    return (case if net is case.network else replace(case, network=net)), devs

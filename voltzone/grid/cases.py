@@ -42,6 +42,10 @@ class Case:
     """Raw study sections read by the control layer: devices, objective_weights, termination, monte_carlo."""
     q_profiles: Mapping[str, np.ndarray] = field(default_factory=dict)
     """profile name -> reactive net injection (steps x buses, MVAr); without one, the network's own"""
+    study_model: bool = False
+    """the study's device model (a voltzone JSON case): generators hold fixed voltage set points and
+    the first step settles the banks freely.  Other cases (IEEE, PEGASE, RTE) get the reactive-
+    dispatch model: generator set points are decisions, and every step pays for switching."""
 
     @property
     def default_profile(self) -> str | None:
@@ -244,7 +248,8 @@ def case_from_study_json(raw: Any, source: str) -> Case:
                   frequency_hz=h.freq, source=source)
     validate_network(net, source)
     return Case(name=h.name, network=net, description=str(raw.get("description", "")),
-                provenance=dict(provenance), profiles=_profiles(raw, source, buses), data=_case_data(raw, source))
+                provenance=dict(provenance), profiles=_profiles(raw, source, buses), data=_case_data(raw, source),
+                study_model=True)
 
 
 def load_study_json(path: str | Path) -> Case:
