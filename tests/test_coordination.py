@@ -280,7 +280,7 @@ def test_local_search_ends_at_a_point_no_single_step_move_improves() -> None:
     """On the whole 16-bus grid, heavy hour, from one step on every bank: the descent moves (the
     start costs 29.8, far above), the result is no worse than the start, and every bank moved one
     step either way (re-solved from scratch) is no better."""
-    from voltzone.control.controllers import local_search
+    from voltzone.control.descent import local_search
 
     prep = prepare(RunConfig(profile="heavy", steps=2, progress=False))
     m = _whole(prep, False)

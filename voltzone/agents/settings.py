@@ -43,7 +43,7 @@ class AgentSettings:
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
     warm_passes: str = "local"
     """how the integer passes of a warm step decide: ``local`` (steepest descent over one-step moves of
-    single banks, :func:`~voltzone.control.controllers.local_search`, pass 1 from the relaxed steps
+    single banks, :func:`~voltzone.control.descent.local_search`, pass 1 from the relaxed steps
     rounded, later passes from the last pass's steps: faster, rarely a little dearer) or ``minlp``
     (the zonal MINLP each pass).  The ``scip`` solver (it proves its zonal
     optimum) always runs the MINLP"""

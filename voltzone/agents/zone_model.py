@@ -25,7 +25,8 @@ from voltzone.agents.coordination import (
 )
 from voltzone.control import formulation as F
 from voltzone.control.backends import prepare_solvers, solve
-from voltzone.control.controllers import Decision, OptimalController, StepInput, local_search
+from voltzone.control.controllers import Decision, OptimalController, StepInput
+from voltzone.control.descent import local_search
 from voltzone.control.devices import DeviceSet
 from voltzone.control.envelope import envelope, prepare_sensitivity, value_curvature
 from voltzone.control.status import Status

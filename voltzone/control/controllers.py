@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import pyomo.environ as pyo
 
 from voltzone.control import formulation as F
 from voltzone.control.backends import SolveResult, prepare_solvers, solve
@@ -74,7 +73,7 @@ class Controller(Protocol):
     def decide(self, inp: StepInput) -> Decision: ...
 
 
-def _hold(inp: StepInput, status: Status, message: str, result: SolveResult | None = None) -> Decision:
+def hold_decision(inp: StepInput, status: Status, message: str, result: SolveResult | None = None) -> Decision:
     """The safe fallback: keep the previous steps and SVC outputs."""
     return Decision(
         bank_steps=inp.prev_steps.copy(),
@@ -85,74 +84,6 @@ def _hold(inp: StepInput, status: Status, message: str, result: SolveResult | No
         overhead_seconds=result.overhead_seconds if result else 0.0,
         message=message,
     )
-
-
-class _ModelSnapshot:
-    """Values of every variable of a model, to restore a known good point."""
-
-    def __init__(self, m: pyo.ConcreteModel) -> None:
-        self.values = [(v, v.value) for v in m.component_data_objects(pyo.Var, descend_into=True)]
-
-    def restore(self) -> None:
-        for v, x in self.values:
-            v.set_value(x, skip_validation=True)
-
-
-def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
-                 steps: np.ndarray, gap_test: bool = True) -> tuple[np.ndarray, SolveResult] | None:
-    """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
-    and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
-    the best move that lowers the objective, until none does, or until the current point is
-    within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
-    ``gap_test`` off: no relaxation is solved and the descent ends by local minimality only (one NLP
-    fewer, for a caller that tests the gap itself).
-    The result is a local minimum over single-step moves (or within the gap) and the solve there;
-    None if ``steps`` itself has no solution.  The model is left at the result.
-
-    Moves are re-solved in the order of a lower bound on their change, ``g d + c d^2`` (g the
-    objective's gradient in the held steps, :attr:`SolveResult.step_gradient`, c its exact quadratic),
-    and no further once that bound reaches the best change found: the bound holds wherever the
-    optimal value is convex in the steps beyond their own quadratic costs.  On the heavy 16-bus day it
-    held on all 931 moves of the zones' 75 descents; with it they re-solve 194 of them and end at the
-    same steps.
-    """
-    lo = np.array([b.min_steps for b in m.device_set.banks])
-    hi = np.array([b.max_steps for b in m.device_set.banks])
-    best = np.clip(np.asarray(steps, dtype=int), lo, hi)
-    bound = float("-inf")
-    if gap_test:
-        relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
-        bound = relaxed.objective if relaxed.has_solution else float("-inf")
-    r = solve(m, options, time_limit_s, fixed_steps=best, warm=True)
-    if not r.has_solution:
-        return None
-    value, at_best, here = r.objective, _ModelSnapshot(m), r
-    while not options.within_gap(value, bound):
-        moves = sorted((_move_bound(here, k, d), k, d) for k in range(len(best)) for d in (-1, 1)
-                       if lo[k] <= best[k] + d <= hi[k])
-        found: tuple[float, np.ndarray, _ModelSnapshot, SolveResult] | None = None
-        for low, k, d in moves:
-            if low >= (-1e-7 if found is None else found[0] - value):
-                break  # no move left can improve on the best one found
-            trial = best.copy()
-            trial[k] += d
-            at_best.restore()  # every neighbour starts from the current best point
-            r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True)
-            if r.has_solution and r.objective < (value - 1e-7 if found is None else found[0]):
-                found = (r.objective, trial, _ModelSnapshot(m), r)
-        if found is None:
-            break
-        value, best, at_best, here = found
-    at_best.restore()
-    return best, here
-
-
-def _move_bound(r: SolveResult, k: int, d: int) -> float:
-    """Lower bound on the objective's change when bank ``k`` moves ``d`` steps from the held point of
-    ``r`` (-inf without the gradient: the move is always re-solved)."""
-    if r.step_gradient is None or not np.isfinite(r.step_gradient[k]) or not np.isfinite(r.step_curvature[k]):
-        return float("-inf")
-    return float(r.step_gradient[k] * d + r.step_curvature[k] * d * d)
 
 
 class OptimalController:
@@ -183,11 +114,11 @@ class OptimalController:
             prepare_solvers(self.model, options)
         self.build_seconds = time.perf_counter() - t
 
-    def _upper_bound(self, inp: StepInput) -> tuple[float | None, _ModelSnapshot | None, float, float | None]:
+    def _upper_bound(self, inp: StepInput) -> tuple[float | None, F.ModelSnapshot | None, float, float | None]:
         """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved);
         also the relaxation's objective (the bound BONMIN's root node starts from)."""
         m, opts = self.model, self.options
-        best: tuple[float | None, _ModelSnapshot | None] = (None, None)
+        best: tuple[float | None, F.ModelSnapshot | None] = (None, None)
         spent = 0.0
         candidates = []
         if inp.step > 0:
@@ -201,7 +132,7 @@ class OptimalController:
             r = solve(m, opts, opts.time_limit_s, fixed_steps=steps)
             spent += r.seconds + r.overhead_seconds
             if r.has_solution and (best[0] is None or r.objective < best[0]):
-                best = (r.objective, _ModelSnapshot(m))
+                best = (r.objective, F.ModelSnapshot(m))
         return best[0], best[1], spent, relaxed
 
     def candidate_steps(self, name: str, prev_steps: np.ndarray) -> np.ndarray:
@@ -256,7 +187,7 @@ class OptimalController:
             status = Status.OPTIMAL if res.status == Status.INFEASIBLE else Status.INTERRUPTED
             message = f"{res.message}; incumbent from the cutoff point"
         elif not res.has_solution:
-            return _hold(inp, res.status, f"no solution ({res.message}): previous steps held", res)
+            return hold_decision(inp, res.status, f"no solution ({res.message}): previous steps held", res)
         polish = self._polish()
         return self.decision_from_model(inp, res, status=status, message=message, extra_seconds=ub_seconds + polish)
 
@@ -285,7 +216,7 @@ class OptimalController:
         m = self.model
         if not len(m.K):
             return 0.0
-        keep = _ModelSnapshot(m)
+        keep = F.ModelSnapshot(m)
         r = solve(m, self.options, self.options.time_limit_s, fixed_steps=self.rounded_steps())
         if not r.has_solution:
             keep.restore()
@@ -331,10 +262,11 @@ class RelaxRoundController(OptimalController):
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         relaxed = solve(m, opts, limit, "ipopt")
         if not relaxed.has_solution:
-            return _hold(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held", relaxed)
+            return hold_decision(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held",
+                                 relaxed)
         res = solve(m, opts, limit, "ipopt", fixed_steps=self.rounded_steps())
         if not res.has_solution:
-            return _hold(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
+            return hold_decision(inp, res.status, f"re-solve after rounding failed ({res.message})", res)
         sol = F.extract(m, res.objective)
         return Decision(
             bank_steps=sol.bank_steps,

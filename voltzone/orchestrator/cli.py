@@ -147,6 +147,7 @@ def _run_config(args: argparse.Namespace, controller: str) -> RunConfig:
         stability_limit=args.stability_limit,
         free_q=args.free_q,
         start=args.start,
+        path=args.path,
     )
 
 
@@ -212,11 +213,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", type=_positive(int, "--start"), default=1, help="profile step to begin at (1-based)")
     p.add_argument("--steps", type=_positive(int, "--steps"), help="run only N steps (default: to the profile's end)")
     p.add_argument("--solver", default="bonmin", choices=SolverOptions.MINLP_SOLVERS, help="MINLP backend")
+    p.add_argument("--path", default="auto", choices=SolverOptions.PATHS,
+                   help="centralized path: descent (relaxation, rounding, descent, BONMIN as improver until the "
+                   "time limit), tree (BONMIN's branch and bound from bounding points), auto (default: the tree "
+                   "up to 50 banks, else the descent)")
     p.add_argument("--devices", help="device set of the case or a .json/.toml device file "
                    "(default: the case's first set, or the default placement)")
     p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
-    p.add_argument("--free-q", action="store_true",
-                   help="generators become free-Q within their limits (their voltage set points are decided)")
+    _add_free_q(p)
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0,w_flat=0 (the study's objective)")
     p.add_argument("--time-limit", type=_positive(float, "--time-limit"),
                    help="solver time limit per step, s (default: the case's)")
@@ -243,14 +247,13 @@ def _zones_arg(text: str) -> str:
 
 
 def cmd_zones(args: argparse.Namespace) -> int:
-    from voltzone.control.placement import case_device_set
+    from voltzone.control.placement import controlled_case
     from voltzone.zones.figure import zones_figure
     from voltzone.zones.model import load_zones, make_zones, operating_point, write_zones
 
     if args.out:
         claim_dir("--out", args.out, "zones")
-    case = load_case(args.case)
-    devices = case_device_set(case, args.devices)
+    case, devices = controlled_case(load_case(args.case), args.devices, free_q=args.free_q)
     coupling, point = operating_point(case, devices, args.profile)
     if args.zones:
         zoning = load_zones(args.zones, case.network, devices, coupling, point)
@@ -303,11 +306,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_agents(args: argparse.Namespace) -> int:
     """One agent process per zone, kept until they stop (the orchestrator's ``stop``) or Ctrl-C."""
     from voltzone.agents.process import AgentConfig, launch, terminate
-    from voltzone.control.placement import case_device_set
+    from voltzone.control.placement import controlled_case
     from voltzone.zones.model import zoning_for
 
-    case = load_case(args.case)
-    zoning = zoning_for(case, case_device_set(case, args.devices), args.zones)
+    case, devices = controlled_case(load_case(args.case), args.devices, no_svc=args.no_svc, free_q=args.free_q)
+    zoning = zoning_for(case, devices, args.zones)
     cfg = AgentConfig(connect=tuple(args.endpoint or ()), **_agent_fields(args))
     procs = launch(cfg, [z.id for z in zoning.zones])
     print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}",
@@ -426,7 +429,7 @@ def _supervise_config(args: argparse.Namespace, log: str) -> object:
 
 def cmd_supervise(args: argparse.Namespace) -> int:
     """Operate decentralized control step by step with the fail-safe; resumes from its decision log."""
-    from voltzone.control.placement import case_device_set
+    from voltzone.control.placement import controlled_case
     from voltzone.orchestrator.decision_log import claim_log
     from voltzone.orchestrator.supervisor import parse_faults, supervised_run
     from voltzone.zones.model import zoning_for
@@ -437,8 +440,8 @@ def cmd_supervise(args: argparse.Namespace) -> int:
                    "a voltzone pids file")
     cfg = replace(_supervise_config(args, args.log), pids_file=args.pids_file)
     cfg.deployment.resolve()
-    case = load_case(cfg.case)
-    zoning = zoning_for(case, case_device_set(case, cfg.devices), cfg.zones)
+    case, devices = controlled_case(load_case(cfg.case), cfg.devices)
+    zoning = zoning_for(case, devices, cfg.zones)
     steps = len(prepare(RunConfig(case=cfg.case, profile=cfg.profile, steps=cfg.steps, progress=False)).injections)
     faults = parse_faults(args.inject or "", case.network, [z.id for z in zoning.zones], steps)
     records = supervised_run(cfg, faults)
@@ -489,6 +492,12 @@ def _add_deployment_options(p: argparse.ArgumentParser) -> None:
                    help="how long to wait for every zone's agent, s")
 
 
+def _add_free_q(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--free-q", action=argparse.BooleanOptionalAction, default=None,
+                   help="generators' voltage set points are decisions within their reactive limits "
+                   "(default: yes, except on the study's own cases; --no-free-q keeps them fixed)")
+
+
 def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
     p.add_argument("--zones", type=_zones_arg, default="3",
@@ -501,7 +510,7 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
     p.add_argument("--devices", help="device set of the case or a device file")
     p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
-    p.add_argument("--free-q", action="store_true", help="generators free-Q within their limits")
+    _add_free_q(p)
 
 
 def _add_agent_settings(p: argparse.ArgumentParser, heartbeat_help: str = "a zone silent this long is skipped") -> None:
@@ -563,6 +572,7 @@ def _grid_parsers(sub) -> None:
                    "'light' where the case has it, else its first profile; the base case or B'' where the "
                    "power flow does not converge)")
     p.add_argument("--zones", type=_zones_arg, help="load and check a zones.json instead of partitioning")
+    _add_free_q(p)
     p.add_argument("--out", help=f"write zones.json and zones.png into this folder ({REPLACE_HELP})")
 
     p = _sub(sub, "devices", "a case's switchable banks and SVCs (default placement where it has none)",

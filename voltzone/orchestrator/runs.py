@@ -22,10 +22,11 @@ from voltzone.control.controllers import (
     RelaxRoundController,
     RuleController,
 )
-from voltzone.control.devices import DeviceSet, with_free_q
+from voltzone.control.descent import DescentController
+from voltzone.control.devices import DeviceSet
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
 from voltzone.control.options import SolverOptions, Weights
-from voltzone.control.placement import case_device_set
+from voltzone.control.placement import controlled_case
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
@@ -57,10 +58,13 @@ class RunConfig:
     progress: bool = True
     stability_limit: float | None = DEFAULT_STABILITY_LIMIT
     """voltage-stability constraint of the formulation (pu/pu); None switches it off"""
-    free_q: bool = False
-    """generators become free-Q within their limits (voltzone.control.devices.with_free_q)"""
+    free_q: bool | None = None
+    """generators' voltage set points are decisions within their reactive limits
+    (voltzone.control.devices.with_free_q); None: the case's default (not for the study's own cases)"""
     start: int = 1
     """the profile step to begin at (1-based)"""
+    path: str = "auto"
+    """the centralized controller's path (SolverOptions.path)"""
     extra: dict = field(default_factory=dict)
 
 
@@ -91,17 +95,11 @@ def prepare(cfg: RunConfig) -> Prepared:
     if profile is not None and profile not in case.profiles and profile == "heavy":
         profile = case.default_profile
     case.check_profile(profile)
-    devices = case_device_set(case, cfg.devices)
-    if cfg.no_svc:
-        devices = devices.without_svcs()
-    if cfg.free_q:
-        from dataclasses import replace
-
-        net, devices = with_free_q(case.network, devices)
-        case = replace(case, network=net)
+    case, devices = controlled_case(case, cfg.devices, no_svc=cfg.no_svc, free_q=cfg.free_q)
     weights = Weights.from_case(case.data, case.name).with_overrides(cfg.weights)
     options = SolverOptions.from_case(
-        case.data, solver=cfg.solver, time_limit_s=cfg.time_limit_s, first_step_time_limit_s=cfg.first_step_time_limit_s
+        case.data, solver=cfg.solver, time_limit_s=cfg.time_limit_s,
+        first_step_time_limit_s=cfg.first_step_time_limit_s, path=cfg.path,
     )
     n = case.n_steps(profile)
     if not 1 <= cfg.start <= n:
@@ -118,6 +116,8 @@ def prepare(cfg: RunConfig) -> Prepared:
 
 def make_controller(kind: str, prep: Prepared) -> Controller:
     net = prep.case.network
+    if kind == "centralized" and prep.options.centralized_path(len(prep.devices.banks)) == "descent":
+        return DescentController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
     if kind == "centralized":
         return OptimalController(net, prep.devices, prep.weights, prep.options,
                                  stability_limit=prep.stability_limit)

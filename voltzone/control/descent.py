@@ -1,0 +1,213 @@
+"""The scalable centralized path, and the descent over bank steps that it shares with the zone agents.
+
+:func:`local_search` is a steepest descent over one-step moves of single banks and, where none
+improves, over swaps (one bank a step up, another a step down), each move's continuous part re-solved
+with the steps held.  :class:`DescentController` decides a step by relaxation, rounding, fixed-step
+re-solve and that descent, then lets BONMIN improve on the result in what is left of the step's
+deadline.  The relaxation's objective is a (local) lower bound that every decision reports beside
+its objective; the GO Competition's Challenge 2 entries handled integer shunts on 30 000-bus grids
+the same way (relax, snap, re-solve).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pyomo.environ as pyo
+
+from voltzone.control import formulation as F
+from voltzone.control.backends import SolveResult, session, solve
+from voltzone.control.controllers import Decision, OptimalController, StepInput, hold_decision
+from voltzone.control.devices import DeviceSet
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.status import Status
+from voltzone.grid.network import Network
+
+
+def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
+                 steps: np.ndarray, gap_test: bool = True, *, bound: float | None = None,
+                 swaps: bool = False, deadline: float | None = None,
+                 relative: bool = False) -> tuple[np.ndarray, SolveResult] | None:
+    """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
+    and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
+    the best move that lowers the objective, until none does, or until the current point is
+    within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
+    ``bound``: that objective, where the caller has it; else, with ``gap_test``, it is solved here
+    (without, the descent ends by local minimality only).  ``swaps``: where no single move improves,
+    pairs of opposite moves are tried too.  ``deadline`` (a ``time.perf_counter`` value): no move is
+    started after it.  ``relative``: the gap test takes ``options.relative_gap`` too.  The result
+    is the best point found and the solve there; None if ``steps`` itself has no solution.  The
+    model is left at the result.
+
+    Moves are re-solved in the order of a lower bound on their change, ``g d + c d^2`` (g the
+    objective's gradient in the held steps, :attr:`SolveResult.step_gradient`, c its exact quadratic;
+    a swap's is the sum of its two moves'), and no further once that bound reaches the best change
+    found: the bound holds wherever the optimal value is convex in the steps beyond their own
+    quadratic costs.
+    """
+    lo = np.array([b.min_steps for b in m.device_set.banks])
+    hi = np.array([b.max_steps for b in m.device_set.banks])
+    best = np.clip(np.asarray(steps, dtype=int), lo, hi)
+    if bound is None:
+        bound = float("-inf")
+        if gap_test:
+            relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
+            bound = relaxed.objective if relaxed.has_solution else float("-inf")
+    r = solve(m, options, time_limit_s, fixed_steps=best, warm=True)
+    if not r.has_solution:
+        return None
+    value, at_best, here = r.objective, F.ModelSnapshot(m), r
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    within = options.within_descent_gap if relative else options.within_gap
+    while not within(value, bound) and not late():
+        found = _best_move(m, options, time_limit_s, _single_moves(here, best, lo, hi), best, value, at_best, late)
+        if found is None and swaps and not late():
+            found = _best_move(m, options, time_limit_s, _swap_moves(here, best, lo, hi), best, value, at_best, late)
+        if found is None:
+            break
+        value, best, at_best, here = found
+    at_best.restore()
+    return best, here
+
+
+Move = tuple[float, tuple[tuple[int, int], ...]]
+"""(lower bound on the objective's change, ((bank, steps), ...))"""
+
+
+def _single_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[Move]:
+    return sorted((_move_bound(r, k, d), ((k, d),)) for k in range(len(best)) for d in (-1, 1)
+                  if lo[k] <= best[k] + d <= hi[k])
+
+
+def _swap_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[Move]:
+    """One bank up a step and another down, ordered by the sum of their bounds; the 4 n most promising."""
+    up = [(_move_bound(r, k, 1), k) for k in range(len(best)) if best[k] + 1 <= hi[k]]
+    down = [(_move_bound(r, k, -1), k) for k in range(len(best)) if best[k] - 1 >= lo[k]]
+    moves = sorted((a + b, ((k, 1), (j, -1))) for a, k in up for b, j in down if k != j)
+    return moves[: 4 * len(best)]
+
+
+def _best_move(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float, moves: list[Move],
+               best: np.ndarray, value: float, at_best: F.ModelSnapshot, late) -> tuple | None:
+    """The move of ``moves`` that lowers the objective most (re-solved in bound order, pruned)."""
+    found: tuple[float, np.ndarray, F.ModelSnapshot, SolveResult] | None = None
+    sess, _ = session(m)
+    duals = sess.multipliers
+    for low, change in moves:
+        if low >= (-1e-7 if found is None else found[0] - value) or late():
+            break  # no move left can improve on the best one found
+        trial = best.copy()
+        for k, d in change:
+            trial[k] += d
+        at_best.restore()  # every neighbour starts from the current best point, primal and dual
+        sess.multipliers = duals
+        r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True)
+        if r.has_solution and r.objective < (value - 1e-7 if found is None else found[0]):
+            found = (r.objective, trial, F.ModelSnapshot(m), r)
+            best_duals = sess.multipliers
+    if found is not None:
+        sess.multipliers = best_duals
+    return found
+
+
+def _move_bound(r: SolveResult, k: int, d: int) -> float:
+    """Lower bound on the objective's change when bank ``k`` moves ``d`` steps from the held point of
+    ``r`` (-inf without the gradient: the move is always re-solved)."""
+    if r.step_gradient is None or not np.isfinite(r.step_gradient[k]) or not np.isfinite(r.step_curvature[k]):
+        return float("-inf")
+    return float(r.step_gradient[k] * d + r.step_curvature[k] * d * d)
+
+
+def relaxation_gap_pct(objective: float, bound: float) -> float:
+    """How far above the relaxation's objective a decision's is, in % of the decision's."""
+    return 100.0 * (objective - bound) / max(abs(objective), 1e-9)
+
+
+class DescentController(OptimalController):
+    """Relaxation -> rounding -> fixed-step re-solve -> descent (single and swap moves) -> BONMIN.
+
+    Per step: the continuous relaxation (Ipopt; its objective is the decision's ``bound``), then the
+    descent from the better of the rounded relaxed steps and the previous steps, ending within the
+    absolute gap of the bound or at a point no single or swap move improves.  Then, with the
+    ``bonmin`` solver and time left before the step's deadline (its time limit), BONMIN searches
+    below the descent's objective from its point (cutoff) for what remains; its result replaces the
+    descent's only if cheaper.  No decision waits past the deadline.
+    """
+
+    def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
+                 stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
+        super().__init__(net, devices, weights, options, name="centralized", stability_limit=stability_limit)
+
+    def decide(self, inp: StepInput) -> Decision:
+        m, opts = self.model, self.options
+        t0 = time.perf_counter()
+        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
+                        first_step=inp.step == 0)
+        limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
+        deadline = t0 + limit
+        relaxed = solve(m, opts, limit, "ipopt", warm=True)
+        if not relaxed.has_solution:
+            return hold_decision(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held",
+                                 relaxed)
+        bound = relaxed.objective
+        if not len(m.K):
+            return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL)
+        found = self._descend(inp, bound, limit, deadline)
+        if found is None:
+            return hold_decision(inp, Status.INFEASIBLE, "no start of the descent has a solution: previous steps held")
+        res, how = found, "descent"
+        status = Status.INTERRUPTED if time.perf_counter() >= deadline else Status.OPTIMAL
+        left = deadline - time.perf_counter()
+        if opts.improve_time_s is not None:
+            left = min(left, opts.improve_time_s)
+        if opts.solver == "bonmin" and not opts.within_descent_gap(res.objective, bound) and left > 0.0:
+            better = self._improve(res.objective, left)
+            if better is not None:
+                res, how = better, "descent, improved by BONMIN"
+        return self._decision(inp, res, bound, t0, how, status)
+
+    def _descend(self, inp: StepInput, bound: float, limit: float, deadline: float) -> SolveResult | None:
+        """The descent from the better of the rounded relaxed steps and the previous steps."""
+        m, opts = self.model, self.options
+        at_relaxed = F.ModelSnapshot(m)
+        starts = [self.rounded_steps()] + ([self.local_steps(inp.prev_steps)] if inp.step > 0 else [])
+        best: tuple[float, np.ndarray, F.ModelSnapshot] | None = None
+        for steps in starts:
+            at_relaxed.restore()
+            r = solve(m, opts, limit, fixed_steps=steps, warm=True)
+            if r.has_solution and (best is None or r.objective < best[0]):
+                best = (r.objective, steps, F.ModelSnapshot(m))
+        if best is None:
+            return None
+        best[2].restore()
+        out = local_search(m, opts, limit, best[1], bound=bound, swaps=True, deadline=deadline, relative=True)
+        return None if out is None else out[1]
+
+    def _improve(self, value: float, left: float) -> SolveResult | None:
+        """BONMIN below ``value`` from the model's point within ``left`` seconds; the model is left at
+        the cheaper of the two points (None: BONMIN found nothing cheaper)."""
+        m, opts = self.model, self.options
+        keep = F.ModelSnapshot(m)
+        run = dataclasses.replace(opts, num_resolve_at_root=0, extra=(("bonmin.warm_start", "optimum"), *opts.extra))
+        r = solve(m, run, left, "bonmin", cutoff=value - opts.absolute_gap)
+        if r.has_solution and r.objective < value - 1e-9:
+            polished = solve(m, opts, left, fixed_steps=self.rounded_steps(), warm=True)
+            if polished.has_solution and polished.objective < value:
+                return dataclasses.replace(polished, seconds=r.seconds + polished.seconds)
+        keep.restore()
+        return None
+
+    def _decision(self, inp: StepInput, res: SolveResult, bound: float, t0: float, how: str,
+                  status: Status) -> Decision:
+        gap = relaxation_gap_pct(res.objective, bound)
+        d = self.decision_from_model(inp, res, status=status,
+                                     message=f"{how}; relaxation bound {bound:.6g}, gap {gap:.3g} %")
+        return dataclasses.replace(d, bound=bound, seconds=time.perf_counter() - t0, overhead_seconds=0.0)
+
+
+__all__ = ["DescentController", "local_search", "relaxation_gap_pct"]
