@@ -165,6 +165,7 @@ SUMMARY_ROWS = [
     (T.PLANT_FAILURES, "plant_failures", "d"),
     ("optimiser-plant |dV| max (pu)", "max_opt_plant_dv_pu", ".2g"),
     ("optimiser-plant |dQsvc| max (MVAr)", "max_svc_dev_mvar", ".2g"),
+    ("largest gap to the step's bound (%)", "gap_to_bound_pct_max", ".3g"),
     ("time total (s)", "seconds_total", ".2f"),
     ("time median per step (s)", "seconds_median", ".2f"),
 ]

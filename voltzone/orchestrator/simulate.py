@@ -271,8 +271,19 @@ def totals(records: Sequence[StepRecord]) -> dict:
         "overhead_seconds": float(sum(r.overhead_seconds for r in records)),
         "statuses": statuses,
         "stop_reasons": stops,
+        "gap_to_bound_pct_max": _largest_gap(records),
     }
     return out
+
+
+def _largest_gap(records: Sequence[StepRecord]) -> float | None:
+    """The largest gap (% of the decision's objective) between a step's objective and its bound (the
+    relaxation's objective of the descent path, BONMIN's dual bound of the tree); None without bounds."""
+    from voltzone.control.descent import relaxation_gap_pct
+
+    gaps = [relaxation_gap_pct(r.objective, r.bound) for r in records
+            if r.bound is not None and r.objective is not None]
+    return float(max(gaps)) if gaps else None
 
 
 def count_violations(net: Network, records: Sequence[StepRecord]) -> dict[str, int]:

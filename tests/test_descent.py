@@ -1,0 +1,81 @@
+"""The scalable centralized path: relaxation, rounding, descent with swaps, BONMIN as improver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.test_centralized_hand_case import STEP_MVAR, expected_steps, network
+from voltzone.control.controllers import StepInput
+from voltzone.control.descent import DescentController, relaxation_gap_pct
+from voltzone.control.devices import Bank, DeviceSet
+from voltzone.control.options import SolverOptions, Weights
+from voltzone.control.status import Status
+
+
+def _hand(options: SolverOptions, second_bank: bool = False):
+    w = Weights(w_loss=0.0)
+    banks = (Bank(2, STEP_MVAR, -5, 5),) * second_bank + (Bank(3, STEP_MVAR, 0, 30),)
+    devices = DeviceSet("hand", 100.0, banks, ())
+    net = network()
+    p, q = net.scheduled_mw_mvar()
+    return DescentController(net, devices, w, options), StepInput(
+        step=0, p_mw=p, q_mvar=q, prev_steps=np.zeros(len(banks), dtype=int), prev_svc_mvar=np.zeros(0))
+
+
+@pytest.mark.parametrize("improve", [0.0, None])
+def test_descent_path_decides_the_hand_step_and_reports_its_bound(improve) -> None:
+    """The 3-bus hand case: the descent ends at the hand answer n* (with or without the BONMIN improver),
+    its bound is the relaxation's objective below it, and the gap in the message is the one computed."""
+    ctrl, inp = _hand(SolverOptions(absolute_gap=1e-9, relative_gap=0.0, improve_time_s=improve))
+    d = ctrl.decide(inp)
+    assert d.status == Status.OPTIMAL
+    assert d.bank_steps[-1] == expected_steps()
+    assert d.bound is not None and d.bound <= d.objective + 1e-9
+    assert f"gap {relaxation_gap_pct(d.objective, d.bound):.3g} %" in d.message
+
+
+def test_swaps_are_tried_where_no_single_move_improves() -> None:
+    """Two banks on the hand case's feeder; from the relaxation the descent and its swaps reach a point no
+    single or swap move improves: checked by re-solving every such neighbour."""
+    from voltzone.control.backends import solve
+
+    opts = SolverOptions(absolute_gap=1e-9, relative_gap=0.0, improve_time_s=0.0)
+    ctrl, inp = _hand(opts, second_bank=True)
+    d = ctrl.decide(inp)
+    m = ctrl.model
+    base = d.bank_steps
+    for change in ([(0, 1)], [(0, -1)], [(1, 1)], [(1, -1)], [(0, 1), (1, -1)], [(0, -1), (1, 1)]):
+        trial = base.copy()
+        for k, s in change:
+            trial[k] += s
+        banks = ctrl.devices.banks
+        if all(banks[k].min_steps <= trial[k] <= banks[k].max_steps for k in range(2)):
+            r = solve(m, opts, 60.0, fixed_steps=trial)
+            assert not r.has_solution or r.objective >= d.objective - 1e-7, (change, r.objective, d.objective)
+
+
+def test_case300_defaults_are_decided_without_infeasible_steps() -> None:
+    """case300 at its first hour with the defaults (free-Q generators, the soft stability block with bounds
+    from the grid): relax-round decides the step, the plant holds it, no bus more than 0.1 kV out of band
+    (issue 21: the hard block made this step infeasible)."""
+    from voltzone.orchestrator.runs import RunConfig, execute
+
+    records, summary = execute(RunConfig(case="case300", controller="relax-round", steps=1, progress=False))
+    assert [r.status for r in records] == ["optimal"]
+    assert summary["plant_failures"] == 0 and summary["violations_above_0.1_kv"] == 0
+    assert summary["gap_to_bound_pct_max"] is None or summary["gap_to_bound_pct_max"] >= 0
+
+
+def test_stability_bounds_come_from_the_grid() -> None:
+    """case300's own state has responses above the default limit and one negative one (a negative-reactance
+    branch): the derived bounds hold that state, and the study's grid keeps the default limit."""
+    from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT, stability_margin
+    from voltzone.control.placement import controlled_case
+    from voltzone.grid.cases import load_case
+
+    case, devs = controlled_case(load_case("case300"), free_q=False)
+    mg = stability_margin(case.network, devs, DEFAULT_STABILITY_LIMIT)
+    assert mg.upper > 2 * DEFAULT_STABILITY_LIMIT and mg.lower.min() < 0
+    sn, sdevs = controlled_case(load_case("south_norway16"))
+    assert stability_margin(sn.network, sdevs, DEFAULT_STABILITY_LIMIT).upper == DEFAULT_STABILITY_LIMIT
