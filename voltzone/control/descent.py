@@ -5,8 +5,8 @@ improves, over swaps (one bank a step up, another a step down), each move's cont
 with the steps held.  :class:`DescentController` decides a step by relaxation, rounding, fixed-step
 re-solve and that descent, then lets BONMIN improve on the result in what is left of the step's
 deadline.  The relaxation's objective is a (local) lower bound that every decision reports beside
-its objective; the GO Competition's Challenge 2 entries handled integer shunts on 30 000-bus grids
-the same way (relax, snap, re-solve).
+its objective; the entries of ARPA-E's GO Competition (Challenge 2) handled integer shunts on
+large grids the same way (relax, snap, re-solve).
 """
 
 from __future__ import annotations
