@@ -1,13 +1,16 @@
-"""Scaling: per-step wall time of centralized BONMIN and of decentralized ``exchange`` (agents as
-processes over Zenoh) from 14 to 1354 buses.
+"""Scaling: centralized (the default path), relax-round and decentralized ``exchange`` (agents as
+processes over Zenoh) from 14 to 2869 buses, in one run so the ratios compare like with like.
 
-Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase]
-     [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--max-rounds 60] [--out out/bench-scale]
-Each grid runs ``--steps`` hours of its generated day (from hour ``--start``, the evening peak by
-default) with the default device placement.  Prints one row per grid and method: median and
-largest seconds per step, objective gap of exchange against centralized (whole objective at the
-plant, summed over the steps), plant violations above 0.1 kV (bus-steps), switchings, median
-rounds; writes scale.json and a log-log figure of seconds per step against buses.
+Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase,
+     case2869pegase] [--large] [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--max-rounds 60]
+     [--methods centralized,relax-round,exchange] [--out out/bench-scale]
+``--large`` adds case9241pegase.  Each grid runs ``--steps`` hours of its generated day (from hour
+``--start``, the evening peak by default) with the defaults a user gets (device placement, free-Q
+generators, the soft stability block).  Prints one row per grid and method: cold-step seconds,
+median warm-step seconds, the same for the continuous relaxation inside the step (where the method
+solves one), objective at the plant, its gap to centralized's and the largest gap to the step's
+bound (the relaxation's objective), violations above 0.1 kV (bus-steps), switchings, median rounds;
+writes scale.json and a log-log figure of seconds per step against buses.
 """
 
 from __future__ import annotations
@@ -51,46 +54,63 @@ ends at the cap; case118 needs 2-3 a warm step and 13-20 the cold one"""
 
 
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
-            centralized: bool = True, max_share: float | None = None, max_rounds: int = MAX_ROUNDS) -> list[dict]:
-    cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit)
+            methods: tuple[str, ...] = ("centralized", "relax-round", "exchange"), max_share: float | None = None,
+            max_rounds: int = MAX_ROUNDS, path: str = "auto") -> list[dict]:
+    cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit, path=path)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
-    net = prep.case.network
-    rows = []
-    methods = ([("centralized", None)] if centralized else []) + [("exchange", k) for k in ks]
-    cen_obj = None
-    for method, k in methods:
-        t0 = time.perf_counter()
-        try:
-            zoning = _zoning(prep, k, max_share) if k else None
-            records = run_method(method, prep, zoning, "zenoh", cfg, max_rounds)
-        except (VoltzoneError, RuntimeError) as exc:
-            rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
-            print(f"{case} {method} k={k}: {exc}", file=sys.stderr)
-            continue
-        s = summarize(net, records)
-        secs = [r.seconds + r.overhead_seconds for r in records]
-        obj = s["grid_objective"] if not s["plant_failures"] else None
-        if method == "centralized":
-            cen_obj = obj
-        gap = None if obj is None or cen_obj is None else 100.0 * (obj - cen_obj) / abs(cen_obj)
-        rounds = [r.extra.get("rounds", 0) for r in records]
-        rows.append({
-            "case": case, "buses": net.n_bus, "method": method, "k": k,
-            "zones": len(zoning.zones) if zoning else None,
-            "zone_sizes": sorted((len(z.buses) for z in zoning.zones), reverse=True) if zoning else None,
-            "median_s": statistics.median(secs), "max_s": max(secs), "objective": obj, "gap_pct": gap,
-            "violations_0.1kv": s["violations_above_0.1_kv"], "plant_failures": s["plant_failures"],
-            "switches": s["switches"], "median_rounds": statistics.median(rounds) if k else None,
-            "wall_s": time.perf_counter() - t0, "banks": len(prep.devices.banks), "svcs": len(prep.devices.svcs),
-            "first_s": secs[0], "warm_median_s": statistics.median(secs[1:]) if len(secs) > 1 else None,
-        })
-        r = rows[-1]
-        print(f"{case:>15} {net.n_bus:5d} {method:>11} {('k=' + str(k)) if k else '':>5} "
-              f"{r['median_s']:8.2f} {r['max_s']:8.2f} "
-              f"{'' if gap is None else format(gap, '.2f'):>8} {r['violations_0.1kv']:5d} {r['switches']:5d} "
-              f"{'' if r['median_rounds'] is None else r['median_rounds']:>6}", flush=True)
+    rows: list[dict] = []
+    runs = [(m, None) for m in methods if m != "exchange"] + [("exchange", k) for k in ks if "exchange" in methods]
+    for method, k in runs:
+        _row(case, prep, cfg, method, k, max_share, max_rounds, rows)
     return rows
+
+
+def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share: float | None, max_rounds: int,
+         rows: list[dict]) -> dict | None:
+    """Run one method on the prepared steps; the row (also appended to ``rows``, whose centralized row
+    gives the gap)."""
+    net = prep.case.network
+    cen_obj = next((r["objective"] for r in rows if r["method"] == "centralized"), None)
+    t0 = time.perf_counter()
+    try:
+        zoning = _zoning(prep, k, max_share) if k else None
+        records = run_method(method, prep, zoning, "zenoh", cfg, max_rounds)
+    except (VoltzoneError, RuntimeError) as exc:
+        rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
+        print(f"{case} {method} k={k}: {exc}", file=sys.stderr)
+        return None
+    s = summarize(net, records)
+    secs = [r.seconds + r.overhead_seconds for r in records]
+    relax = [r.extra.get("relaxation_s") for r in records]
+    relax = None if None in relax else relax
+    obj = s["grid_objective"] if not s["plant_failures"] else None
+    gap = None if obj is None or cen_obj is None else 100.0 * (obj - cen_obj) / abs(cen_obj)
+    rounds = [r.extra.get("rounds", 0) for r in records]
+    rows.append({
+        "case": case, "buses": net.n_bus, "method": method, "k": k,
+        "zones": len(zoning.zones) if zoning else None,
+        "zone_sizes": sorted((len(z.buses) for z in zoning.zones), reverse=True) if zoning else None,
+        "median_s": statistics.median(secs), "max_s": max(secs), "objective": obj, "gap_pct": gap,
+        "violations_0.1kv": s["violations_above_0.1_kv"], "plant_failures": s["plant_failures"],
+        "switches": s["switches"], "median_rounds": statistics.median(rounds) if k else None,
+        "wall_s": time.perf_counter() - t0, "banks": len(prep.devices.banks), "svcs": len(prep.devices.svcs),
+        "first_s": secs[0], "warm_median_s": statistics.median(secs[1:]) if len(secs) > 1 else None,
+        "relax_first_s": relax[0] if relax else None,
+        "relax_warm_median_s": statistics.median(relax[1:]) if relax and len(relax) > 1 else None,
+        "bound_gap_pct_max": s["gap_to_bound_pct_max"], "statuses": s["statuses"],
+    })
+    r = rows[-1]
+    print(f"{case:>15} {net.n_bus:5d} {method:>11} {('k=' + str(k)) if k else '':>5} "
+          f"{r['first_s']:8.2f} {_fmt(r['warm_median_s'], '8.2f')} {_fmt(r['relax_first_s'], '8.2f')} "
+          f"{_fmt(r['relax_warm_median_s'], '8.2f')} {_fmt(obj, '10.4f')} {_fmt(gap, '8.2f')} "
+          f"{_fmt(r['bound_gap_pct_max'], '8.3f')} {r['violations_0.1kv']:5d} {r['switches']:5d} "
+          f"{'' if r['median_rounds'] is None else r['median_rounds']:>6}", flush=True)
+    return r
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return format("", spec.split(".")[0]) if v is None else format(v, spec)
 
 
 def figure(rows: list[dict], path: Path) -> None:
@@ -116,7 +136,10 @@ def figure(rows: list[dict], path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cases", default="case14,case30,case57,case118,case300,case1354pegase")
+    ap.add_argument("--cases", default="case14,case30,case57,case118,case300,case1354pegase,case2869pegase")
+    ap.add_argument("--large", action="store_true", help="add case9241pegase")
+    ap.add_argument("--methods", default="centralized,relax-round,exchange")
+    ap.add_argument("--path", default="auto", help="the centralized path (auto, descent, tree)")
     ap.add_argument("--k", default="2,4,8")
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--start", type=int, default=17, help="first hour of the generated day (0-23)")
@@ -125,19 +148,20 @@ def main() -> None:
     ap.add_argument("--max-share", type=float, default=None,
                     help="largest zone as a share of the buses (as voltzone zones --max-share; "
                          f"default min(0.6, {BALANCE}/k))")
-    ap.add_argument("--no-centralized", action="store_true", help="only the decentralized runs (no gap then)")
     ap.add_argument("--max-rounds", type=int, default=MAX_ROUNDS, help="the agents' round cap (default %(default)s)")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{'case':>15} {'buses':>5} {'method':>11} {'':>5} {'med s':>8} {'max s':>8} {'gap %':>8} "
-          f"{'viol':>5} {'sw':>5} {'rounds':>6}")
+    print(f"{'case':>15} {'buses':>5} {'method':>11} {'':>5} {'cold s':>8} {'warm s':>8} {'rx cold':>8} "
+          f"{'rx warm':>8} {'objective':>10} {'gap %':>8} {'bound %':>8} {'viol':>5} {'sw':>5} {'rounds':>6}")
     rows: list[dict] = []
-    for case in args.cases.split(","):
+    cases = args.cases.split(",") + (["case9241pegase"] if args.large else [])
+    methods = tuple(m for m in args.methods.split(",") if m)
+    for case in cases:
         try:
-            rows += measure(case, ks, args.steps, args.start, args.first_time_limit, not args.no_centralized,
-                            args.max_share, args.max_rounds)
+            rows += measure(case, ks, args.steps, args.start, args.first_time_limit, methods,
+                            args.max_share, args.max_rounds, args.path)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))

@@ -45,9 +45,12 @@ WARM_IPOPT = {
     "ipopt.warm_start_slack_bound_frac": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
     "ipopt.warm_start_mult_bound_push": 1e-9,
+    "ipopt.max_iter": 15,
 }
 """Ipopt started from the primal-dual point of the model's last solve (its targets moved a little):
-a few iterations a solve instead of a cold barrier start"""
+a few iterations a solve instead of a cold barrier start.  A warm start that needs many more (a move
+that changes which limits bind leaves the tiny barrier far from the new active set) stops at
+``max_iter`` and is repeated from Ipopt's default start, which is then faster."""
 
 IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 

@@ -278,7 +278,9 @@ class RelaxRoundController(OptimalController):
             objective=sol.objective,
             seconds=relaxed.seconds + res.seconds,
             overhead_seconds=relaxed.overhead_seconds + res.overhead_seconds,
+            bound=relaxed.objective,
             message=f"relaxed objective {relaxed.objective:.6g}",
+            extra={"relaxation_s": relaxed.seconds},
         )
 
 

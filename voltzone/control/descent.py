@@ -133,10 +133,12 @@ class DescentController(OptimalController):
 
     Per step: the continuous relaxation (Ipopt; its objective is the decision's ``bound``), then the
     descent from the better of the rounded relaxed steps and the previous steps, ending within the
-    absolute gap of the bound or at a point no single or swap move improves.  Then, with the
-    ``bonmin`` solver and time left before the step's deadline (its time limit), BONMIN searches
-    below the descent's objective from its point (cutoff) for what remains; its result replaces the
-    descent's only if cheaper.  No decision waits past the deadline.
+    gap of the bound, at a point no single or swap move improves, or at the step's deadline:
+    ``descent_budget`` times the relaxation's time (at the latest the time limit).  Then, with the
+    ``bonmin`` solver and time left before the deadline, BONMIN searches below the descent's
+    objective from its point (cutoff) for what remains; its result replaces the descent's only if
+    cheaper.  No move or improvement starts after the deadline; the fixed-step re-solves that give
+    the descent its start always run (a decision needs one).
     """
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
@@ -149,14 +151,17 @@ class DescentController(OptimalController):
         F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
+        relaxed = solve(m, opts, limit, "ipopt")  # a cold start: after a step's moves the duals mislead
         deadline = t0 + limit
-        relaxed = solve(m, opts, limit, "ipopt", warm=True)
+        if opts.descent_budget > 0:
+            deadline = min(deadline, t0 + opts.descent_budget * (time.perf_counter() - t0))
         if not relaxed.has_solution:
             return hold_decision(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held",
                                  relaxed)
         bound = relaxed.objective
         if not len(m.K):
-            return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL)
+            return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL,
+                                  relaxed.seconds)
         found = self._descend(inp, bound, limit, deadline)
         if found is None:
             return hold_decision(inp, Status.INFEASIBLE, "no start of the descent has a solution: previous steps held")
@@ -169,7 +174,7 @@ class DescentController(OptimalController):
             better = self._improve(res.objective, left)
             if better is not None:
                 res, how = better, "descent, improved by BONMIN"
-        return self._decision(inp, res, bound, t0, how, status)
+        return self._decision(inp, res, bound, t0, how, status, relaxed.seconds)
 
     def _descend(self, inp: StepInput, bound: float, limit: float, deadline: float) -> SolveResult | None:
         """The descent from the better of the rounded relaxed steps and the previous steps."""
@@ -203,11 +208,12 @@ class DescentController(OptimalController):
         return None
 
     def _decision(self, inp: StepInput, res: SolveResult, bound: float, t0: float, how: str,
-                  status: Status) -> Decision:
+                  status: Status, relaxation_s: float) -> Decision:
         gap = relaxation_gap_pct(res.objective, bound)
         d = self.decision_from_model(inp, res, status=status,
                                      message=f"{how}; relaxation bound {bound:.6g}, gap {gap:.3g} %")
-        return dataclasses.replace(d, bound=bound, seconds=time.perf_counter() - t0, overhead_seconds=0.0)
+        return dataclasses.replace(d, bound=bound, seconds=time.perf_counter() - t0, overhead_seconds=0.0,
+                                   extra={"relaxation_s": relaxation_s})
 
 
 __all__ = ["DescentController", "local_search", "relaxation_gap_pct"]

@@ -128,15 +128,18 @@ class SolverOptions:
 
     path: str = "auto"
     """how the centralized controller decides a step: ``descent`` (relaxation, rounding, re-solve,
-    descent over single and swap moves, then BONMIN as an improver until the time limit), ``tree``
-    (BONMIN's branch and bound from bounding points, the earlier path), or ``auto``: the tree for
-    models of up to ``tree_max_banks`` banks, where it is fast and finds cheaper steps than the
-    descent, else the descent"""
-    tree_max_banks: int = 50
+    descent over single and swap moves, then BONMIN as an improver within the step's budget),
+    ``tree`` (BONMIN's branch and bound from bounding points, the earlier path), or ``auto``: the tree
+    on the study's own cases (where it finds cheaper steps than the descent at the study's sizes),
+    the descent on every other (see :meth:`centralized_path`)"""
 
     relative_gap: float = 1e-3
     """the descent path stops, and skips the improver, within this share of its objective above the
     relaxation's (or within ``absolute_gap``, whichever is wider)"""
+    descent_budget: float = 2.0
+    """the descent path's step is due by this multiple of its relaxation's solve time (and at the latest
+    by the time limit): the descent starts no move after it, and the BONMIN improver gets what is left
+    of it; 0: only the time limit"""
     improve_time_s: float | None = None
     """the descent path's BONMIN improver: its time per step (s); None: up to the step's time limit,
     0: no improver"""
@@ -149,11 +152,12 @@ class SolverOptions:
     def __post_init__(self) -> None:
         self.validate("settings")
 
-    def centralized_path(self, n_banks: int) -> str:
-        """The path a centralized controller of ``n_banks`` banks takes (``descent`` or ``tree``)."""
+    def centralized_path(self, study_model: bool) -> str:
+        """The path a centralized controller takes (``descent`` or ``tree``) on a case that is (or is not)
+        one of the study's own (:attr:`voltzone.grid.cases.Case.study_model`)."""
         if self.path != "auto":
             return self.path
-        return "tree" if n_banks <= self.tree_max_banks else "descent"
+        return "tree" if study_model else "descent"
 
     def within_descent_gap(self, upper: float, lower: float) -> bool:
         """``upper`` is within the absolute or the relative gap of ``lower`` (the descent path's test)."""
@@ -171,11 +175,12 @@ class SolverOptions:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (name != "absolute_gap" and v == 0):
                 raise InputError(source, name, v, "must be a positive number")
+        b = self.descent_budget
+        if isinstance(b, bool) or not isinstance(b, int | float) or not 0 <= b < math.inf:
+            raise InputError(source, "descent_budget", b, "must be a number >= 0")
         v = self.improve_time_s
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf):
             raise InputError(source, "improve_time_s", v, "must be a number >= 0 (or null: up to the time limit)")
-        if isinstance(self.tree_max_banks, bool) or not isinstance(self.tree_max_banks, int) or self.tree_max_banks < 0:
-            raise InputError(source, "tree_max_banks", self.tree_max_banks, "must be a whole number >= 0")
         if self.path not in self.PATHS:
             raise InputError(source, "path", self.path, f"unknown centralized path (known: {', '.join(self.PATHS)})")
         if self.num_resolve_at_root < 0:

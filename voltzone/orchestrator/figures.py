@@ -53,11 +53,20 @@ def _legend(ax, ncol: int = 1) -> None:
 
 
 def _voltages(out: Path, prep: Prepared, records: Sequence[StepRecord], title: str, failed: list[int]) -> Path:
+    """Every bus's plant voltage, or (above :data:`MAX_BUS_LINES` buses) their spread and the worst buses.
+    In kV on a grid of one voltage level, in pu where levels differ (a kV spread over 380 and 220 kV
+    buses would say nothing)."""
     net = prep.case.network
     n = len(records)
     x = np.arange(1, n + 1)
     others = [i for i in range(net.n_bus) if i != net.ref_index]
     v = np.array([[r.plant_v_kv.get(net.buses[i].id, np.nan) for i in others] for r in records])
+    base = net.base_kv[others]
+    band_lo, band_hi = net.vmin_pu[others] * base, net.vmax_pu[others] * base
+    outside = np.nan_to_num(np.maximum(band_lo - v, v - band_hi), nan=0.0).max(axis=0)  # kV
+    per_unit = len(set(base.tolist())) > 1
+    scale = base if per_unit else np.ones(len(others))
+    v, unit = v / scale, ("pu" if per_unit else "kV")
     fig, ax = plt.subplots(figsize=(9, 4.5))
     if len(others) <= MAX_BUS_LINES:
         colours = plt.get_cmap("tab20").colors
@@ -71,17 +80,15 @@ def _voltages(out: Path, prep: Prepared, records: Sequence[StepRecord], title: s
             lo[ok], med[ok], hi[ok] = np.nanmin(v[ok], 1), np.nanmedian(v[ok], 1), np.nanmax(v[ok], 1)
         ax.fill_between(x, lo, hi, color="tab:blue", alpha=0.2, label=f"all {len(others)} buses: min-max")
         ax.plot(x, med, color="tab:blue", lw=1.5, label="median")
-        band_lo, band_hi = net.vmin_pu[others] * net.base_kv[others], net.vmax_pu[others] * net.base_kv[others]
-        outside = np.nan_to_num(np.maximum(band_lo - v, v - band_hi), nan=0.0).max(axis=0)
         for j in np.argsort(-outside)[:WORST_BUSES]:
             if outside[j] > 0:
                 ax.plot(x, v[:, j], lw=1, marker=".", label=f"bus {net.buses[others[j]].id} "
                         f"(up to {outside[j]:.2f} kV outside)")
         head = "Voltage spread and the buses furthest outside the band"
-    lo_kv, hi_kv = net.vmin_pu[others[0]] * net.base_kv[others[0]], net.vmax_pu[others[0]] * net.base_kv[others[0]]
-    ax.axhline(lo_kv, color="k", ls="--", lw=1, label=f"band {lo_kv:.0f}-{hi_kv:.0f} kV")
-    ax.axhline(hi_kv, color="k", ls="--", lw=1)
-    _steps_axis(ax, n, "plant voltage (kV)", f"{head} - {title}", failed)
+    lo_b, hi_b = band_lo[0] / scale[0], band_hi[0] / scale[0]
+    ax.axhline(lo_b, color="k", ls="--", lw=1, label=f"band {lo_b:.3g}-{hi_b:.3g} {unit}")
+    ax.axhline(hi_b, color="k", ls="--", lw=1)
+    _steps_axis(ax, n, f"plant voltage ({unit})", f"{head} - {title}", failed)
     _legend(ax, ncol=1 if len(others) <= 10 or len(others) > MAX_BUS_LINES else 2)
     path = out / "voltages.png"
     _save(fig, path)

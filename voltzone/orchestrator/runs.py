@@ -116,7 +116,7 @@ def prepare(cfg: RunConfig) -> Prepared:
 
 def make_controller(kind: str, prep: Prepared) -> Controller:
     net = prep.case.network
-    if kind == "centralized" and prep.options.centralized_path(len(prep.devices.banks)) == "descent":
+    if kind == "centralized" and prep.options.centralized_path(prep.case.study_model) == "descent":
         return DescentController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
     if kind == "centralized":
         return OptimalController(net, prep.devices, prep.weights, prep.options,
