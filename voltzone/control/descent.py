@@ -4,7 +4,7 @@
 improves, over swaps (one bank a step up, another a step down), each move's continuous part re-solved
 with the steps held.  :class:`DescentController` decides a step by relaxation, rounding, fixed-step
 re-solve and that descent, then lets BONMIN improve on the result in what is left of the step's
-deadline.  The relaxation's objective is a (local) lower bound that every decision reports beside
+time limit.  The relaxation's objective is a (local) lower bound that every decision reports beside
 its objective; the entries of ARPA-E's GO Competition (Challenge 2) handled integer shunts on
 large grids the same way (relax, snap, re-solve).
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pyomo.environ as pyo
@@ -26,9 +27,31 @@ from voltzone.control.status import Status
 from voltzone.grid.network import Network
 
 
+@dataclass
+class Budget:
+    """What a descent may still spend: moves to re-solve (None: any number) and a wall-clock deadline
+    (a ``time.perf_counter`` value; None: none).  ``cut`` records that it ran out before the descent
+    ended by its own rule."""
+
+    moves: int | None = None
+    deadline: float | None = None
+    cut: bool = False
+
+    def spent(self) -> bool:
+        """True once nothing is left (and the descent is then cut)."""
+        out = (self.moves is not None and self.moves <= 0) or (
+            self.deadline is not None and time.perf_counter() >= self.deadline)
+        self.cut = self.cut or out
+        return out
+
+    def take(self) -> None:
+        if self.moves is not None:
+            self.moves -= 1
+
+
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
                  steps: np.ndarray, gap_test: bool = True, *, bound: float | None = None,
-                 swaps: bool = False, deadline: float | None = None,
+                 swaps: bool = False, budget: Budget | None = None,
                  relative: bool = False) -> tuple[np.ndarray, SolveResult] | None:
     """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
     and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
@@ -36,8 +59,8 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
     ``bound``: that objective, where the caller has it; else, with ``gap_test``, it is solved here
     (without, the descent ends by local minimality only).  ``swaps``: where no single move improves,
-    pairs of opposite moves are tried too.  ``deadline`` (a ``time.perf_counter`` value): no move is
-    started after it.  ``relative``: the gap test takes ``options.relative_gap`` too.  The result
+    pairs of opposite moves are tried too.  ``budget``: no move is started once it is spent (it then
+    records that the descent was cut).  ``relative``: the gap test takes ``options.relative_gap`` too.  The result
     is the best point found and the solve there; None if ``steps`` itself has no solution.  The
     model is left at the result.
 
@@ -60,14 +83,14 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
         return None
     value, at_best, here = r.objective, F.ModelSnapshot(m), r
 
-    def late() -> bool:
-        return deadline is not None and time.perf_counter() >= deadline
-
+    budget = budget or Budget()
+    late = budget.spent
     within = options.within_descent_gap if relative else options.within_gap
     while not within(value, bound) and not late():
-        found = _best_move(m, options, time_limit_s, _single_moves(here, best, lo, hi), best, value, at_best, late)
+        found = _best_move(m, options, time_limit_s, _single_moves(here, best, lo, hi), best, value, at_best, budget)
         if found is None and swaps and not late():
-            found = _best_move(m, options, time_limit_s, _swap_moves(here, best, lo, hi), best, value, at_best, late)
+            found = _best_move(m, options, time_limit_s, _swap_moves(here, best, lo, hi), best, value, at_best,
+                               budget)
         if found is None:
             break
         value, best, at_best, here = found
@@ -93,14 +116,17 @@ def _swap_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray
 
 
 def _best_move(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float, moves: list[Move],
-               best: np.ndarray, value: float, at_best: F.ModelSnapshot, late) -> tuple | None:
+               best: np.ndarray, value: float, at_best: F.ModelSnapshot, budget: Budget) -> tuple | None:
     """The move of ``moves`` that lowers the objective most (re-solved in bound order, pruned)."""
     found: tuple[float, np.ndarray, F.ModelSnapshot, SolveResult] | None = None
     sess, _ = session(m)
     duals = sess.multipliers
     for low, change in moves:
-        if low >= (-1e-7 if found is None else found[0] - value) or late():
+        if low >= (-1e-7 if found is None else found[0] - value):
             break  # no move left can improve on the best one found
+        if budget.spent():
+            break
+        budget.take()
         trial = best.copy()
         for k, d in change:
             trial[k] += d
@@ -133,12 +159,12 @@ class DescentController(OptimalController):
 
     Per step: the continuous relaxation (Ipopt; its objective is the decision's ``bound``), then the
     descent from the better of the rounded relaxed steps and the previous steps, ending within the
-    gap of the bound, at a point no single or swap move improves, or at the step's deadline:
-    ``descent_budget`` times the relaxation's time (at the latest the time limit).  Then, with the
-    ``bonmin`` solver and time left before the deadline, BONMIN searches below the descent's
-    objective from its point (cutoff) for what remains; its result replaces the descent's only if
-    cheaper.  No move or improvement starts after the deadline; the fixed-step re-solves that give
-    the descent its start always run (a decision needs one).
+    gap of the bound, at a point no single or swap move improves, or once it has re-solved
+    ``descent_moves`` moves (a count, so that a step decides the same on every machine; the time
+    limit also ends it).  Such a cut step has status ``interrupted``.  Then, with the ``bonmin``
+    solver and ``improve_time_s`` > 0, BONMIN searches below the descent's objective from its point
+    (cutoff) for that long, at most until the time limit; its result replaces the descent's only if
+    cheaper.  The fixed-step re-solves that give the descent its start always run.
     """
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
@@ -153,8 +179,6 @@ class DescentController(OptimalController):
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         relaxed = solve(m, opts, limit, "ipopt")  # a cold start: after a step's moves the duals mislead
         deadline = t0 + limit
-        if opts.descent_budget > 0:
-            deadline = min(deadline, t0 + opts.descent_budget * (time.perf_counter() - t0))
         if not relaxed.has_solution:
             return hold_decision(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held",
                                  relaxed)
@@ -162,21 +186,20 @@ class DescentController(OptimalController):
         if not len(m.K):
             return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL,
                                   relaxed.seconds)
-        found = self._descend(inp, bound, limit, deadline)
+        budget = Budget(moves=opts.descent_moves, deadline=deadline)
+        found = self._descend(inp, bound, limit, budget)
         if found is None:
             return hold_decision(inp, Status.INFEASIBLE, "no start of the descent has a solution: previous steps held")
         res, how = found, "descent"
-        status = Status.INTERRUPTED if time.perf_counter() >= deadline else Status.OPTIMAL
-        left = deadline - time.perf_counter()
-        if opts.improve_time_s is not None:
-            left = min(left, opts.improve_time_s)
+        status = Status.INTERRUPTED if budget.cut else Status.OPTIMAL
+        left = min(deadline - time.perf_counter(), opts.improve_time_s)
         if opts.solver == "bonmin" and not opts.within_descent_gap(res.objective, bound) and left > 0.0:
             better = self._improve(res.objective, left)
             if better is not None:
                 res, how = better, "descent, improved by BONMIN"
         return self._decision(inp, res, bound, t0, how, status, relaxed.seconds)
 
-    def _descend(self, inp: StepInput, bound: float, limit: float, deadline: float) -> SolveResult | None:
+    def _descend(self, inp: StepInput, bound: float, limit: float, budget: Budget) -> SolveResult | None:
         """The descent from the better of the rounded relaxed steps and the previous steps."""
         m, opts = self.model, self.options
         at_relaxed = F.ModelSnapshot(m)
@@ -190,7 +213,7 @@ class DescentController(OptimalController):
         if best is None:
             return None
         best[2].restore()
-        out = local_search(m, opts, limit, best[1], bound=bound, swaps=True, deadline=deadline, relative=True)
+        out = local_search(m, opts, limit, best[1], bound=bound, swaps=True, budget=budget, relative=True)
         return None if out is None else out[1]
 
     def _improve(self, value: float, left: float) -> SolveResult | None:
@@ -216,4 +239,4 @@ class DescentController(OptimalController):
                                    extra={"relaxation_s": relaxation_s})
 
 
-__all__ = ["DescentController", "local_search", "relaxation_gap_pct"]
+__all__ = ["Budget", "DescentController", "local_search", "relaxation_gap_pct"]

@@ -136,12 +136,11 @@ class SolverOptions:
     relative_gap: float = 1e-3
     """the descent path stops, and skips the improver, within this share of its objective above the
     relaxation's (or within ``absolute_gap``, whichever is wider)"""
-    descent_budget: float = 2.0
-    """the descent path's step is due by this multiple of its relaxation's solve time (and at the latest
-    by the time limit): the descent starts no move after it, and the BONMIN improver gets what is left
-    of it; 0: only the time limit"""
-    improve_time_s: float | None = None
-    """the descent path's BONMIN improver: its time per step (s); None: up to the step's time limit,
+    descent_moves: int = 8
+    """the descent path re-solves at most this many moves a step (a count, not a time, so a step
+    decides the same on every machine)"""
+    improve_time_s: float = 0.0
+    """the descent path's BONMIN improver: its time per step (s), at most until the time limit;
     0: no improver"""
 
     SOLVERS = ("bonmin", "scip", "ipopt")
@@ -175,12 +174,12 @@ class SolverOptions:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (name != "absolute_gap" and v == 0):
                 raise InputError(source, name, v, "must be a positive number")
-        b = self.descent_budget
-        if isinstance(b, bool) or not isinstance(b, int | float) or not 0 <= b < math.inf:
-            raise InputError(source, "descent_budget", b, "must be a number >= 0")
+        b = self.descent_moves
+        if isinstance(b, bool) or not isinstance(b, int) or b < 0:
+            raise InputError(source, "descent_moves", b, "must be a whole number >= 0")
         v = self.improve_time_s
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf):
-            raise InputError(source, "improve_time_s", v, "must be a number >= 0 (or null: up to the time limit)")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
+            raise InputError(source, "improve_time_s", v, "must be a number >= 0")
         if self.path not in self.PATHS:
             raise InputError(source, "path", self.path, f"unknown centralized path (known: {', '.join(self.PATHS)})")
         if self.num_resolve_at_root < 0:

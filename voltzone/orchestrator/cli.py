@@ -215,8 +215,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=_positive(int, "--steps"), help="run only N steps (default: to the profile's end)")
     p.add_argument("--solver", default="bonmin", choices=SolverOptions.MINLP_SOLVERS, help="MINLP backend")
     p.add_argument("--path", default="auto", choices=SolverOptions.PATHS,
-                   help="centralized path: descent (relaxation, rounding, descent, BONMIN as improver within "
-                   "the step's budget), tree (BONMIN's branch and bound from bounding points), auto (default: "
+                   help="centralized path: descent (relaxation, rounding, descent over single and swap "
+                   "moves), tree (BONMIN's branch and bound from bounding points), auto (default: "
                    "the tree on the study's own cases, the descent on every other)")
     p.add_argument("--devices", help="device set of the case or a .json/.toml device file "
                    "(default: the case's first set, or the default placement)")
