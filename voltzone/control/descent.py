@@ -19,7 +19,7 @@ import numpy as np
 import pyomo.environ as pyo
 
 from voltzone.control import formulation as F
-from voltzone.control.backends import SolveResult, session, solve
+from voltzone.control.backends import SolveResult, prepare_solvers, session, solve
 from voltzone.control.controllers import Decision, OptimalController, StepInput, hold_decision
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions, Weights
@@ -169,16 +169,28 @@ class DescentController(OptimalController):
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
                  stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
-        super().__init__(net, devices, weights, options, name="centralized", stability_limit=stability_limit)
+        super().__init__(net, devices, weights, options, name="centralized", stability_limit=stability_limit,
+                         prepare=False)
+        # every NLP of a step runs with the one limit nlp_limit_s (the step's own limit is the deadline):
+        # casadi builds a solver per time limit, costly on a large grid, so both are built once, here
+        t = time.perf_counter()
+        prepare_solvers(self.model, dataclasses.replace(options, first_step_time_limit_s=self.nlp_limit_s),
+                        warm=True)
+        self.build_seconds += time.perf_counter() - t
+
+    @property
+    def nlp_limit_s(self) -> float:
+        """The time limit of every NLP solve of the descent path (s)."""
+        return self.options.time_limit_s
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
         t0 = time.perf_counter()
         F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
-        limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
+        deadline = t0 + (opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s)
+        limit = self.nlp_limit_s
         relaxed = solve(m, opts, limit, "ipopt")  # a cold start: after a step's moves the duals mislead
-        deadline = t0 + limit
         if not relaxed.has_solution:
             return hold_decision(inp, relaxed.status, f"relaxation failed ({relaxed.message}): previous steps held",
                                  relaxed)
@@ -224,7 +236,7 @@ class DescentController(OptimalController):
         run = dataclasses.replace(opts, num_resolve_at_root=0, extra=(("bonmin.warm_start", "optimum"), *opts.extra))
         r = solve(m, run, left, "bonmin", cutoff=value - opts.absolute_gap)
         if r.has_solution and r.objective < value - 1e-9:
-            polished = solve(m, opts, left, fixed_steps=self.rounded_steps(), warm=True)
+            polished = solve(m, opts, self.nlp_limit_s, fixed_steps=self.rounded_steps(), warm=True)
             if polished.has_solution and polished.objective < value:
                 return dataclasses.replace(polished, seconds=r.seconds + polished.seconds)
         keep.restore()
