@@ -23,7 +23,9 @@ def test_placement_is_deterministic_and_within_limits(name):
     a, b = case_device_set(case), case_device_set(load_case(name))
     assert a == b and a.banks and a.svcs
     pq = {bus.id for bus in net.buses if bus.type == BusType.PQ}
-    shunts = {sh.bus for sh in net.shunts if sh.b_mvar}
+    from voltzone.control.placement import MIN_SHUNT_BANK_MVAR
+
+    shunts = {sh.bus for sh in net.shunts if abs(sh.b_mvar) >= MIN_SHUNT_BANK_MVAR}
     gens = {g.bus for g in net.generators}
     b_of = {sh.bus: sh.b_mvar for sh in net.shunts}
     for bank in a.banks:

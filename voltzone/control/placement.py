@@ -2,11 +2,13 @@
 
 Rule:
 
-1. A bank at every bus with a fixed MATPOWER shunt: the shunt itself made
-   switchable in halves (step = half its |B|, 0..2 steps of its own kind:
-   capacitor for B > 0, reactor for B < 0), starting at the full shunt.  The
-   bank replaces the shunt (:func:`~voltzone.control.devices.absorb_shunts`),
-   so the grid starts in the case's own state.
+1. A bank at every bus with a fixed MATPOWER shunt of at least
+   :data:`MIN_SHUNT_BANK_MVAR`: the shunt itself made switchable in halves
+   (step = half its |B|, 0..2 steps of its own kind: capacitor for B > 0,
+   reactor for B < 0), starting at the full shunt.  The bank replaces the
+   shunt (:func:`~voltzone.control.devices.absorb_shunts`), so the grid starts
+   in the case's own state.  Smaller shunts (the PEGASE grids have hundreds of
+   a few MVAr) stay fixed: a step below 5 MVAr is no transmission control.
 2. A bank at the PQ buses with the largest voltage sensitivity dV_i/dQ_i (the
    weakest buses; one for every ten buses, at least one): step sized for about
    1 % voltage change (0.01 / S_ii pu, rounded to 5 MVAr, 5 to 100 MVAr),
@@ -45,11 +47,15 @@ from voltzone.grid.cases import Case
 from voltzone.grid.network import BusType, Network
 from voltzone.grid.sensitivity import sensitivity
 
+MIN_SHUNT_BANK_MVAR = 10.0
+"""a fixed shunt becomes a switchable bank from this |B| (MVAr at 1 pu): steps of at least 5 MVAr,
+the smallest step of the placed banks"""
+
 
 def default_devices(net: Network) -> DeviceSet:
     banks: dict[int, Bank] = {}
     for sh in net.shunts:
-        if sh.b_mvar == 0:
+        if abs(sh.b_mvar) < MIN_SHUNT_BANK_MVAR:
             continue
         lo, hi = (0, 2) if sh.b_mvar > 0 else (-2, 0)
         banks[sh.bus] = Bank(bus=sh.bus, step_mvar=abs(sh.b_mvar) / 2, min_steps=lo, max_steps=hi,
