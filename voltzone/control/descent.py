@@ -51,8 +51,8 @@ class Budget:
 
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
                  steps: np.ndarray, gap_test: bool = True, *, bound: float | None = None,
-                 swaps: bool = False, budget: Budget | None = None,
-                 relative: bool = False) -> tuple[np.ndarray, SolveResult] | None:
+                 swaps: bool = False, budget: Budget | None = None, relative: bool = False,
+                 solved: SolveResult | None = None) -> tuple[np.ndarray, SolveResult] | None:
     """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
     and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
     the best move that lowers the objective, until none does, or until the current point is
@@ -60,7 +60,8 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     ``bound``: that objective, where the caller has it; else, with ``gap_test``, it is solved here
     (without, the descent ends by local minimality only).  ``swaps``: where no single move improves,
     pairs of opposite moves are tried too.  ``budget``: no move is started once it is spent (it then
-    records that the descent was cut).  ``relative``: the gap test takes ``options.relative_gap`` too.  The result
+    records that the descent was cut).  ``relative``: the gap test takes ``options.relative_gap`` too.
+    ``solved``: the solve at ``steps`` already done, the model (and its session's multipliers) left there.  The result
     is the best point found and the solve there; None if ``steps`` itself has no solution.  The
     model is left at the result.
 
@@ -78,7 +79,7 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
         if gap_test:
             relaxed = solve(m, options, time_limit_s, "ipopt", warm=True)
             bound = relaxed.objective if relaxed.has_solution else float("-inf")
-    r = solve(m, options, time_limit_s, fixed_steps=best, warm=True)
+    r = solved if solved is not None else solve(m, options, time_limit_s, fixed_steps=best, warm=True)
     if not r.has_solution:
         return None
     value, at_best, here = r.objective, F.ModelSnapshot(m), r
@@ -214,18 +215,22 @@ class DescentController(OptimalController):
     def _descend(self, inp: StepInput, bound: float, limit: float, budget: Budget) -> SolveResult | None:
         """The descent from the better of the rounded relaxed steps and the previous steps."""
         m, opts = self.model, self.options
-        at_relaxed = F.ModelSnapshot(m)
+        sess, _ = session(m)
+        at_relaxed, relaxed_duals = F.ModelSnapshot(m), sess.multipliers
         starts = [self.rounded_steps()] + ([self.local_steps(inp.prev_steps)] if inp.step > 0 else [])
-        best: tuple[float, np.ndarray, F.ModelSnapshot] | None = None
+        best: tuple[SolveResult, np.ndarray, F.ModelSnapshot, object] | None = None
         for steps in starts:
             at_relaxed.restore()
+            sess.multipliers = relaxed_duals  # each start from the relaxation, primal and dual
             r = solve(m, opts, limit, fixed_steps=steps, warm=True)
-            if r.has_solution and (best is None or r.objective < best[0]):
-                best = (r.objective, steps, F.ModelSnapshot(m))
+            if r.has_solution and (best is None or r.objective < best[0].objective):
+                best = (r, steps, F.ModelSnapshot(m), sess.multipliers)
         if best is None:
             return None
         best[2].restore()
-        out = local_search(m, opts, limit, best[1], bound=bound, swaps=True, budget=budget, relative=True)
+        sess.multipliers = best[3]
+        out = local_search(m, opts, limit, best[1], bound=bound, swaps=True, budget=budget, relative=True,
+                           solved=best[0])
         return None if out is None else out[1]
 
     def _improve(self, value: float, left: float) -> SolveResult | None:
