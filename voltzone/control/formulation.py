@@ -315,7 +315,7 @@ def stability_margin(net: Network, devices: DeviceSet, limit: float) -> Stabilit
     p, q = net.scheduled_mw_mvar()
     try:
         plant = plant_flow(net, p, q, devices, devices.initial_steps(), np.zeros(len(devices.svcs)), None,
-                           devices.initial_setpoints() if devices.svcs else None)
+                           devices.initial_setpoints())
         held = set(devices.svc_buses)
         flow_net = plant.pf.network
         buses = tuple(replace(b, type=BusType.PV) if b.id in held and b.type == BusType.PQ else b
