@@ -144,6 +144,35 @@ def test_ctrl_c_during_a_solve_exits_130_and_writes_nothing(argv, tmp_path):
     assert not (tmp_path / "D").exists()
 
 
+def test_an_error_after_ctrl_c_is_the_interrupt_not_a_traceback(tmp_path, monkeypatch, capsys):
+    """A Ctrl-C raised inside a native callback surfaces as another error (casadi: SystemError)."""
+    import threading
+
+    from voltzone import interrupts
+
+    monkeypatch.setattr(interrupts, "_requested", threading.Event())
+
+    def ctrl_c_inside_casadi(*args, **kwargs):
+        interrupts._requested.set()
+        raise SystemError("<function DM.__array__> returned a result with an exception set")
+
+    monkeypatch.setattr(cli, "prepare", ctrl_c_inside_casadi)
+    assert main(["run", "--steps", "1", "--out", str(tmp_path / "D")]) == 130
+    assert capsys.readouterr().err.strip() == "voltzone: interrupted"
+    assert not (tmp_path / "D").exists()
+
+
+def test_an_error_without_ctrl_c_still_raises(tmp_path, monkeypatch):
+    import threading
+
+    from voltzone import interrupts
+
+    monkeypatch.setattr(interrupts, "_requested", threading.Event())
+    monkeypatch.setattr(cli, "prepare", lambda *a, **k: (_ for _ in ()).throw(SystemError("a real defect")))
+    with pytest.raises(SystemError, match="a real defect"):
+        main(["run", "--steps", "1", "--out", str(tmp_path / "D")])
+
+
 @pytest.mark.timeout(120)
 def test_ctrl_c_while_starting_up_prints_no_traceback(tmp_path):
     proc = _voltzone(["run", "--out", "D"], tmp_path)

@@ -684,15 +684,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         return int(args.func(args))
-    except VoltzoneError as exc:
-        print(f"voltzone: error: {exc}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:  # output piped into e.g. `head`
-        sys.stderr.close()
-        return 0
     except KeyboardInterrupt:
         print("voltzone: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        # A Ctrl-C raised inside a native callback (casadi's DM.__array__) comes out as another
+        # error (SystemError "returned a result with an exception set"): once one was received,
+        # every error is the interrupt.
+        if interrupts.requested():
+            print("voltzone: interrupted", file=sys.stderr)
+            return 130
+        if isinstance(exc, VoltzoneError):
+            print(f"voltzone: error: {exc}", file=sys.stderr)
+            return 2
+        if isinstance(exc, BrokenPipeError):  # output piped into e.g. `head`
+            sys.stderr.close()
+            return 0
+        raise
 
 
 if __name__ == "__main__":
