@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -16,7 +17,7 @@ from voltzone.errors import InputError, PowerFlowError
 from voltzone.grid.cases import load_case
 from voltzone.orchestrator import figures
 from voltzone.orchestrator.cli import main
-from voltzone.orchestrator.runs import RunConfig, execute, prepare
+from voltzone.orchestrator.runs import Prepared, RunConfig, execute, prepare
 from voltzone.zones.model import operating_point, zoning_for
 
 
@@ -136,9 +137,17 @@ def test_compare_takes_a_zone_file_and_the_file_knows_its_case(tmp_path, capsys)
 
 
 # item 9: output that misleads
+def _collapsing() -> tuple[RunConfig, Prepared]:
+    """The rule controller without SVCs on the heavy day, its loads (and generation) half as large
+    again from step 3: the grid has no operating point there (the plant flow fails from every start)."""
+    cfg = RunConfig(profile="heavy", controller="rule", no_svc=True, progress=False, steps=4)
+    prep = prepare(cfg)
+    loads = [(p, q) if k < 2 else (1.5 * p, 1.5 * q) for k, (p, q) in enumerate(prep.injections)]
+    return cfg, replace(prep, injections=loads)
+
+
 def test_a_collapsing_run_has_no_sums_and_its_failed_steps_say_so():
-    cfg = RunConfig(profile="heavy", controller="rule", no_svc=True, progress=False)
-    records, summary = execute(cfg)
+    records, summary = execute(*_collapsing())
     failed = [r for r in records if not r.plant_ok]
     assert failed and all(r.status == "plant-failed" and r.extra["controller_status"] for r in failed)
     for key in ("losses_mw", "svc_mvar_abs", "grid_objective", "study_objective"):
@@ -189,8 +198,7 @@ def _figures(monkeypatch, records, prep):
 
 
 def test_figures_say_what_is_empty_mark_failures_and_keep_legends_clear(monkeypatch):
-    cfg = RunConfig(profile="heavy", controller="rule", no_svc=True, progress=False)
-    prep = prepare(cfg)
+    cfg, prep = _collapsing()
     records, _ = execute(cfg, prep)
     figs = _figures(monkeypatch, records, prep)
     reactors = figs["reactors.png"].axes[0]

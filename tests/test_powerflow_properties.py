@@ -131,3 +131,46 @@ def test_dc_start_angles_are_the_dc_power_flow() -> None:
     )
     v = dc_start(net, net.injections_pu(*net.scheduled_mw_mvar()))
     assert np.allclose(np.angle(v), [0.0, -0.05]) and np.allclose(np.abs(v), [1.02, 1.0])
+
+
+def test_a_given_start_keeps_the_generators_at_their_set_points() -> None:
+    """A start from another state (PV magnitudes off their set points, angles rotated) converges
+    to the same solution as the stored start, and the result says which start it was."""
+    from voltzone.grid.cases import load_case
+
+    net = load_case("case9").network
+    base = run_pf(net)
+    held = net.bus_types != BusType.PQ
+    v0 = base.vm_pu * np.exp(1j * (base.va_rad + 0.3))
+    v0[held] *= 0.95
+    res = run_pf(net, v0=v0, dc_fallback=False)
+    assert res.start == "given"
+    np.testing.assert_allclose(res.vm_pu, base.vm_pu, atol=1e-9)
+    np.testing.assert_allclose(res.va_rad, base.va_rad, atol=1e-9)
+
+
+def test_every_plant_flow_starts_where_the_grid_is_now(monkeypatch) -> None:
+    """Step 1's plant flow starts from the grid before the decision (the previous settings at its
+    loads), every later one from the previous step's plant voltages."""
+    from voltzone.control.controllers import RelaxRoundController
+    from voltzone.orchestrator import simulate as S
+    from voltzone.orchestrator.runs import RunConfig, prepare
+
+    prep = prepare(RunConfig(case="case14", steps=3, progress=False))
+    starts: list = []
+    verify = S.verify
+
+    def seen(net, p, q, devices, decision, v0=None):
+        starts.append(v0)
+        return verify(net, p, q, devices, decision, v0)
+
+    monkeypatch.setattr(S, "verify", seen)
+    net = prep.case.network
+    ctrl = RelaxRoundController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
+    records = S.simulate(net, prep.devices, prep.weights, ctrl, prep.injections, False)
+    before = S.present_voltage(net, prep.devices, S.PlantState.initial(prep.devices).step_input(
+        0, net, prep.devices, *prep.injections[0]))
+    np.testing.assert_allclose(starts[0], before)
+    for k in (1, 2):
+        np.testing.assert_allclose(starts[k], records[k - 1].plant_voltage)
+        assert np.allclose(np.abs(starts[k]), [records[k - 1].plant_v_kv[b.id] / b.base_kv for b in net.buses])

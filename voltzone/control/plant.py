@@ -50,11 +50,14 @@ def plant_flow(
     svc_mvar: np.ndarray,
     p_free_mw: dict[int, float] | None = None,
     svc_setpoint_pu: np.ndarray | None = None,
+    v0: np.ndarray | None = None,
 ) -> PlantResult:
     """Run the plant flow; raises :class:`PowerFlowError` when it has no solution.
 
     With ``svc_setpoint_pu`` (per SVC) the SVCs regulate their bus voltage;
-    without, they inject ``svc_mvar`` as a fixed output.
+    without, they inject ``svc_mvar`` as a fixed output.  ``v0`` (complex pu per bus): where the
+    grid is now (the last plant flow's voltages), Newton's first start; then the case's stored
+    voltages and a DC start (:func:`~voltzone.grid.powerflow.run_pf`).
     """
     regulate_svcs = svc_setpoint_pu is not None and len(devices.svcs) > 0
     p, q = _injections(net, p_mw, q_mvar, devices, steps, np.zeros(len(devices.svcs)) if regulate_svcs else svc_mvar)
@@ -65,13 +68,24 @@ def plant_flow(
             if bus != ref:
                 p[net.bus_index[bus]] = val
     if not regulate_svcs:
-        res = run_pf(net, p, q, distributed_slack=distributed and bool(net.free_p_mask.any()))
+        res = _flow(net, p, q, distributed and bool(net.free_p_mask.any()), v0)
         return PlantResult(res, np.asarray(svc_mvar, dtype=float).copy())
-    return _regulated(net, p, q, devices, np.asarray(svc_setpoint_pu, dtype=float), distributed)
+    return _regulated(net, p, q, devices, np.asarray(svc_setpoint_pu, dtype=float), distributed, v0)
+
+
+def _flow(net: Network, p: np.ndarray, q: np.ndarray, distributed: bool, v0: np.ndarray | None) -> PowerFlowResult:
+    """The power flow from ``v0``, else from the stored and the DC starts."""
+    if v0 is not None:
+        try:
+            return run_pf(net, p, q, distributed_slack=distributed, v0=v0, dc_fallback=False)
+        except PowerFlowError:
+            pass
+    return run_pf(net, p, q, distributed_slack=distributed)
 
 
 def _regulated(
-    net: Network, p: np.ndarray, q: np.ndarray, devices: DeviceSet, vset: np.ndarray, distributed: bool
+    net: Network, p: np.ndarray, q: np.ndarray, devices: DeviceSet, vset: np.ndarray, distributed: bool,
+    v0: np.ndarray | None,
 ) -> PlantResult:
     """SVCs as voltage regulators: PV at ``vset`` while within limits, PQ at the violated limit otherwise."""
     idx = net.bus_index
@@ -86,7 +100,8 @@ def _regulated(
             elif buses[i].type == BusType.PQ:
                 buses[i] = replace(buses[i], type=BusType.PV, vm_pu=float(vset[k]))
         reg_net = replace(net, buses=tuple(buses))
-        res = run_pf(reg_net, p, qq, distributed_slack=distributed and bool(net.free_p_mask.any()))
+        res = _flow(reg_net, p, qq, distributed and bool(net.free_p_mask.any()), v0)
+        v0 = res.vm_pu * np.exp(1j * res.va_rad)  # the next pass starts here
         out = np.zeros(len(devices.svcs))
         changed = False
         for k, s in enumerate(devices.svcs):
@@ -108,9 +123,11 @@ def _regulated(
 
 
 def verify(
-    net: Network, p_mw: np.ndarray, q_mvar: np.ndarray, devices: DeviceSet, decision: Decision
+    net: Network, p_mw: np.ndarray, q_mvar: np.ndarray, devices: DeviceSet, decision: Decision,
+    v0: np.ndarray | None = None,
 ) -> PlantResult:
+    """The plant flow of ``decision``, from ``v0`` where the grid is now (see :func:`plant_flow`)."""
     return plant_flow(
         net, p_mw, q_mvar, devices, decision.bank_steps, decision.svc_mvar, decision.p_free_mw,
-        decision.svc_setpoint_pu,
+        decision.svc_setpoint_pu, v0,
     )

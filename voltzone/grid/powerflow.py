@@ -146,8 +146,9 @@ def run_pf(
     network's generators minus loads).  On PV and REF buses Q is free, on the
     REF bus P is free; with ``distributed_slack`` (default: when the network
     has ``free_p`` buses) the free-P buses and the reference bus share the
-    balance by participation.  Starts from ``v0`` (pu, complex) or the stored voltages, then, with
-    ``dc_fallback``, from a DC start.  Raises :class:`PowerFlowError` with the first start's reason.
+    balance by participation.  Starts from ``v0`` (pu, complex; the PV and REF buses at their set
+    points, the REF bus at its angle) or the stored voltages, then, with ``dc_fallback``, from a DC
+    start.  Raises :class:`PowerFlowError` with the first start's reason.
     """
     sbus = _checked_injections(net, p_mw, q_mvar)
     types = net.bus_types
@@ -157,7 +158,7 @@ def run_pf(
         distributed_slack = bool(net.free_p_mask.any())
     alpha = _participation(net, ref) if distributed_slack else np.zeros(net.n_bus)
     p_rows = np.r_[ref, pvpq] if distributed_slack else pvpq
-    starts = [("stored", net.initial_voltage)] if v0 is None else [("given", lambda: np.asarray(v0, complex).copy())]
+    starts = [("stored", net.initial_voltage)] if v0 is None else [("given", lambda: _held_at_setpoints(net, v0))]
     if dc_fallback:
         starts.append(("dc", lambda: dc_start(net, sbus)))
     first: PowerFlowError | None = None
@@ -222,6 +223,18 @@ def _checked_injections(net: Network, p_mw: np.ndarray | None, q_mvar: np.ndarra
     if not np.all(np.isfinite(sbus)):
         raise PowerFlowError(f"{net.name}: scheduled injections contain NaN or infinite values")
     return sbus
+
+
+def _held_at_setpoints(net: Network, v0: np.ndarray) -> np.ndarray:
+    """``v0`` with the PV and REF buses' magnitudes at their set points and the REF angle at its own."""
+    v = np.asarray(v0, complex).copy()
+    types = net.bus_types
+    stored = net.initial_voltage()
+    held = types != BusType.PQ
+    v[held] = np.abs(stored[held]) * np.exp(1j * np.angle(v[held]))
+    ref = np.flatnonzero(types == BusType.REF)
+    v *= np.exp(1j * (np.angle(stored[ref[0]]) - np.angle(v[ref[0]]))) if len(ref) else 1.0
+    return v
 
 
 def _participation(net: Network, ref: np.ndarray) -> np.ndarray:

@@ -53,9 +53,12 @@ class StepRecord:
     stop_reason: str | None = None
     """why the zone agents stopped (a :class:`~voltzone.control.status.StopReason`); None: one controller"""
     extra: dict = field(default_factory=dict)
+    plant_voltage: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """the plant's complex bus voltages (pu), where the next step's plant flow starts; not written"""
 
     def to_json(self) -> dict:
         d = asdict(self)
+        d.pop("plant_voltage")
         for key in ("bank_steps", "svc_mvar", "plant_v_kv"):
             d[key] = {str(k): v for k, v in d[key].items()}
         return d
@@ -88,14 +91,30 @@ class Progress:
         sys.stderr.flush()
 
 
-def plant_voltmeter(net: Network, devices: DeviceSet, p_mw: np.ndarray, q_mvar: np.ndarray):
-    """The plant's bus voltages (pu) for given bank steps and SVC set points, at this step's loads."""
+def plant_voltmeter(net: Network, devices: DeviceSet, p_mw: np.ndarray, q_mvar: np.ndarray,
+                    start: np.ndarray | None = None):
+    """The plant's bus voltages (pu) for given bank steps and SVC set points, at this step's loads;
+    each flow starts from ``start`` (complex pu), then from the last measurement's voltages."""
     idle = np.zeros(len(devices.svcs))
+    last = [start]
 
     def measure(steps: np.ndarray, setpoints: np.ndarray | None) -> np.ndarray:
-        return plant_flow(net, p_mw, q_mvar, devices, steps, idle, None, setpoints).pf.vm_pu
+        pf = plant_flow(net, p_mw, q_mvar, devices, steps, idle, None, setpoints, last[0]).pf
+        last[0] = pf.vm_pu * np.exp(1j * pf.va_rad)
+        return pf.vm_pu
 
     return measure
+
+
+def present_voltage(net: Network, devices: DeviceSet, inp: StepInput) -> np.ndarray | None:
+    """The plant's complex bus voltages (pu) before the step's decision: its loads with the devices
+    as the previous step left them; None where that flow has no solution."""
+    try:
+        pf = plant_flow(net, inp.p_mw, inp.q_mvar, devices, inp.prev_steps, inp.prev_svc_mvar, None,
+                        inp.prev_svc_setpoint_pu).pf
+    except PowerFlowError:
+        return None
+    return pf.vm_pu * np.exp(1j * pf.va_rad)
 
 
 def record_step(
@@ -104,13 +123,16 @@ def record_step(
     weights: Weights,
     inp: StepInput,
     decision: Decision,
+    start: np.ndarray | None = None,
 ) -> StepRecord:
-    """Verify ``decision`` in the plant and turn it into a step record."""
+    """Verify ``decision`` in the plant and turn it into a step record.  ``start``: the plant's
+    voltages now (complex pu), where its flow starts (:func:`~voltzone.control.plant.plant_flow`)."""
     banks = [b.bus for b in devices.banks]
     svcs = [s.bus for s in devices.svcs]
     switches = int(np.abs(decision.bank_steps - inp.prev_steps).sum())
     try:
-        plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision)
+        plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision,
+                       present_voltage(net, devices, inp) if start is None else start)
     except PowerFlowError as exc:
         extra = {**(decision.extra or {}), "controller_status": str(decision.status)}
         return StepRecord(
@@ -155,6 +177,7 @@ def record_step(
         grid_objective=whole,
         stop_reason=(decision.extra or {}).get("stop_reason"),
         extra=dict(decision.extra or {}),
+        plant_voltage=pf.vm_pu * np.exp(1j * pf.va_rad),
     )
 
 
@@ -168,6 +191,8 @@ class PlantState:
     """every SVC's output (MVAr), as the plant gave it"""
     setpoints: np.ndarray | None
     """the SVCs' voltage set points (pu); None: idle"""
+    voltage: np.ndarray | None = None
+    """the plant's complex bus voltages (pu) after the previous step; None: not known"""
 
     @classmethod
     def initial(cls, devices: DeviceSet) -> PlantState:
@@ -176,13 +201,13 @@ class PlantState:
     def step_input(self, k: int, net: Network, devices: DeviceSet, p: np.ndarray, q: np.ndarray) -> StepInput:
         """Step ``k`` (0-based) with loads ``p``, ``q`` from this state, measured on ``net``."""
         return StepInput(step=k, p_mw=p, q_mvar=q, prev_steps=self.steps, prev_svc_mvar=self.svc_mvar,
-                         prev_svc_setpoint_pu=self.setpoints, measure=plant_voltmeter(net, devices, p, q))
+                         prev_svc_setpoint_pu=self.setpoints, measure=plant_voltmeter(net, devices, p, q, self.voltage))
 
     @staticmethod
     def after(decision: Decision, rec: StepRecord, devices: DeviceSet) -> PlantState:
         """The state a decision leaves (the SVCs' outputs from the plant, or as decided where it failed)."""
         svc = np.array([rec.svc_mvar[s.bus] for s in devices.svcs]) if rec.plant_ok else decision.svc_mvar
-        return PlantState(decision.bank_steps.copy(), svc, decision.svc_setpoint_pu)
+        return PlantState(decision.bank_steps.copy(), svc, decision.svc_setpoint_pu, rec.plant_voltage)
 
 
 def simulate(
@@ -201,7 +226,7 @@ def simulate(
     for k, (p, q) in enumerate(injections):
         inp = state.step_input(k, net, devices, p, q)
         decision = controller.decide(inp)
-        rec = record_step(net, devices, weights, inp, decision)
+        rec = record_step(net, devices, weights, inp, decision, state.voltage)
         records.append(rec)
         if on_step:
             on_step(rec)
@@ -229,10 +254,10 @@ def side_by_side(
     for k, (p, q) in enumerate(injections):
         inp = state.step_input(k, net, devices, p, q)
         ref = reference.decide(inp)
-        rec = record_step(net, devices, weights, inp, ref)
+        rec = record_step(net, devices, weights, inp, ref, state.voltage)
         out[0].append(rec)
         for records, ctrl in zip(out[1:], others, strict=True):
-            records.append(record_step(net, devices, weights, inp, ctrl.decide(inp)))
+            records.append(record_step(net, devices, weights, inp, ctrl.decide(inp), state.voltage))
         state = PlantState.after(ref, rec, devices)
         bar.update(k + 1, f"{rec.status:<11} {rec.seconds:6.2f} s")
     return out

@@ -216,7 +216,7 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
                 t = time.monotonic()
                 decision = ctrl.decide(inp)
                 wall = time.monotonic() - t
-                rec = record_step(net, devices, weights, inp, decision)
+                rec = record_step(net, devices, weights, inp, decision, state.voltage)
                 rec.extra.update(wall_seconds=wall, faults=[f.text for f in faults if f.at(k)],
                                  rejected=ctrl.rejected)
                 state = PlantState.after(decision, rec, devices)
@@ -295,7 +295,7 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
             key = out
         inp = state.step_input(k, ctrl.net, devices, p, q)
         d: Decision = ctrl.decide(inp)
-        rec = record_step(ctrl.net, devices, weights, inp, d)
+        rec = record_step(ctrl.net, devices, weights, inp, d, state.voltage)
         records.append(rec.to_json())
         state = PlantState.after(d, rec, devices)
     return records
