@@ -79,3 +79,40 @@ def test_stability_bounds_come_from_the_grid() -> None:
     assert mg.upper > 2 * DEFAULT_STABILITY_LIMIT and mg.lower.min() < 0
     sn, sdevs = controlled_case(load_case("south_norway16"))
     assert stability_margin(sn.network, sdevs, DEFAULT_STABILITY_LIMIT).upper == DEFAULT_STABILITY_LIMIT
+
+
+def test_the_descent_spends_its_share_of_the_relaxations_iterations(monkeypatch) -> None:
+    """case57's evening step: a fixed-step re-solve is started only while the step's budget
+    (``descent_effort`` times the relaxation's Ipopt iterations) is not spent, and a larger budget
+    never decides a dearer step."""
+    import dataclasses
+    import math
+
+    import voltzone.control.descent as D
+    from voltzone.orchestrator.runs import RunConfig, prepare
+    from voltzone.orchestrator.simulate import PlantState
+
+    prep = prepare(RunConfig(case="case57", start=18, steps=1, progress=False))
+    inp = PlantState.initial(prep.devices).step_input(0, prep.case.network, prep.devices, *prep.injections[0])
+    solve = D.solve
+    objective = {}
+    log: list = []
+
+    def logged(*a, **k):
+        log.append((k.get("fixed_steps") is None, solve(*a, **k)))
+        return log[-1][1]
+
+    monkeypatch.setattr(D, "solve", logged)
+    for effort in (0.0, 0.75, 20.0):
+        log.clear()
+        opts = dataclasses.replace(prep.options, descent_effort=effort, descent_moves=1000, relative_gap=0.0)
+        ctrl = D.DescentController(prep.case.network, prep.devices, prep.weights, opts, prep.stability_limit)
+        d = ctrl.decide(inp)
+        relaxation = [r for relaxed, r in log if relaxed]
+        fixed = [r.iterations for relaxed, r in log if not relaxed]
+        budget = math.ceil(effort * relaxation[0].iterations)
+        assert len(relaxation) == 1 and fixed
+        assert all(sum(fixed[:k]) < budget for k in range(1, len(fixed))), (effort, budget, fixed)
+        objective[effort] = d.objective
+    assert objective[20.0] <= objective[0.75] + 1e-9 <= objective[0.0] + 2e-9
+    assert objective[20.0] < objective[0.0] - 1e-4  # the descent moved

@@ -45,12 +45,14 @@ WARM_IPOPT = {
     "ipopt.warm_start_slack_bound_frac": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
     "ipopt.warm_start_mult_bound_push": 1e-9,
-    "ipopt.max_iter": 15,
+    "ipopt.max_iter": 30,
 }
 """Ipopt started from the primal-dual point of the model's last solve (its targets moved a little):
 a few iterations a solve instead of a cold barrier start.  A warm start that needs many more (a move
 that changes which limits bind leaves the tiny barrier far from the new active set) stops at
-``max_iter`` and is repeated from Ipopt's default start, which is then faster."""
+``max_iter`` and is repeated from Ipopt's default start.  The cap is about a cold solve's count: on
+case1354pegase the rounded steps re-solved from the relaxation take 16-28 warm iterations against
+32-62 cold, so a lower cap wastes the warm iterations and then pays the cold solve too."""
 
 IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -72,6 +74,8 @@ class SolveResult:
     step_curvature: np.ndarray | None = None
     """with the bank steps held (casadi backend): half the objective's own second derivative in each
     step, the exact quadratic of the switching and compensation costs (objective units per step^2)"""
+    iterations: int | None = None
+    """Ipopt's iterations (a failed warm start's included); None for the other solvers"""
 
     @property
     def has_solution(self) -> bool:
@@ -153,13 +157,29 @@ class NlSession:
         """(bound, constraint) multipliers of the last successful Ipopt solve, for a warm start"""
         self.warm_fallbacks = 0
         """warm-started solves that failed and were repeated from the default start"""
+        self.last_iterations = 0
+        """Ipopt iterations of the last :meth:`ipopt` call (a failed warm start's included)"""
+        domains = [v.domain.bounds() for v in self.variables]
+        self._domain_lb = np.array([-np.inf if lo is None else lo for lo, _ in domains], dtype=float)
+        self._domain_ub = np.array([np.inf if hi is None else hi for _, hi in domains], dtype=float)
         self.build_seconds = time.perf_counter() - t0
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        both = [v.bounds for v in self.variables]  # one domain lookup per variable, not two
-        lb = np.array([-np.inf if lo is None else lo for lo, _ in both], dtype=float)
-        ub = np.array([np.inf if hi is None else hi for _, hi in both], dtype=float)
-        return lb, ub
+        """Every variable's (lower, upper) bounds, its domain's included (-inf/inf: none).
+
+        Read from the variables' own numeric bounds (what :func:`~voltzone.control.formulation.hold`
+        sets), a variable whose bound is an expression through Pyomo's ``bounds``; the domains are
+        those of the build (``relax_integers`` switches only between the unbounded Reals and
+        Integers).  Pyomo's ``bounds`` on every variable costs 70 ms a call on case1354pegase."""
+        own = [(v._lb, v._ub) for v in self.variables]
+        try:
+            lb = np.array([-np.inf if lo is None else lo for lo, _ in own], dtype=float)
+            ub = np.array([np.inf if hi is None else hi for _, hi in own], dtype=float)
+        except (TypeError, ValueError):  # a bound that is an expression
+            both = [v.bounds for v in self.variables]
+            lb = np.array([-np.inf if lo is None else lo for lo, _ in both], dtype=float)
+            ub = np.array([np.inf if hi is None else hi for _, hi in both], dtype=float)
+        return np.maximum(lb, self._domain_lb), np.minimum(ub, self._domain_ub)
 
     def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
         x0 = np.array([0.0 if v.value is None else v.value for v in self.variables], dtype=float)
@@ -251,18 +271,21 @@ class NlSession:
         """
         x0 = self.start(lbx, ubx)
         ret = ""
+        self.last_iterations = 0
         if warm and self.multipliers is not None:
             solver = self.solver("ipopt-warm", opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.multipliers[0], lam_g0=self.multipliers[1])
             ret = str(solver.stats().get("return_status", ""))
+            self.last_iterations += int(solver.stats().get("iter_count", 0))
             self.warm_fallbacks += ret not in IPOPT_DONE
         if ret not in IPOPT_DONE:
             solver = self.solver("ipopt", opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
             ret = str(solver.stats().get("return_status", ""))
+            self.last_iterations += int(solver.stats().get("iter_count", 0))
         if ret in IPOPT_DONE:
             self.multipliers = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
         return out, ret, solver
@@ -387,7 +410,9 @@ def _casadi_solve(
         bounds = _CBC_BOUND.findall(text)
         bound = float(bounds[-1]) if bounds else None
     overhead = prep + build + time.perf_counter() - t2
-    return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret, held_grad, held_curv)
+    iterations = sess.last_iterations if plugin == "ipopt" else None
+    return SolveResult(status, objective, bound, seconds, overhead, nodes, plugin, ret, held_grad, held_curv,
+                       iterations)
 
 
 # ---------------------------------------------------------------------------- SCIP (Pyomo scip_direct)

@@ -12,6 +12,7 @@ large grids the same way (relax, snap, re-solve).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -29,24 +30,32 @@ from voltzone.grid.network import Network
 
 @dataclass
 class Budget:
-    """What a descent may still spend: moves to re-solve (None: any number) and a wall-clock deadline
-    (a ``time.perf_counter`` value; None: none).  ``cut`` records that it ran out before the descent
-    ended by its own rule."""
+    """What a descent may still spend: moves to re-solve and Ipopt iterations (None: any number), and a
+    wall-clock deadline (a ``time.perf_counter`` value; None: none).  ``cut`` records that it ran
+    out before the descent ended by its own rule."""
 
     moves: int | None = None
+    iterations: int | None = None
     deadline: float | None = None
     cut: bool = False
 
     def spent(self) -> bool:
         """True once nothing is left (and the descent is then cut)."""
-        out = (self.moves is not None and self.moves <= 0) or (
-            self.deadline is not None and time.perf_counter() >= self.deadline)
+        out = ((self.moves is not None and self.moves <= 0) or (self.iterations is not None and self.iterations <= 0)
+               or (self.deadline is not None and time.perf_counter() >= self.deadline))
         self.cut = self.cut or out
         return out
 
-    def take(self) -> None:
+    def take(self, r: SolveResult | None = None) -> None:
+        """Count one move, and the iterations of its solve ``r``."""
         if self.moves is not None:
             self.moves -= 1
+        self.charge(r)
+
+    def charge(self, r: SolveResult | None) -> None:
+        """Count the iterations of the solve ``r`` (not a move: a start of the descent)."""
+        if self.iterations is not None and r is not None and r.iterations is not None:
+            self.iterations -= r.iterations
 
 
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
@@ -127,13 +136,13 @@ def _best_move(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float
             break  # no move left can improve on the best one found
         if budget.spent():
             break
-        budget.take()
         trial = best.copy()
         for k, d in change:
             trial[k] += d
         at_best.restore()  # every neighbour starts from the current best point, primal and dual
         sess.multipliers = duals
         r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True)
+        budget.take(r)
         if r.has_solution and r.objective < (value - 1e-7 if found is None else found[0]):
             found = (r.objective, trial, F.ModelSnapshot(m), r)
             best_duals = sess.multipliers
@@ -150,6 +159,12 @@ def _move_bound(r: SolveResult, k: int, d: int) -> float:
     return float(r.step_gradient[k] * d + r.step_curvature[k] * d * d)
 
 
+def change_bound(r: SolveResult, d: np.ndarray) -> float:
+    """Lower bound on the objective's change when the held steps of ``r`` move by ``d`` (the sum of
+    the banks' :func:`_move_bound`; -inf without the gradient)."""
+    return float(sum(_move_bound(r, k, int(dk)) for k, dk in enumerate(d) if dk))
+
+
 def relaxation_gap_pct(objective: float, bound: float) -> float:
     """How far above the relaxation's objective a decision's is, in % of the decision's."""
     return 100.0 * (objective - bound) / max(abs(objective), 1e-9)
@@ -159,13 +174,14 @@ class DescentController(OptimalController):
     """Relaxation -> rounding -> fixed-step re-solve -> descent (single and swap moves) -> BONMIN.
 
     Per step: the continuous relaxation (Ipopt; its objective is the decision's ``bound``), then the
-    descent from the better of the rounded relaxed steps and the previous steps, ending within the
-    gap of the bound, at a point no single or swap move improves, or once it has re-solved
-    ``descent_moves`` moves (a count, so that a step decides the same on every machine; the time
-    limit also ends it).  Such a cut step has status ``interrupted``.  Then, with the ``bonmin``
+    descent from the better of the rounded relaxed steps and the previous steps (:meth:`_descend`),
+    ending within the gap of the bound, at a point no single or swap move improves, or once its
+    :class:`Budget` is spent: ``descent_moves`` moves and ``descent_effort`` times the relaxation's
+    Ipopt iterations (counts, so that a step decides the same on every machine; the time limit also
+    ends it).  Such a cut step has status ``interrupted``.  Then, with the ``bonmin``
     solver and ``improve_time_s`` > 0, BONMIN searches below the descent's objective from its point
     (cutoff) for that long, at most until the time limit; its result replaces the descent's only if
-    cheaper.  The fixed-step re-solves that give the descent its start always run.
+    cheaper.  The re-solve of the rounded steps always runs.
     """
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
@@ -199,7 +215,8 @@ class DescentController(OptimalController):
         if not len(m.K):
             return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL,
                                   relaxed.seconds)
-        budget = Budget(moves=opts.descent_moves, deadline=deadline)
+        effort = None if relaxed.iterations is None else math.ceil(opts.descent_effort * relaxed.iterations)
+        budget = Budget(moves=opts.descent_moves, iterations=effort, deadline=deadline)
         found = self._descend(inp, bound, limit, budget)
         if found is None:
             return hold_decision(inp, Status.INFEASIBLE, "no start of the descent has a solution: previous steps held")
@@ -213,16 +230,25 @@ class DescentController(OptimalController):
         return self._decision(inp, res, bound, t0, how, status, relaxed.seconds)
 
     def _descend(self, inp: StepInput, bound: float, limit: float, budget: Budget) -> SolveResult | None:
-        """The descent from the better of the rounded relaxed steps and the previous steps."""
+        """The descent from the cheaper of the rounded relaxed steps and the previous steps.
+
+        The rounded steps are re-solved from the relaxation, the previous steps from that solution
+        (the same loads, a few banks apart: a few iterations), and only where its bound on the change
+        (:func:`change_bound`) leaves room for them to be cheaper by more than the absolute gap."""
         m, opts = self.model, self.options
         sess, _ = session(m)
-        at_relaxed, relaxed_duals = F.ModelSnapshot(m), sess.multipliers
-        starts = [self.rounded_steps()] + ([self.local_steps(inp.prev_steps)] if inp.step > 0 else [])
+        rounded, prev = self.rounded_steps(), self.local_steps(inp.prev_steps)
+        order = [rounded, prev] if inp.step > 0 else [rounded]
         best: tuple[SolveResult, np.ndarray, F.ModelSnapshot, object] | None = None
-        for steps in starts:
-            at_relaxed.restore()
-            sess.multipliers = relaxed_duals  # each start from the relaxation, primal and dual
+        for steps in order:
+            if best is not None and (np.array_equal(steps, best[1]) or budget.spent()
+                                     or change_bound(best[0], steps - best[1]) >= -opts.absolute_gap):
+                continue
+            if best is not None:
+                best[2].restore()
+                sess.multipliers = best[3]
             r = solve(m, opts, limit, fixed_steps=steps, warm=True)
+            budget.charge(r)
             if r.has_solution and (best is None or r.objective < best[0].objective):
                 best = (r, steps, F.ModelSnapshot(m), sess.multipliers)
         if best is None:
@@ -256,4 +282,4 @@ class DescentController(OptimalController):
                                    extra={"relaxation_s": relaxation_s})
 
 
-__all__ = ["Budget", "DescentController", "local_search", "relaxation_gap_pct"]
+__all__ = ["Budget", "DescentController", "change_bound", "local_search", "relaxation_gap_pct"]

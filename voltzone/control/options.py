@@ -139,6 +139,10 @@ class SolverOptions:
     descent_moves: int = 8
     """the descent path re-solves at most this many moves a step (a count, not a time, so a step
     decides the same on every machine)"""
+    descent_effort: float = 0.75
+    """the descent path's fixed-step re-solves (its starts and moves) may take this many times the
+    Ipopt iterations of the step's relaxation (a count, as ``descent_moves``): the discrete part of a
+    step then costs about one more relaxation"""
     improve_time_s: float = 0.0
     """the descent path's BONMIN improver: its time per step (s), at most until the time limit;
     0: no improver"""
@@ -177,6 +181,9 @@ class SolverOptions:
         b = self.descent_moves
         if isinstance(b, bool) or not isinstance(b, int) or b < 0:
             raise InputError(source, "descent_moves", b, "must be a whole number >= 0")
+        v = self.descent_effort
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
+            raise InputError(source, "descent_effort", v, "must be a number >= 0")
         v = self.improve_time_s
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
             raise InputError(source, "improve_time_s", v, "must be a number >= 0")
