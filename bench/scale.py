@@ -10,7 +10,10 @@ generators, the soft stability block).  Prints one row per grid and method: cold
 median warm-step seconds, the same for the continuous relaxation inside the step (where the method
 solves one), objective at the plant, its gap to centralized's and the largest gap to the step's
 bound (the relaxation's objective), violations above 0.1 kV (bus-steps), switchings, median rounds;
-writes scale.json and a log-log figure of seconds per step against buses.
+for exchange also the median bytes of boundary messages per round (all zones), the critical path of
+the cold and the median warm step (per round the slowest zone's solve plus the message latency:
+the step's time with one core per zone), the largest agent process's peak memory (MiB), and every
+method's wall time; writes scale.json and a log-log figure of seconds per step against buses.
 """
 
 from __future__ import annotations
@@ -87,6 +90,9 @@ def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share:
     obj = s["grid_objective"] if not s["plant_failures"] else None
     gap = None if obj is None or cen_obj is None else 100.0 * (obj - cen_obj) / abs(cen_obj)
     rounds = [r.extra.get("rounds", 0) for r in records]
+    per_round = [r.extra["bytes_per_round"] for r in records if "bytes_per_round" in r.extra]
+    critical = [r.extra["critical_path_s"] for r in records if "critical_path_s" in r.extra]
+    memory = [r.extra["agent_peak_rss_mb"] for r in records if "agent_peak_rss_mb" in r.extra]
     rows.append({
         "case": case, "buses": net.n_bus, "method": method, "k": k,
         "zones": len(zoning.zones) if zoning else None,
@@ -99,13 +105,20 @@ def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share:
         "relax_first_s": relax[0] if relax else None,
         "relax_warm_median_s": statistics.median(relax[1:]) if relax and len(relax) > 1 else None,
         "bound_gap_pct_max": s["gap_to_bound_pct_max"], "statuses": s["statuses"],
+        "bytes_per_round_median": statistics.median(per_round) if per_round else None,
+        "critical_first_s": critical[0] if critical else None,
+        "critical_warm_median_s": statistics.median(critical[1:]) if len(critical) > 1 else None,
+        "agent_peak_rss_mb": max(memory) if memory else None,
     })
     r = rows[-1]
     print(f"{case:>15} {net.n_bus:5d} {method:>11} {('k=' + str(k)) if k else '':>5} "
           f"{r['first_s']:8.2f} {_fmt(r['warm_median_s'], '8.2f')} {_fmt(r['relax_first_s'], '8.2f')} "
           f"{_fmt(r['relax_warm_median_s'], '8.2f')} {_fmt(obj, '10.4f')} {_fmt(gap, '8.2f')} "
           f"{_fmt(r['bound_gap_pct_max'], '8.3f')} {r['violations_0.1kv']:5d} {r['switches']:5d} "
-          f"{'' if r['median_rounds'] is None else r['median_rounds']:>6}", flush=True)
+          f"{'' if r['median_rounds'] is None else r['median_rounds']:>6} "
+          f"{_fmt(r['bytes_per_round_median'], '9.0f')} {_fmt(r['critical_first_s'], '8.2f')} "
+          f"{_fmt(r['critical_warm_median_s'], '8.2f')} {_fmt(r['agent_peak_rss_mb'], '7.0f')} "
+          f"{r['wall_s']:8.1f}", flush=True)
     return r
 
 
@@ -154,7 +167,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{'case':>15} {'buses':>5} {'method':>11} {'':>5} {'cold s':>8} {'warm s':>8} {'rx cold':>8} "
-          f"{'rx warm':>8} {'objective':>10} {'gap %':>8} {'bound %':>8} {'viol':>5} {'sw':>5} {'rounds':>6}")
+          f"{'rx warm':>8} {'objective':>10} {'gap %':>8} {'bound %':>8} {'viol':>5} {'sw':>5} {'rounds':>6} "
+          f"{'B/round':>9} {'cp cold':>8} {'cp warm':>8} {'MiB':>7} {'wall s':>8}")
     rows: list[dict] = []
     cases = args.cases.split(",") + (["case9241pegase"] if args.large else [])
     methods = tuple(m for m in args.methods.split(",") if m)

@@ -46,6 +46,26 @@ def test_every_zone_decides_and_the_plant_verifies(setup, method: str) -> None:
         assert all(r.extra["rounds"] == 1 for r in records)
     for a in ctrl.agents:
         assert a.rejected == 0 and a.decisions_sent == len(records)
+    for r in records:  # what the step cost: every round's messages counted, one core per zone
+        assert r.extra["bytes_sent"] >= (r.extra["rounds"] - 1) * 100
+        assert 0.0 < r.extra["critical_path_s"] <= r.seconds and r.extra["agent_peak_rss_mb"] > 50
+
+
+def test_step_traffic_sums_the_slowest_zone_of_each_round() -> None:
+    """Two zones' reports by hand: the critical path takes the slower zone per round plus the latency
+    of each round, the bytes per round come from every zone's sum."""
+    from voltzone.bus.codec import DecisionBody
+    from voltzone.orchestrator.decentralized import step_traffic
+
+    def body(compute, sent, latency, rss):
+        return DecisionBody({}, {}, {}, {}, {}, "optimal", 1.0, 3, 0.0, 1.0, 0, {}, "d", "converged",
+                            compute_s=compute, bytes_sent=sent, latency_s=latency, peak_rss_mb=rss)
+
+    t = step_traffic([body([1.0, 0.5, 0.2], 900, 0.01, 300.0), body([0.4, 0.9], 600, 0.03, 200.0)])
+    assert t["critical_path_s"] == pytest.approx(1.0 + 0.9 + 0.2 + 3 * 0.03)
+    assert t["bytes_sent"] == 1500 and t["bytes_per_round"] == pytest.approx(500.0)
+    assert t["agent_peak_rss_mb"] == 300.0
+    assert step_traffic([body(None, None, None, None)]) == {}
 
 
 def test_minlp_passes_decide_as_well_as_the_descent(setup) -> None:

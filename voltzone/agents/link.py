@@ -74,14 +74,17 @@ class AgentLink:
         """:meth:`stop` was called: the heartbeat thread has ended and the subscriptions are closed."""
         return self._stopping.is_set()
 
-    def send(self, body: object, step: int, rnd: int) -> None:
-        """Publish one message of this zone (its kind from the record ``body``) on its key of that kind."""
+    def send(self, body: object, step: int, rnd: int) -> int:
+        """Publish one message of this zone (its kind from the record ``body``) on its key of that kind;
+        its size in bytes (0 where the link is cut)."""
         with self._lock:
             self.seq += 1
             msg = Message.of(self.run, step, rnd, self.zone, self.seq, body)
             if self.cut():
-                return
-            self.transport.publish(key(self.run, "zone", self.zone, msg.kind), encode(msg))
+                return 0
+            data = encode(msg)
+            self.transport.publish(key(self.run, "zone", self.zone, msg.kind), data)
+            return len(data)
 
     def drain(self, sub, step: int) -> list[Message]:
         """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted)."""
@@ -101,13 +104,14 @@ class AgentLink:
         with self._lock:
             self._repeats_left = 0
 
-    def offer_boundary(self, step: int, rnd: int, body: BoundaryBody) -> None:
-        """Send this zone's message of a round, and repeat it until the round ends."""
-        self.send(body, step, rnd)
+    def offer_boundary(self, step: int, rnd: int, body: BoundaryBody) -> int:
+        """Send this zone's message of a round, and repeat it until the round ends; its size (bytes)."""
+        size = self.send(body, step, rnd)
         with self._lock:
             self._boundary = ((step, rnd), body)
             self._sent_at = self.clock()
             self.mode = Mode.WAIT
+        return size
 
     def offer_decision(self, step: int, rnd: int, body: DecisionBody, repeats: int) -> None:
         """Send this zone's decision of the step, and repeat it ``repeats`` times (one per heartbeat)."""

@@ -15,10 +15,13 @@ the start of the step, one solve) and ``exchange`` (docs/decentralized.md).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import resource
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from voltzone.agents.link import AgentLink, Mode
 from voltzone.agents.rounds import Phase, ZoneRounds
@@ -33,6 +36,31 @@ from voltzone.settings import Settings
 from voltzone.zones.model import Zoning
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass
+class StepTraffic:
+    """What one zone's step cost: its solve time per round (CPU s of the agent's thread), the bytes it
+    sent, the latencies it saw."""
+
+    compute_s: list[float] = field(default_factory=list)
+    bytes_sent: int = 0
+    latencies_s: dict[tuple[int, int], float] = field(default_factory=dict)
+    """(sender, round) -> latency of the first copy received (s)"""
+
+    def heard(self, msg: Message, now: float) -> None:
+        """A boundary message arrived at wall-clock time ``now``."""
+        sent = msg.payload.get("sent_at")
+        if sent is not None:
+            self.latencies_s.setdefault((msg.sender, msg.round), max(0.0, now - float(sent)))
+
+    def fields(self) -> dict:
+        """The decision's traffic fields (:class:`~voltzone.bus.codec.DecisionBody`)."""
+        lat = sorted(self.latencies_s.values())
+        rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+        return {"compute_s": [round(t, 6) for t in self.compute_s], "bytes_sent": self.bytes_sent,
+                "latency_s": lat[len(lat) // 2] if lat else None, "peak_rss_mb": rss_kib / 1024.0}
+
 
 class ZoneAgent:
     def __init__(self, net: Network, devices: DeviceSet, settings: Settings, zoning: Zoning, zone_id: int,
@@ -56,6 +84,8 @@ class ZoneAgent:
         self.stopped = False
         """the orchestrator said stop"""
         self.heard: dict[int, float] = {}
+        self.traffic = StepTraffic()
+        """the step's solve times, bytes sent and latencies seen"""
 
     def _configure(self, settings: Settings) -> None:
         """Hold ``settings`` (the model is built, or rebuilt, by :meth:`_build`)."""
@@ -138,6 +168,7 @@ class ZoneAgent:
                 self.guard.refuse("content")
                 continue
             self.heard[msg.sender] = now
+            self.traffic.heard(msg, time.time())
             if msg.round < self.round:
                 self.guard.late()
                 continue
@@ -200,6 +231,7 @@ class ZoneAgent:
             self.heard[z] = max(self.heard.get(z, now), now)
         self.step = msg.step
         self.rounds = None
+        self.traffic = StepTraffic()
         t0 = self.clock()
         out = tuple(sorted(int(b) for b in p.out_branches))
         if out != self.outages:
@@ -223,12 +255,15 @@ class ZoneAgent:
 
     def _solve_round(self) -> None:
         """Solve this round and send its message (or, decided, the decision)."""
-        body = self.rounds.solve(self._limit())
+        t = time.thread_time()  # CPU time: on a machine with fewer cores than zones a wall time would
+        body = self.rounds.solve(self._limit())  # count the other zones' solves too
+        self.traffic.compute_s.append(time.thread_time() - t)
         if self.rounds.decided is not None:
             self._publish()
             return
         self.st.wait_deadline = min(self.clock() + self.settings.round_timeout_s, self.st.deadline)
-        self.link.offer_boundary(self.step, self.round, body)
+        body = dataclasses.replace(body, sent_at=time.time())
+        self.traffic.bytes_sent += self.link.offer_boundary(self.step, self.round, body)
 
     def _end_round(self, got: dict[int, Message]) -> None:
         rnd = self.round
@@ -241,7 +276,8 @@ class ZoneAgent:
 
     def _publish(self) -> None:
         """Send the step's decision (repeated with the next heartbeats)."""
-        body = self.rounds.decision_body(self.clock() - self.st.t0, self.digest)
+        body = dataclasses.replace(self.rounds.decision_body(self.clock() - self.st.t0, self.digest),
+                                   **self.traffic.fields())
         self.link.offer_decision(self.step, self.round, body, self.settings.decision_repeats)
         self.decisions_sent += 1
 

@@ -71,6 +71,9 @@ class BoundaryBody:
     """row-major Hessian of its value (curvature round) or of its envelope in the targets (Newton)"""
     gradient: list | None = None
     value: float | None = None
+    sent_at: float | None = None
+    """the sender's wall clock when the round's message was first sent (s since the epoch): its
+    receivers measure the message latency (meaningful where the clocks agree, as on one host)"""
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,14 @@ class DecisionBody:
     """the digest of the settings the decision was made with"""
     stop: str
     """why the zone stopped (a :class:`~voltzone.control.status.StopReason`)"""
+    compute_s: list | None = None
+    """the zone's solve time of each round of the step (CPU s)"""
+    bytes_sent: int | None = None
+    """bytes of the zone's boundary messages of the step, each round's counted once (not its repeats)"""
+    latency_s: float | None = None
+    """median latency of the boundary messages the zone received in the step (s)"""
+    peak_rss_mb: float | None = None
+    """peak resident memory of the zone's process so far (MiB)"""
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ Zenoh) and assembles them into one decision for the plant.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 import uuid
@@ -40,6 +41,24 @@ class FailSafe:
     """every step ends by then: zones without a decision are taken over by the rule controller"""
     heartbeat_timeout_s: float = 10.0
     """a zone whose heartbeat (or any message) is older than this is hung and taken over at once"""
+
+
+def step_traffic(decisions: list[DecisionBody]) -> dict:
+    """What the zones' step cost, from their decisions: bytes of boundary messages (in all, and per
+    round), the largest agent process's peak memory (MiB), and the critical path (s): per round the
+    slowest zone's solve time plus the message latency (the largest zone median), summed over the
+    rounds: the step's time with one core per zone, which the wall time on fewer cores cannot show.
+    Empty where no decision reports them (agents of an older version)."""
+    reports = [d for d in decisions if d.compute_s is not None]
+    if not reports:
+        return {}
+    rounds = max(d.rounds for d in decisions)
+    latency = max((d.latency_s for d in reports if d.latency_s is not None), default=0.0)
+    slowest = [max(r) for r in itertools.zip_longest(*(d.compute_s for d in reports), fillvalue=0.0)]
+    sent = sum(d.bytes_sent or 0 for d in reports)
+    return {"bytes_sent": sent, "bytes_per_round": sent / max(rounds, 1), "latency_s": latency,
+            "critical_path_s": sum(slowest) + latency * len(slowest),
+            "agent_peak_rss_mb": max(d.peak_rss_mb or 0.0 for d in reports)}
 
 
 class DecentralizedController:
@@ -202,6 +221,7 @@ class DecentralizedController:
             degraded |= bool(d.degraded)
             silent |= set(d.silent)
             stops.append(StopReason(d.stop))
+        traffic = step_traffic([m.body for _, m in sorted(got.items())])
         missing = sorted({z.id for z in self.zoning.zones} - set(got))
         if missing:  # fail-safe: the local rule controller takes over the silent zones' banks
             degraded = True
@@ -233,7 +253,7 @@ class DecentralizedController:
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
                    "unconverged": unconverged, "safety": safety, "stop_reason": str(stop),
                    "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
-                   "silent_zones": sorted(silent), "rejected": self.rejected},
+                   "silent_zones": sorted(silent), "rejected": self.rejected, **traffic},
         )
 
     def _rule_takeover(self, inp: StepInput, steps: np.ndarray, setp: np.ndarray, missing: list[int],
