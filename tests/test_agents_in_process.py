@@ -310,3 +310,31 @@ def test_the_rounds_of_a_step_driven_by_hand_decide_as_the_agents_do(setup) -> N
     with decentralized(prep, zoning) as ctrl:
         agents = simulate(net, devices, prep.weights, ctrl, prep.injections[:1], progress=False)[0]
     assert by_hand == agents.bank_steps and agents.extra["rounds"] == decided[ids[0]].rounds
+
+
+def test_a_launched_agent_that_ends_before_it_shows_up_is_named_at_once(setup) -> None:
+    """The orchestrator waits for the agents it launched as long as their processes run: one that
+    ends first is an error naming its zone and exit code, long before the wait's timeout."""
+    import subprocess
+    import sys
+    import time
+
+    from voltzone.bus.transport import InProcessHub, InProcessTransport
+    from voltzone.errors import VoltzoneError
+    from voltzone.orchestrator.decentralized import DecentralizedController
+
+    prep, zoning = setup
+    ctrl = DecentralizedController(prep.case.network, prep.devices, zoning, InProcessTransport(InProcessHub()), "r1",
+                                   prep.settings())
+    quits = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
+    sleeps = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        t = time.monotonic()
+        with pytest.raises(VoltzoneError, match=r"zone1 ended \(exit code 3\)"):
+            ctrl.wait_for_agents(300.0, launched={0: sleeps, 1: quits})
+        assert time.monotonic() - t < 30.0
+    finally:
+        sleeps.kill()
+        sleeps.wait()
+        quits.wait()
+        ctrl.close()

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import subprocess
+import sys
 import time
 import uuid
 from dataclasses import dataclass
@@ -332,13 +334,38 @@ class DecentralizedController:
                 best = (score, cur, sp, pf_, name)
         return best[1], best[2], best[3], best[4]
 
-    def wait_for_agents(self, timeout_s: float = 60.0, endpoints: tuple[str, ...] = ()) -> None:
-        """Block until every zone agent's liveliness token is visible (publications before are lost)."""
-        missing = wait_alive(self.transport, self.run, {f"zone{z.id}" for z in self.zoning.zones}, timeout_s)
-        if missing:
-            where = f" on {', '.join(endpoints)}" if endpoints else ""
-            raise VoltzoneError(f"no agent of {', '.join(sorted(missing))} (run {self.run}) reached this "
-                                f"orchestrator{where} within {timeout_s:g} s")
+    def wait_for_agents(self, timeout_s: float = 60.0, endpoints: tuple[str, ...] = (),
+                        launched: dict[int, subprocess.Popen] | None = None, progress: bool = False) -> None:
+        """Block until every zone agent's liveliness token is visible (publications before are lost).
+
+        ``launched`` (zone -> the agent process this orchestrator started): an agent token appears
+        once its zone model is built, which on a large grid with more agents than cores takes longer
+        than ``timeout_s``; so launched agents are waited for as long as their processes run (a
+        process that ends first is an error naming its zone and exit code), and ``timeout_s`` counts
+        from the last token that appeared.  ``progress``: a line on stderr every 10 s."""
+        names = {f"zone{z.id}" for z in self.zoning.zones}
+        start = said = last_change = time.monotonic()
+        shown = len(names)
+        while True:
+            missing = wait_alive(self.transport, self.run, names, 1.0)
+            now = time.monotonic()
+            if not missing:
+                return
+            if len(missing) != shown:
+                last_change, shown = now, len(missing)
+            ended = {z: p.poll() for z, p in (launched or {}).items() if f"zone{z}" in missing and p.poll() is not None}
+            if ended:
+                raise VoltzoneError("the agent of " + ", ".join(f"zone{z} ended (exit code {c})"
+                                                               for z, c in sorted(ended.items()))
+                                    + " before it reached the orchestrator")
+            if now - (last_change if launched else start) > timeout_s:
+                where = f" on {', '.join(endpoints)}" if endpoints else ""
+                raise VoltzoneError(f"no agent of {', '.join(sorted(missing))} (run {self.run}) reached this "
+                                    f"orchestrator{where} within {timeout_s:g} s")
+            if progress and now - said >= 10.0:
+                print(f"waiting for the zone agents: {len(names) - len(missing)} of {len(names)} up "
+                      "(each builds its zone model first)", file=sys.stderr, flush=True)
+                said = now
 
     def close(self) -> None:
         """Tell the agents to stop (in-process ones are stopped here), then release the subscriptions."""

@@ -206,7 +206,7 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
                 agents.write_pids(cfg.pids_file)
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
-            ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints)
+            ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints, None if external else dict(agents.procs))
             state, outages = _state(log, prep)
             ctrl.set_outages(outages)
             for k in range(log.next_step, n):
