@@ -490,8 +490,8 @@ def _add_deployment_options(p: argparse.ArgumentParser) -> None:
                    help="launch one agent process per zone here, or wait for agents started elsewhere "
                         "(`voltzone agents --run RUN --endpoint ...`)")
     p.add_argument("--wait", type=_positive(float, "--wait"), default=120.0,
-                   help="how long to wait for every zone's agent, s (for agents launched here: from the last one "
-                        "that showed up, as long as their processes run)")
+                   help="how long to wait for every zone's agent, s (for agents launched here: that long per agent "
+                        "a core builds in turn, from the last one that showed up, while their processes run)")
 
 
 def _add_free_q(p: argparse.ArgumentParser) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
+import os
 import subprocess
 import sys
 import time
@@ -341,9 +343,12 @@ class DecentralizedController:
         ``launched`` (zone -> the agent process this orchestrator started): an agent token appears
         once its zone model is built, which on a large grid with more agents than cores takes longer
         than ``timeout_s``; so launched agents are waited for as long as their processes run (a
-        process that ends first is an error naming its zone and exit code), and ``timeout_s`` counts
-        from the last token that appeared.  ``progress``: a line on stderr every 10 s."""
+        process that ends first is an error naming its zone and exit code), for ``timeout_s`` per
+        agent a core builds in turn (launched agents / cores, rounded up) from the last token that
+        appeared.  ``progress``: a line on stderr every 10 s."""
         names = {f"zone{z.id}" for z in self.zoning.zones}
+        if launched:
+            timeout_s *= math.ceil(len(launched) / (os.cpu_count() or 1))
         start = said = last_change = time.monotonic()
         shown = len(names)
         while True:
