@@ -338,3 +338,38 @@ def test_a_launched_agent_that_ends_before_it_shows_up_is_named_at_once(setup) -
         sleeps.wait()
         quits.wait()
         ctrl.close()
+
+
+def test_a_second_ctrl_c_while_agents_end_still_ends_every_one() -> None:
+    """Two agent-like processes that ignore SIGTERM; a Ctrl-C arrives while the first is waited for:
+    both are killed at once and the Ctrl-C is raised again, none left running."""
+    import subprocess
+    import sys
+    import time
+
+    from voltzone.agents.process import terminate
+
+    code = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(60)"
+    procs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(2)]
+    try:
+        time.sleep(1.0)  # both have set their handler
+        wait = procs[0].wait
+        calls = []
+
+        def interrupted(timeout=None):
+            calls.append(timeout)
+            if len(calls) == 1:
+                raise KeyboardInterrupt
+            return wait(timeout)
+
+        procs[0].wait = interrupted
+        t = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            terminate(procs, timeout_s=30.0)
+        assert time.monotonic() - t < 10.0
+        assert all(p.poll() is not None for p in procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()

@@ -200,14 +200,36 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
 
 
 def terminate(procs: list[subprocess.Popen], timeout_s: float = 10.0) -> None:
-    """End every process by its own id: SIGTERM, then SIGKILL after ``timeout_s``."""
+    """End every process by its own id: SIGTERM, then SIGKILL after ``timeout_s``.  A Ctrl-C during
+    the wait (a second one, the first having led here) kills the rest at once and is raised again
+    once every process has ended, so none is left running."""
     for p in procs:
         if p.poll() is None:
             p.terminate()
     deadline = time.monotonic() + timeout_s
-    for p in procs:
+    try:
+        for p in procs:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+    except KeyboardInterrupt:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for p in procs:
+            _wait_through_interrupts(p)
+        raise
+
+
+def _wait_through_interrupts(p: subprocess.Popen) -> None:
+    """Wait for a killed process to end, whatever Ctrl-C comes meanwhile."""
+    while True:
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
             p.wait(5)
+            return
+        except KeyboardInterrupt:
+            continue
+        except subprocess.TimeoutExpired:
+            return
