@@ -27,7 +27,7 @@ def _hand(options: SolverOptions, second_bank: bool = False):
 def test_descent_path_decides_the_hand_step_and_reports_its_bound(improve) -> None:
     """The 3-bus hand case: the descent ends at the hand answer n* (with or without the BONMIN improver),
     its bound is the relaxation's objective below it, and the gap in the message is the one computed."""
-    ctrl, inp = _hand(SolverOptions(absolute_gap=1e-9, relative_gap=0.0, improve_time_s=improve))
+    ctrl, inp = _hand(SolverOptions(absolute_gap=1e-9, relative_gap=0.0, improve_time_s=improve, descent_effort=100.0))
     d = ctrl.decide(inp)
     assert d.status == Status.OPTIMAL
     assert d.bank_steps[-1] == expected_steps()
@@ -40,7 +40,7 @@ def test_swaps_are_tried_where_no_single_move_improves() -> None:
     single or swap move improves: checked by re-solving every such neighbour."""
     from voltzone.control.backends import solve
 
-    opts = SolverOptions(absolute_gap=1e-9, relative_gap=0.0, descent_moves=1000)
+    opts = SolverOptions(absolute_gap=1e-9, relative_gap=0.0, descent_moves=1000, descent_effort=100.0)
     ctrl, inp = _hand(opts, second_bank=True)
     d = ctrl.decide(inp)
     m = ctrl.model
