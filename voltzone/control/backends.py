@@ -50,9 +50,9 @@ WARM_IPOPT = {
 """Ipopt started from the primal-dual point of the model's last solve (its targets moved a little):
 a few iterations a solve instead of a cold barrier start.  A warm start that needs many more (a move
 that changes which limits bind leaves the tiny barrier far from the new active set) stops at
-``max_iter`` and is repeated from Ipopt's default start.  The cap is about a cold solve's count: on
-case1354pegase the rounded steps re-solved from the relaxation take 16-28 warm iterations against
-32-62 cold, so a lower cap wastes the warm iterations and then pays the cold solve too."""
+``max_iter`` and is repeated from Ipopt's default start.  The cap is about a cold solve's count: the
+re-solve of rounded steps from the relaxation takes nearly that many warm iterations, so a lower cap
+would throw them away and then pay the cold solve too."""
 
 IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -159,26 +159,22 @@ class NlSession:
         """warm-started solves that failed and were repeated from the default start"""
         self.last_iterations = 0
         """Ipopt iterations of the last :meth:`ipopt` call (a failed warm start's included)"""
-        domains = [v.domain.bounds() for v in self.variables]
-        self._domain_lb = np.array([-np.inf if lo is None else lo for lo, _ in domains], dtype=float)
-        self._domain_ub = np.array([np.inf if hi is None else hi for _, hi in domains], dtype=float)
+        self._domain_lb, self._domain_ub = _bound_arrays([v.domain.bounds() for v in self.variables])
         self.build_seconds = time.perf_counter() - t0
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Every variable's (lower, upper) bounds, its domain's included (-inf/inf: none).
 
         Read from the variables' own numeric bounds (what :func:`~voltzone.control.formulation.hold`
-        sets), a variable whose bound is an expression through Pyomo's ``bounds``; the domains are
-        those of the build (``relax_integers`` switches only between the unbounded Reals and
-        Integers).  Pyomo's ``bounds`` on every variable costs 70 ms a call on case1354pegase."""
+        sets; Pyomo's ``bounds`` resolves the domain of every variable on every call, the cost of a
+        step's re-solves on a large grid), all through Pyomo's ``bounds`` where one is an expression;
+        the domains are those of the build (``relax_integers`` switches only between the unbounded
+        Reals and Integers)."""
         own = [(v._lb, v._ub) for v in self.variables]
         try:
-            lb = np.array([-np.inf if lo is None else lo for lo, _ in own], dtype=float)
-            ub = np.array([np.inf if hi is None else hi for _, hi in own], dtype=float)
+            lb, ub = _bound_arrays(own)
         except (TypeError, ValueError):  # a bound that is an expression
-            both = [v.bounds for v in self.variables]
-            lb = np.array([-np.inf if lo is None else lo for lo, _ in both], dtype=float)
-            ub = np.array([np.inf if hi is None else hi for _, hi in both], dtype=float)
+            lb, ub = _bound_arrays([v.bounds for v in self.variables])
         return np.maximum(lb, self._domain_lb), np.minimum(ub, self._domain_ub)
 
     def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
@@ -289,6 +285,13 @@ class NlSession:
         if ret in IPOPT_DONE:
             self.multipliers = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
         return out, ret, solver
+
+
+def _bound_arrays(pairs: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) pairs as arrays, None as -inf / inf."""
+    lb = np.array([-np.inf if lo is None else lo for lo, _ in pairs], dtype=float)
+    ub = np.array([np.inf if hi is None else hi for _, hi in pairs], dtype=float)
+    return lb, ub
 
 
 _SESSIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -101,7 +101,7 @@ def _regulated(
                 buses[i] = replace(buses[i], type=BusType.PV, vm_pu=float(vset[k]))
         reg_net = replace(net, buses=tuple(buses))
         res = _flow(reg_net, p, qq, distributed and bool(net.free_p_mask.any()), v0)
-        v0 = res.vm_pu * np.exp(1j * res.va_rad)  # the next pass starts here
+        v0 = res.voltage  # the next pass starts here
         out = np.zeros(len(devices.svcs))
         changed = False
         for k, s in enumerate(devices.svcs):

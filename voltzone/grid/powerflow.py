@@ -52,6 +52,11 @@ class PowerFlowResult:
     def va_deg(self) -> np.ndarray:
         return np.rad2deg(self.va_rad)
 
+    @property
+    def voltage(self) -> np.ndarray:
+        """Complex bus voltages (pu)."""
+        return self.vm_pu * np.exp(1j * self.va_rad)
+
 
 def islands_without_reference(net: Network) -> list[list[int]]:
     """Groups of bus ids that have no in-service path to the reference bus."""
@@ -316,7 +321,7 @@ def qv_sensitivity(res: PowerFlowResult) -> np.ndarray:
     types = net.bus_types
     pq = np.flatnonzero(types == BusType.PQ)
     pvpq = np.flatnonzero(types != BusType.REF)
-    v = res.vm_pu * np.exp(1j * res.va_rad)
+    v = res.voltage
     ybus = net.admittance.ybus
     jac = Jacobian(ybus, pvpq, pvpq, pq, None)(v, ybus @ v)
     rhs = np.r_[np.zeros(len(pvpq)), np.ones(len(pq))]

@@ -68,10 +68,7 @@ def sensitivity(net: Network, pf: PowerFlowResult | None = None, method: str = "
         return Coupling(pq, np.linalg.inv(b))
     if method != "jacobian":
         raise ValueError(f"unknown coupling method {method!r}")
-    if pf is None:
-        v = net.initial_voltage()
-    else:
-        v = pf.vm_pu * np.exp(1j * pf.va_rad)
+    v = net.initial_voltage() if pf is None else pf.voltage
     na = len(pvpq)
     jac = Jacobian(ybus, pvpq, pvpq, pq, None)(v, ybus @ v).tocsc()
     j11, j12 = jac[:na, :na], jac[:na, na:].toarray()

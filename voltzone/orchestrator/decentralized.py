@@ -358,7 +358,8 @@ class DecentralizedController:
                 return
             if len(missing) != shown:
                 last_change, shown = now, len(missing)
-            ended = {z: p.poll() for z, p in (launched or {}).items() if f"zone{z}" in missing and p.poll() is not None}
+            codes = {z: p.poll() for z, p in (launched or {}).items() if f"zone{z}" in missing}
+            ended = {z: c for z, c in codes.items() if c is not None}
             if ended:
                 raise VoltzoneError("the agent of " + ", ".join(f"zone{z} ended (exit code {c})"
                                                                for z, c in sorted(ended.items()))

@@ -100,7 +100,7 @@ def plant_voltmeter(net: Network, devices: DeviceSet, p_mw: np.ndarray, q_mvar: 
 
     def measure(steps: np.ndarray, setpoints: np.ndarray | None) -> np.ndarray:
         pf = plant_flow(net, p_mw, q_mvar, devices, steps, idle, None, setpoints, last[0]).pf
-        last[0] = pf.vm_pu * np.exp(1j * pf.va_rad)
+        last[0] = pf.voltage
         return pf.vm_pu
 
     return measure
@@ -114,7 +114,7 @@ def present_voltage(net: Network, devices: DeviceSet, inp: StepInput) -> np.ndar
                         inp.prev_svc_setpoint_pu).pf
     except PowerFlowError:
         return None
-    return pf.vm_pu * np.exp(1j * pf.va_rad)
+    return pf.voltage
 
 
 def record_step(
@@ -177,7 +177,7 @@ def record_step(
         grid_objective=whole,
         stop_reason=(decision.extra or {}).get("stop_reason"),
         extra=dict(decision.extra or {}),
-        plant_voltage=pf.vm_pu * np.exp(1j * pf.va_rad),
+        plant_voltage=pf.voltage,
     )
 
 
