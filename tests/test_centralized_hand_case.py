@@ -139,3 +139,41 @@ def test_local_search_descends_to_the_hand_step_from_either_end(start: int) -> N
     steps, _ = local_search(m, opts, 60.0, np.array([start]))
     at = solve(m, opts, 60.0, fixed_steps=steps)
     assert at.objective <= w.w_comp * (n_star * STEP_MVAR / 100) ** 2 + opts.absolute_gap + 1e-7
+
+
+@pytest.mark.parametrize("upper", [None, 1e-3])
+def test_the_tree_runs_on_the_hard_stability_block_only_where_the_relaxation_holds_it(
+        upper: float | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """BONMIN's tree runs with the stability slacks held at 0 where the step's relaxation needs none
+    (the hand answer), and on the soft block where it does (a bound of 1e-3 pu/pu that no point of
+    the hand grid meets): decided either way, never infeasible, the slacks released after."""
+    from voltzone.control import controllers
+    from voltzone.control.controllers import OptimalController, StepInput
+
+    held_in_tree = []
+
+    def spy(model, opts, limit, solver=None, **kw):
+        if solver == "bonmin":
+            held_in_tree.append(all(v.ub == 0.0 for v in model.s_slack.values()))
+        return solve(model, opts, limit, solver, **kw)
+
+    monkeypatch.setattr(controllers, "solve", spy)
+    if upper is not None:
+        monkeypatch.setattr(F, "stability_margin", lambda net, devices, limit: F.StabilityMargin(
+            np.zeros(net.n_bus), upper))
+    w = Weights(w_loss=0.0, first_step_w_switch=0.0)
+    devices = DeviceSet("hand", 100.0, (Bank(3, STEP_MVAR, 0, 30),), ())
+    net = network()
+    p, q = net.scheduled_mw_mvar()
+    inp = StepInput(step=0, p_mw=p, q_mvar=q, prev_steps=np.array([0]), prev_svc_mvar=np.zeros(0))
+    ctrl = OptimalController(net, devices, w, SolverOptions(solver="bonmin"))
+    d = ctrl.decide(inp)
+    m = ctrl.model
+    assert d.status == Status.OPTIMAL
+    assert all(v.ub is None and v.lb == 0.0 for v in m.s_slack.values())
+    assert held_in_tree == [upper is None]
+    if upper is None:
+        assert d.bank_steps[0] == expected_steps()
+        assert F.stability_slack(m) <= 1e-7
+    else:
+        assert F.stability_slack(m) > 0.1  # the block is widened, at its cost

@@ -12,7 +12,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -73,6 +73,23 @@ class Controller(Protocol):
     def decide(self, inp: StepInput) -> Decision: ...
 
 
+HARD_SLACK = 1e-7
+"""the relaxation's summed stability slack (pu/pu) below which the tree runs on the hard block"""
+
+
+class Bounding(NamedTuple):
+    """What the tree path knows before BONMIN starts (:meth:`CentralizedController._upper_bound`)."""
+
+    upper: float | None
+    """the best bounding point's objective"""
+    incumbent: F.ModelSnapshot | None
+    seconds: float
+    relaxed: float | None
+    """the continuous relaxation's objective"""
+    hard: bool
+    """the relaxation needs no stability slack: the tree runs on the hard block"""
+
+
 def hold_decision(inp: StepInput, status: Status, message: str, result: SolveResult | None = None) -> Decision:
     """The safe fallback: keep the previous steps and SVC outputs."""
     return Decision(
@@ -114,7 +131,7 @@ class OptimalController:
             prepare_solvers(self.model, options)
         self.build_seconds = time.perf_counter() - t
 
-    def _upper_bound(self, inp: StepInput) -> tuple[float | None, F.ModelSnapshot | None, float, float | None]:
+    def _upper_bound(self, inp: StepInput) -> Bounding:
         """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved);
         also the relaxation's objective (the bound BONMIN's root node starts from)."""
         m, opts = self.model, self.options
@@ -126,6 +143,7 @@ class OptimalController:
         r = solve(m, opts, opts.time_limit_s, "ipopt")
         spent += r.seconds + r.overhead_seconds
         relaxed = r.objective if r.has_solution else None
+        hard = r.has_solution and F.stability_slack(m) <= HARD_SLACK
         if r.has_solution:
             candidates.append(self.candidate_steps("rounded", inp.prev_steps))
         for steps in candidates:
@@ -133,7 +151,7 @@ class OptimalController:
             spent += r.seconds + r.overhead_seconds
             if r.has_solution and (best[0] is None or r.objective < best[0]):
                 best = (r.objective, F.ModelSnapshot(m))
-        return best[0], best[1], spent, relaxed
+        return Bounding(best[0], best[1], spent, relaxed, hard)
 
     def candidate_steps(self, name: str, prev_steps: np.ndarray) -> np.ndarray:
         """The model's bank steps of a fixed candidate: ``held`` (the previous steps, ``prev_steps`` of
@@ -157,9 +175,9 @@ class OptimalController:
         F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
-        ub, incumbent, ub_seconds, relaxed = (None, None, 0.0, None)
+        ub, incumbent, ub_seconds, relaxed, hard = Bounding(None, None, 0.0, None, False)
         if opts.solver == "bonmin" and self.model.device_set.banks:
-            ub, incumbent, ub_seconds, relaxed = self._upper_bound(inp)
+            ub, incumbent, ub_seconds, relaxed, hard = self._upper_bound(inp)
             if incumbent is not None:
                 incumbent.restore()
             if incumbent is not None and relaxed is not None and inp.step > 0 and opts.within_gap(ub, relaxed):
@@ -175,9 +193,11 @@ class OptimalController:
             extra = (("bonmin.warm_start", "optimum"), *opts.extra)
             run = dataclasses.replace(opts, num_resolve_at_root=resolve, extra=extra)
             cutoff = None if ub is None else ub + opts.absolute_gap
-        res = solve(m, run, limit, opts.solver, cutoff=cutoff)
-        if not res.has_solution and opts.solver == "bonmin" and incumbent is None and inp.step > 0:
-            # warm start failed and nothing to fall back on: retry cold, with the root resolves
+        with F.hard_stability(m, hard):
+            res = solve(m, run, limit, opts.solver, cutoff=cutoff)
+        if not res.has_solution and opts.solver == "bonmin" and incumbent is None and (inp.step > 0 or hard):
+            # warm start failed (or the hard block held nothing) and nothing to fall back on: retry
+            # cold on the soft block, with the root resolves
             run = dataclasses.replace(run, num_resolve_at_root=opts.num_resolve_at_root)
             res = solve(m, run, limit, opts.solver)
         status, message = res.status, res.message

@@ -20,6 +20,8 @@ integers; reactive powers in the objective are in pu of the device set's base.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -491,6 +493,27 @@ def hold(var: pyo.Var, value: float) -> None:
     var.setlb(value)
     var.setub(value)
     var.set_value(value, skip_validation=True)
+
+
+def stability_slack(m: pyo.ConcreteModel) -> float:
+    """The stability block's summed slack at the model's current point (pu V per pu Q; 0 without it)."""
+    return float(sum(v.value or 0.0 for v in m.s_slack.values())) if hasattr(m, "s_slack") else 0.0
+
+
+@contextmanager
+def hard_stability(m: pyo.ConcreteModel, on: bool = True) -> Iterator[None]:
+    """Within: (``on``) the stability block's slacks held at 0, its bounds hard; released after.
+
+    Branch and bound over the soft block explores the regions the hard block would prune as
+    infeasible; where the step's relaxation needs no slack, the tree runs on the hard block."""
+    slacks = list(m.s_slack.values()) if on and hasattr(m, "s_slack") else []
+    for v in slacks:
+        hold(v, 0.0)
+    try:
+        yield
+    finally:
+        for v in slacks:
+            v.setub(None)
 
 
 def relax_integers(m: pyo.ConcreteModel, relax: bool = True) -> None:
