@@ -15,10 +15,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/voltzone demo --out out/demo
 
-# both cores: one worker per test file at a time (a file's fixtures are shared by its tests)
+# both cores: a file's tests on one worker (they share its fixtures), the docs commands spread
 test: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench

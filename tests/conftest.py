@@ -12,3 +12,21 @@ DATA = Path(__file__).parent / "data"
 @pytest.fixture
 def case3_m() -> Path:
     return DATA / "matpower" / "case3.m"
+
+
+INDEPENDENT_FILES = {"test_docs_commands.py"}
+"""files whose tests share no fixture: spread over the workers one test at a time"""
+LONG_FIRST = ("test_docs_commands.py", "test_stability_block.py", "test_golden.py", "test_failsafe.py")
+"""the files with the longest tests, handed out first so that no worker starts one at the end"""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """With ``-n 2 --dist loadgroup`` (``make test``): the tests of a file run on one worker, which
+    builds the file's shared fixtures once, except the files of :data:`INDEPENDENT_FILES`, whose long
+    tests (the README's commands) would otherwise all queue on one worker; :data:`LONG_FIRST` first."""
+    rank = {name: k for k, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the files' own order kept
+    for item in items:
+        name = item.path.name
+        group = item.nodeid if name in INDEPENDENT_FILES else name
+        item.add_marker(pytest.mark.xdist_group(group))
