@@ -150,10 +150,11 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     assert sum(g <= 1.0 for g in gaps) >= 10, gaps
 
 
-def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
-    """With the step deadline inside the solver time limit, every round's limit is a halving of the
-    configured one (one solver is built per limit): before, each round's own time-to-deadline built
-    a new Ipopt solver, on the 16-bus cold step 179 of them."""
+def test_a_close_deadline_keeps_the_solvers_few(setup) -> None:
+    """With the step deadline inside the solver time limit, every round's limit differs, yet each
+    zone's session holds one Ipopt solver per kind (cold, warm), and its BONMIN limits are halvings
+    of the configured one: before, each round's own time-to-deadline built a new Ipopt solver, on the
+    16-bus cold step 179 of them."""
     from voltzone.orchestrator.decentralized import FailSafe
 
     prep, zoning = setup
@@ -162,12 +163,13 @@ def test_a_close_deadline_keeps_the_solver_time_limits_few(setup) -> None:
     with decentralized(prep, zoning, failsafe=FailSafe(step_deadline_s=200.0)) as ctrl:
         records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert all(r.extra["missing_zones"] == [] for r in records)
+    halvings = {prep.options.time_limit_s / 2**j for j in range(12)} | {prep.options.first_step_time_limit_s}
     for a in ctrl.agents:
-        limits = {k[1] for sess in sessions(a.model).values() for k in sess.solvers
-                  if k[0].startswith("ipopt")}
-        halvings = {prep.options.time_limit_s / 2**j for j in range(12)}
-        # the two prepared limits, and halvings of the configured one
-        assert limits <= halvings | {prep.options.first_step_time_limit_s} and len(limits) <= 4, limits
+        keys = [k for sess in sessions(a.model).values() for k in sess.solvers]
+        ipopt = [k for k in keys if k[0].startswith("ipopt")]
+        assert sorted(ipopt) == sorted(set(ipopt)) and {k[0] for k in ipopt} <= {"ipopt", "ipopt-warm"}
+        assert len(ipopt) <= 2 * len(sessions(a.model)), ipopt
+        assert {k[1] for k in keys if k[0] == "bonmin"} <= halvings
 
 
 def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:

@@ -137,3 +137,25 @@ def test_banks_that_replace_shunts_leave_the_grid_as_the_case_has_it():
     # a bank is a constant injection, the shunt it replaced a constant admittance: equal where V = 1 pu,
     # close elsewhere (case118's shunt buses sit within 5 % of 1 pu)
     assert np.max(np.abs(plant.pf.vm_pu - own.vm_pu)) < 5e-3
+
+
+def test_one_ipopt_solver_serves_every_time_limit():
+    """A session builds one Ipopt solver (building one differentiates the whole model) and each
+    solve keeps to its own limit, checked after every iteration: case118's relaxation stopped at
+    1e-4 CPU s reports Ipopt's time-limit status (not a Ctrl-C), then solves in full."""
+    from voltzone import interrupts
+    from voltzone.control import formulation as F
+    from voltzone.control.backends import session, solve
+    from voltzone.control.status import Status
+
+    prep = prepare(RunConfig(case="case118", progress=False))
+    m = F.build_model(prep.case.network, prep.devices, prep.weights, stability_limit=prep.stability_limit)
+    p, q = prep.injections[17]
+    F.set_step_data(m, p, q, prep.devices.initial_steps(), prep.weights, first_step=True)
+    short = solve(m, prep.options, 1e-4, "ipopt")
+    assert short.message == "Maximum_CpuTime_Exceeded" and short.iterations <= 3
+    assert not interrupts.requested()
+    full = solve(m, prep.options, 60.0, "ipopt")
+    assert full.status == Status.OPTIMAL and full.iterations > short.iterations
+    sess, _ = session(m)
+    assert [k for k in sess.solvers if k[0].startswith("ipopt")] == [("ipopt",)]

@@ -247,7 +247,8 @@ class ZoneAgent:
     def _limit(self) -> float:
         """Solver time limit of a round: this step's limit, or near the step's deadline the largest
         halving of it that ends before the deadline (s).  Halvings keep the distinct limits, and so the
-        solvers built for them (one per limit, each costly to build), few."""
+        BONMIN solvers built for them (one per limit, each costly to build), few; Ipopt's limit is
+        set per call (:class:`~voltzone.control.backends.IpoptDeadline`)."""
         left, limit = self.st.deadline - self.clock(), self.st.time_limit
         while limit > left and limit > 0.01:
             limit /= 2.0

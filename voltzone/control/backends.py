@@ -116,6 +116,56 @@ _CBC_DONE = re.compile(r"took \d+ iterations and (\d+) nodes")
 _CBC_BOUND = re.compile(r"best possible (-?[0-9.eE+-]+)")
 
 
+class IpoptDeadline:
+    """The time limit of a session's Ipopt solves, checked after every iteration (casadi's
+    ``iteration_callback``): one solver serves every limit, where Ipopt's own ``max_cpu_time`` is an
+    option fixed when a solver is built, and building one differentiates the whole model again.
+    CPU seconds of this process, as ``max_cpu_time``; :meth:`arm` before each call."""
+
+    def __init__(self, nx: int, ng: int) -> None:
+        import casadi
+
+        sizes = {"f": (1, 1), "x": (nx, 1), "lam_x": (nx, 1), "g": (ng, 1), "lam_g": (ng, 1), "lam_p": (0, 1)}
+
+        class _Stop(casadi.Callback):
+            def __init__(self, owner: IpoptDeadline) -> None:
+                casadi.Callback.__init__(self)
+                self.owner = owner
+                self.construct("voltzone_deadline", {})
+
+            def get_n_in(self) -> int:
+                return casadi.nlpsol_n_out()
+
+            def get_n_out(self) -> int:
+                return 1
+
+            def get_name_in(self, i: int) -> str:
+                return casadi.nlpsol_out(i)
+
+            def get_name_out(self, i: int) -> str:
+                return "stop"
+
+            def get_sparsity_in(self, i: int):
+                return casadi.Sparsity.dense(*sizes.get(casadi.nlpsol_out(i), (0, 1)))
+
+            def eval(self, arg):
+                self.owner.expired = time.process_time() > self.owner.until
+                return [int(self.owner.expired)]
+
+        self.until = float("inf")
+        self.expired = False
+        self.callback = _Stop(self)
+
+    def arm(self, time_limit_s: float) -> None:
+        """Stop the solves that follow once ``time_limit_s`` CPU seconds from now have passed."""
+        self.until, self.expired = time.process_time() + time_limit_s, False
+
+    def status(self, ret: str) -> str:
+        """A solve's return status: Ipopt's own for a stop at the limit (a ``User_Requested_Stop`` is
+        otherwise a Ctrl-C, :data:`voltzone.interrupts.USER_STOPS`)."""
+        return "Maximum_CpuTime_Exceeded" if self.expired and ret == "User_Requested_Stop" else ret
+
+
 class NlSession:
     """A model exported once through NL and kept as casadi functions; solves only change bounds.
 
@@ -160,6 +210,7 @@ class NlSession:
         self.last_iterations = 0
         """Ipopt iterations of the last :meth:`ipopt` call (a failed warm start's included)"""
         self._domain_lb, self._domain_ub = _bound_arrays([v.domain.bounds() for v in self.variables])
+        self.deadline = IpoptDeadline(x.shape[0], len(self.lbg))
         self.build_seconds = time.perf_counter() - t0
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -203,7 +254,8 @@ class NlSession:
         return worst
 
     def solver(self, plugin: str, opts: SolverOptions, time_limit_s: float, cutoff: float | None = None):
-        """The casadi solver for ``plugin``, built once per option set.
+        """The casadi solver for ``plugin``, built once per option set (an Ipopt one once: its time
+        limit is :attr:`deadline`'s, ``time_limit_s`` counts for BONMIN only).
 
         BONMIN's ``cutoff`` is an option (a constraint f <= c would make Ipopt prove
         infeasibility at every pruned node, which is slower), so a BONMIN solver with a
@@ -216,7 +268,7 @@ class NlSession:
             key = ("bonmin", time_limit_s, opts.absolute_gap, opts.num_resolve_at_root, opts.node_comparison, extra,
                    cutoff)
         else:
-            key = (plugin, time_limit_s)
+            key = (plugin,)  # one per plugin: the time limit is the deadline callback's, set per call
         if key in self.solvers:
             return self.solvers[key]
         common = {"print_time": False}
@@ -248,7 +300,8 @@ class NlSession:
                 options["bonmin.cutoff"] = cutoff
             problem = {"x": self.x, "f": self.f, "g": self.g}
         else:
-            options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_cpu_time": time_limit_s}
+            options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                       "iteration_callback": self.deadline.callback}
             if plugin == "ipopt-warm":
                 options.update(WARM_IPOPT)
             problem = {"x": self.x, "f": self.f, "g": self.g}
@@ -268,19 +321,20 @@ class NlSession:
         x0 = self.start(lbx, ubx)
         ret = ""
         self.last_iterations = 0
+        self.deadline.arm(time_limit_s)
         if warm and self.multipliers is not None:
             solver = self.solver("ipopt-warm", opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.multipliers[0], lam_g0=self.multipliers[1])
-            ret = str(solver.stats().get("return_status", ""))
+            ret = self.deadline.status(str(solver.stats().get("return_status", "")))
             self.last_iterations += int(solver.stats().get("iter_count", 0))
             self.warm_fallbacks += ret not in IPOPT_DONE
         if ret not in IPOPT_DONE:
             solver = self.solver("ipopt", opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
-            ret = str(solver.stats().get("return_status", ""))
+            ret = self.deadline.status(str(solver.stats().get("return_status", "")))
             self.last_iterations += int(solver.stats().get("iter_count", 0))
         if ret in IPOPT_DONE:
             self.multipliers = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
@@ -318,16 +372,15 @@ def session(model: pyo.ConcreteModel) -> tuple[NlSession, float]:
 
 
 def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False) -> None:
-    """Build the model's NL session and its Ipopt solvers for both step limits of ``opts`` (the first
-    step's and the others'; with ``warm`` also the warm-start ones) before the first step.  A solver
-    is built per time limit, which costs a first warm step noticeably when left to first use.
-    Only for the casadi backends; the model's structure must be final."""
+    """Build the model's NL session and its Ipopt solver (with ``warm`` also the warm-start one)
+    before the first step: building one differentiates the whole model, which costs a first step
+    noticeably when left to first use.  Only for the casadi backends; the model's structure must
+    be final."""
     if opts.solver not in ("bonmin", "ipopt"):
         return
     sess, _ = session(model)
-    for limit in sorted({opts.time_limit_s, opts.first_step_time_limit_s}):
-        for plugin in ("ipopt", "ipopt-warm") if warm else ("ipopt",):
-            sess.solver(plugin, opts, limit)
+    for plugin in ("ipopt", "ipopt-warm") if warm else ("ipopt",):
+        sess.solver(plugin, opts, opts.time_limit_s)
 
 
 def _status(plugin: str, ret: str, feasible: bool) -> Status:
