@@ -195,3 +195,20 @@ def test_an_interrupted_study_case_is_not_saved_and_resume_runs_it(tmp_path):
                            capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert again.stdout.startswith("ran 2 cases (0 failed)")
+
+
+def test_a_large_grid_says_that_it_builds_its_model_before_step_one(tmp_path, monkeypatch, capsys):
+    """From LARGE_GRID_BUSES on, the progress display opens with the build (minutes on case9241pegase,
+    silent before); below it and with --quiet nothing is added.  The threshold lowered to case14's size."""
+    from voltzone.orchestrator import runs
+
+    argv = ["run", "--case", "case14", "--controller", "relax-round", "--steps", "1"]
+    assert main([*argv, "--out", str(tmp_path / "small")]) == 0
+    assert "building the model" not in capsys.readouterr().err
+    monkeypatch.setattr(runs, "LARGE_GRID_BUSES", 14)
+    assert main([*argv, "--out", str(tmp_path / "large")]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("relax-round: building the model of case14 (14 buses, ") and err[0].endswith(" ...")
+    assert err[1].startswith("relax-round: model built in ") and "step 1/1" in err[2]
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "quiet")]) == 0
+    assert "building the model" not in capsys.readouterr().err

@@ -38,7 +38,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
     stopped when the block ends."""
     net = prep.case.network
     if method not in COORDINATIONS:
-        yield make_controller(method, prep)
+        yield make_controller(method, prep, cfg.progress)
         return
     settings = prep.settings(AgentSettings(method=method, max_rounds=max_rounds))
     if transport == "inprocess":

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,7 +115,26 @@ def prepare(cfg: RunConfig) -> Prepared:
     return Prepared(case, devices, weights, options, injections, cfg.stability_limit, profile, cfg)
 
 
-def make_controller(kind: str, prep: Prepared) -> Controller:
+LARGE_GRID_BUSES = 1000
+"""from this size on a run says that it builds its model (minutes on the largest grids) before step 1"""
+
+
+def make_controller(kind: str, prep: Prepared, progress: bool = False) -> Controller:
+    """The controller ``kind`` for a prepared run; with ``progress`` on a large grid a line on stderr
+    before and after the model's build (its NL export and its solvers)."""
+    net = prep.case.network
+    say = progress and net.n_bus >= LARGE_GRID_BUSES and kind in ("centralized", "relax-round")
+    if say:
+        print(f"{kind}: building the model of {prep.case.name} ({net.n_bus} buses, {len(prep.devices.banks)} banks, "
+              f"{len(prep.devices.svcs)} SVCs) ...", file=sys.stderr, flush=True)
+    t = time.perf_counter()
+    controller = _controller(kind, prep)
+    if say:
+        print(f"{kind}: model built in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+    return controller
+
+
+def _controller(kind: str, prep: Prepared) -> Controller:
     net = prep.case.network
     if kind == "centralized" and prep.options.centralized_path(prep.case.study_model) == "descent":
         return DescentController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
@@ -132,7 +152,7 @@ def make_controller(kind: str, prep: Prepared) -> Controller:
 
 def execute(cfg: RunConfig, prep: Prepared | None = None) -> tuple[list[StepRecord], dict]:
     prep = prep or prepare(cfg)
-    controller = make_controller(cfg.controller, prep)
+    controller = make_controller(cfg.controller, prep, cfg.progress)
     t0 = time.perf_counter()
     records = simulate(prep.case.network, prep.devices, prep.weights, controller, prep.injections, cfg.progress)
     summary = summarize(prep.case.network, records)
