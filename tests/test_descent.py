@@ -83,8 +83,8 @@ def test_stability_bounds_come_from_the_grid() -> None:
 
 def test_the_descent_spends_its_share_of_the_relaxations_iterations(monkeypatch) -> None:
     """case57's evening step: a fixed-step re-solve is started only while the step's budget
-    (``descent_effort`` times the relaxation's Ipopt iterations) is not spent, and a larger budget
-    never decides a dearer step."""
+    (``descent_effort`` times the relaxation's Ipopt iterations, at least ``descent_floor`` / buses)
+    is not spent, and a larger budget never decides a dearer step."""
     import dataclasses
     import math
 
@@ -105,14 +105,34 @@ def test_the_descent_spends_its_share_of_the_relaxations_iterations(monkeypatch)
     monkeypatch.setattr(D, "solve", logged)
     for effort in (0.0, 0.75, 20.0):
         log.clear()
-        opts = dataclasses.replace(prep.options, descent_effort=effort, descent_moves=1000, relative_gap=0.0)
+        opts = dataclasses.replace(prep.options, descent_effort=effort, descent_moves=1000, relative_gap=0.0,
+                                   descent_floor=0.0 if effort < 1.0 else 3000.0)
         ctrl = D.DescentController(prep.case.network, prep.devices, prep.weights, opts, prep.stability_limit)
         d = ctrl.decide(inp)
         relaxation = [r for relaxed, r in log if relaxed]
         fixed = [r.iterations for relaxed, r in log if not relaxed]
-        budget = math.ceil(effort * relaxation[0].iterations)
+        budget = math.ceil(max(effort * relaxation[0].iterations, opts.descent_floor / prep.case.network.n_bus))
         assert len(relaxation) == 1 and fixed
         assert all(sum(fixed[:k]) < budget for k in range(1, len(fixed))), (effort, budget, fixed)
         objective[effort] = d.objective
     assert objective[20.0] <= objective[0.75] + 1e-9 <= objective[0.0] + 2e-9
     assert objective[20.0] < objective[0.0] - 1e-4  # the descent moved
+
+
+def test_a_small_grid_gets_the_descents_floor_of_work() -> None:
+    """south_norway16's relaxation takes a handful of Ipopt iterations, so its share alone left the
+    descent almost no move (the heavy day with the study's weights ended 39 % above the tree path's
+    objective); the floor of ``descent_floor`` / buses iterations decides cheaper steps."""
+    import dataclasses
+
+    from voltzone.orchestrator.runs import RunConfig, execute, prepare
+
+    cfg = RunConfig(profile="heavy", controller="centralized", path="descent", weights="w_loss=0,w_flat=0",
+                    steps=4, progress=False)
+    prep = prepare(cfg)
+    assert prep.options.descent_floor / prep.case.network.n_bus > 100
+    floorless = dataclasses.replace(prep, options=dataclasses.replace(prep.options, descent_floor=0.0))
+    _, with_floor = execute(cfg, prep)
+    _, without = execute(cfg, floorless)
+    assert with_floor["plant_failures"] == without["plant_failures"] == 0
+    assert with_floor["grid_objective"] < without["grid_objective"] - 0.1

@@ -215,7 +215,8 @@ class DescentController(OptimalController):
         if not len(m.K):
             return self._decision(inp, relaxed, bound, t0, "no banks: the relaxation is the decision", Status.OPTIMAL,
                                   relaxed.seconds)
-        effort = None if relaxed.iterations is None else math.ceil(opts.descent_effort * relaxed.iterations)
+        effort = None if relaxed.iterations is None else math.ceil(
+            max(opts.descent_effort * relaxed.iterations, opts.descent_floor / self.net.n_bus))
         budget = Budget(moves=opts.descent_moves, iterations=effort, deadline=deadline)
         found = self._descend(inp, bound, limit, budget)
         if found is None:

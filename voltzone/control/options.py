@@ -143,6 +143,10 @@ class SolverOptions:
     """the descent path's fixed-step re-solves (its starts and moves) may take this many times the
     Ipopt iterations of the step's relaxation (a count, as ``descent_moves``): the discrete part of a
     step then costs about one more relaxation"""
+    descent_floor: float = 2000.0
+    """... but at least this many Ipopt iterations times buses (a count of work, about a tenth of a
+    second on any grid): on a small grid a share of a relaxation of a few iterations leaves the
+    descent no move at all"""
     improve_time_s: float = 0.0
     """the descent path's BONMIN improver: its time per step (s), at most until the time limit;
     0: no improver"""
@@ -184,9 +188,10 @@ class SolverOptions:
         v = self.descent_effort
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
             raise InputError(source, "descent_effort", v, "must be a number >= 0")
-        v = self.improve_time_s
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
-            raise InputError(source, "improve_time_s", v, "must be a number >= 0")
+        for name in ("descent_floor", "improve_time_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
+                raise InputError(source, name, v, "must be a number >= 0")
         if self.path not in self.PATHS:
             raise InputError(source, "path", self.path, f"unknown centralized path (known: {', '.join(self.PATHS)})")
         if self.num_resolve_at_root < 0:
