@@ -183,7 +183,7 @@ def test_ctrl_c_while_starting_up_prints_no_traceback(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_an_interrupted_study_case_is_not_saved_and_resume_runs_it(tmp_path):
-    argv = ["study", "--cases", "3", "--steps", "3", "--models", "centralized", "--jobs", "1", "--out", "S"]
+    argv = ["study", "--cases", "3", "--steps", "2", "--models", "centralized", "--jobs", "1", "--out", "S"]
     proc = _voltzone(argv, tmp_path)
     _, err = _interrupt_after(proc, "1/3 cases", delay_s=0.5)
     assert proc.returncode == 130, err
