@@ -128,11 +128,11 @@ def test_a_small_grid_gets_the_descents_floor_of_work() -> None:
     from voltzone.orchestrator.runs import RunConfig, execute, prepare
 
     cfg = RunConfig(profile="heavy", controller="centralized", path="descent", weights="w_loss=0,w_flat=0",
-                    steps=4, progress=False)
+                    progress=False)
     prep = prepare(cfg)
     assert prep.options.descent_floor / prep.case.network.n_bus > 100
     floorless = dataclasses.replace(prep, options=dataclasses.replace(prep.options, descent_floor=0.0))
     _, with_floor = execute(cfg, prep)
     _, without = execute(cfg, floorless)
     assert with_floor["plant_failures"] == without["plant_failures"] == 0
-    assert with_floor["grid_objective"] < without["grid_objective"] - 0.1
+    assert with_floor["grid_objective"] < without["grid_objective"] - 0.5

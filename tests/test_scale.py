@@ -141,8 +141,9 @@ def test_banks_that_replace_shunts_leave_the_grid_as_the_case_has_it():
 
 def test_one_ipopt_solver_serves_every_time_limit():
     """A session builds one Ipopt solver (building one differentiates the whole model) and each
-    solve keeps to its own limit, checked after every iteration: case118's relaxation stopped at
-    1e-4 CPU s reports Ipopt's time-limit status (not a Ctrl-C), then solves in full."""
+    solve keeps to its own limits, checked after every iteration: case118's relaxation stopped at
+    1e-4 CPU s, or after 4 iterations, reports Ipopt's status for that limit (not a Ctrl-C), then
+    solves in full."""
     from voltzone import interrupts
     from voltzone.control import formulation as F
     from voltzone.control.backends import session, solve
@@ -155,7 +156,10 @@ def test_one_ipopt_solver_serves_every_time_limit():
     short = solve(m, prep.options, 1e-4, "ipopt")
     assert short.message == "Maximum_CpuTime_Exceeded" and short.iterations <= 3
     assert not interrupts.requested()
+    capped = solve(m, prep.options, 60.0, "ipopt", iterations=4)
+    assert capped.message == "Maximum_Iterations_Exceeded" and capped.iterations <= 4
+    assert not interrupts.requested()
     full = solve(m, prep.options, 60.0, "ipopt")
-    assert full.status == Status.OPTIMAL and full.iterations > short.iterations
+    assert full.status == Status.OPTIMAL and full.iterations > 4
     sess, _ = session(m)
     assert [k for k in sess.solvers if k[0].startswith("ipopt")] == [("ipopt",)]

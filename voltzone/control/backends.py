@@ -149,21 +149,28 @@ class IpoptDeadline:
                 return casadi.Sparsity.dense(*sizes.get(casadi.nlpsol_out(i), (0, 1)))
 
             def eval(self, arg):
-                self.owner.expired = time.process_time() > self.owner.until
-                return [int(self.owner.expired)]
+                owner = self.owner
+                owner.calls += 1
+                owner.expired = time.process_time() > owner.until
+                owner.capped = owner.calls > owner.iterations
+                return [int(owner.expired or owner.capped)]
 
-        self.until = float("inf")
-        self.expired = False
+        self.until, self.iterations, self.calls = float("inf"), float("inf"), 0
+        self.expired = self.capped = False
         self.callback = _Stop(self)
 
-    def arm(self, time_limit_s: float) -> None:
-        """Stop the solves that follow once ``time_limit_s`` CPU seconds from now have passed."""
+    def arm(self, time_limit_s: float, iterations: int | None = None) -> None:
+        """Stop the solves that follow once ``time_limit_s`` CPU seconds from now have passed, or
+        (``iterations``) after that many iterations in all."""
         self.until, self.expired = time.process_time() + time_limit_s, False
+        self.iterations, self.calls, self.capped = float("inf") if iterations is None else iterations, 0, False
 
     def status(self, ret: str) -> str:
-        """A solve's return status: Ipopt's own for a stop at the limit (a ``User_Requested_Stop`` is
+        """A solve's return status: Ipopt's own for a stop at a limit (a ``User_Requested_Stop`` is
         otherwise a Ctrl-C, :data:`voltzone.interrupts.USER_STOPS`)."""
-        return "Maximum_CpuTime_Exceeded" if self.expired and ret == "User_Requested_Stop" else ret
+        if ret != "User_Requested_Stop":
+            return ret
+        return "Maximum_CpuTime_Exceeded" if self.expired else "Maximum_Iterations_Exceeded" if self.capped else ret
 
 
 class NlSession:
@@ -312,16 +319,17 @@ class NlSession:
 
 
     def ipopt(self, opts: SolverOptions, time_limit_s: float, lbx: np.ndarray, ubx: np.ndarray,
-              warm: bool = False) -> tuple[dict, str, object]:
+              warm: bool = False, iterations: int | None = None) -> tuple[dict, str, object]:
         """One Ipopt solve from the model's current values: (output, return status, solver).
 
         ``warm``: start from the multipliers of this session's last successful Ipopt solve as well
         (:data:`WARM_IPOPT`); a warm solve that fails is repeated from Ipopt's default start.
+        ``iterations``: at most that many, the repeat's included.
         """
         x0 = self.start(lbx, ubx)
         ret = ""
         self.last_iterations = 0
-        self.deadline.arm(time_limit_s)
+        self.deadline.arm(time_limit_s, iterations)
         if warm and self.multipliers is not None:
             solver = self.solver("ipopt-warm", opts, time_limit_s)
             with _captured_fds():
@@ -408,6 +416,7 @@ def _casadi_solve(
     fixed: dict[int, float] | None = None,
     cutoff: float | None = None,
     warm: bool = False,
+    iterations: int | None = None,
 ) -> SolveResult:
     """Solve through the cached NL session.  ``fixed``: NL position -> value (integer steps held);
     ``warm``: Ipopt starts from the session's last multipliers (:meth:`NlSession.ipopt`)."""
@@ -430,7 +439,7 @@ def _casadi_solve(
     t1 = time.perf_counter()
     try:
         if plugin == "ipopt":
-            out, ret, solver = sess.ipopt(opts, time_limit_s, lbx, ubx, warm=warm)
+            out, ret, solver = sess.ipopt(opts, time_limit_s, lbx, ubx, warm=warm, iterations=iterations)
         else:
             with _captured_fds() as log:
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=sess.lbg, ubg=sess.ubg)
@@ -526,6 +535,7 @@ def solve(
     fixed_steps: np.ndarray | None = None,
     cutoff: float | None = None,
     warm: bool = False,
+    iterations: int | None = None,
 ) -> SolveResult:
     """Solve ``model``; on success its variables hold the solution.
 
@@ -533,6 +543,7 @@ def solve(
     re-solve.  ``cutoff`` (BONMIN) prunes every node whose objective cannot go below it.
     ``solver="ipopt"`` solves the continuous relaxation.  ``warm`` (Ipopt): start from the
     primal-dual point of the model's last Ipopt solve, for a sequence of nearby problems.
+    ``iterations`` (Ipopt): stop after that many.
     """
     name = solver or opts.solver
     if name in ("bonmin", "ipopt"):
@@ -542,7 +553,8 @@ def solve(
             held = [k for k in model.K if id(model.n[k]) in sess.position]
             fixed = {sess.position[id(model.n[k])]: float(fixed_steps[k]) for k in held}
             name = "ipopt"
-        r = _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff, warm=warm)
+        r = _casadi_solve(model, name, opts, time_limit_s, fixed=fixed, cutoff=cutoff, warm=warm,
+                          iterations=iterations)
         interrupts.after_solver(r.message)  # a Ctrl-C comes back as a "user interrupt" status
         if r.step_gradient is not None and len(held) != len(model.K):
             # a bank outside the NL (it affects nothing): no information on its moves

@@ -68,11 +68,12 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
     ``bound``: that objective, where the caller has it; else, with ``gap_test``, it is solved here
     (without, the descent ends by local minimality only).  ``swaps``: where no single move improves,
-    pairs of opposite moves are tried too.  ``budget``: no move is started once it is spent (it then
-    records that the descent was cut).  ``relative``: the gap test takes ``options.relative_gap`` too.
-    ``solved``: the solve at ``steps`` already done, the model (and its session's multipliers) left there.  The result
-    is the best point found and the solve there; None if ``steps`` itself has no solution.  The
-    model is left at the result.
+    pairs of opposite moves are tried too.  ``budget``: no move is started once it is spent, and a
+    move's solve stops at the iterations left (it then records that the descent was cut).
+    ``relative``: the gap test takes ``options.relative_gap`` too.  ``solved``: the solve at
+    ``steps`` already done, the model (and its session's multipliers) left there.  The result is the
+    best point found and the solve there; None if ``steps`` itself has no solution.  The model is
+    left at the result.
 
     Moves are re-solved in the order of a lower bound on their change, ``g d + c d^2`` (g the
     objective's gradient in the held steps, :attr:`SolveResult.step_gradient`, c its exact quadratic;
@@ -141,7 +142,7 @@ def _best_move(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float
             trial[k] += d
         at_best.restore()  # every neighbour starts from the current best point, primal and dual
         sess.multipliers = duals
-        r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True)
+        r = solve(m, options, time_limit_s, fixed_steps=trial, warm=True, iterations=budget.iterations)
         budget.take(r)
         if r.has_solution and r.objective < (value - 1e-7 if found is None else found[0]):
             found = (r.objective, trial, F.ModelSnapshot(m), r)
@@ -177,11 +178,12 @@ class DescentController(OptimalController):
     descent from the better of the rounded relaxed steps and the previous steps (:meth:`_descend`),
     ending within the gap of the bound, at a point no single or swap move improves, or once its
     :class:`Budget` is spent: ``descent_moves`` moves and ``descent_effort`` times the relaxation's
-    Ipopt iterations (counts, so that a step decides the same on every machine; the time limit also
-    ends it).  Such a cut step has status ``interrupted``.  Then, with the ``bonmin``
-    solver and ``improve_time_s`` > 0, BONMIN searches below the descent's objective from its point
-    (cutoff) for that long, at most until the time limit; its result replaces the descent's only if
-    cheaper.  The re-solve of the rounded steps always runs.
+    Ipopt iterations, at least ``descent_floor`` / buses (counts, so that a step decides the same on
+    every machine; a solve stops where the iterations run out; the time limit also ends it).  Such
+    a cut step has status ``interrupted``.  Then, with the ``bonmin`` solver and ``improve_time_s``
+    > 0, BONMIN searches below the descent's objective from its point (cutoff) for that long, at
+    most until the time limit; its result replaces the descent's only if cheaper.  The re-solve of
+    the rounded steps always runs.
     """
 
     def __init__(self, net: Network, devices: DeviceSet, weights: Weights, options: SolverOptions,
@@ -248,7 +250,9 @@ class DescentController(OptimalController):
             if best is not None:
                 best[2].restore()
                 sess.multipliers = best[3]
-            r = solve(m, opts, limit, fixed_steps=steps, warm=True)
+            # the first start is solved whole (the decision needs it), the other within the budget
+            cap = None if best is None else budget.iterations
+            r = solve(m, opts, limit, fixed_steps=steps, warm=True, iterations=cap)
             budget.charge(r)
             if r.has_solution and (best is None or r.objective < best[0].objective):
                 best = (r, steps, F.ModelSnapshot(m), sess.multipliers)
