@@ -190,11 +190,9 @@ class DescentController(OptimalController):
                  stability_limit: float | None = F.DEFAULT_STABILITY_LIMIT) -> None:
         super().__init__(net, devices, weights, options, name="centralized", stability_limit=stability_limit,
                          prepare=False)
-        # every NLP of a step runs with the one limit nlp_limit_s (the step's own limit is the deadline);
         # the cold and the warm Ipopt solver, costly to build on a large grid, are built once, here
         t = time.perf_counter()
-        prepare_solvers(self.model, dataclasses.replace(options, first_step_time_limit_s=self.nlp_limit_s),
-                        warm=True)
+        prepare_solvers(self.model, options, warm=True)
         self.build_seconds += time.perf_counter() - t
 
     @property

@@ -144,9 +144,9 @@ class SolverOptions:
     Ipopt iterations of the step's relaxation (a count, as ``descent_moves``): the discrete part of a
     step then costs about one more relaxation"""
     descent_floor: float = 2000.0
-    """... but at least this many Ipopt iterations times buses (a count of work, about a tenth of a
-    second on any grid): on a small grid a share of a relaxation of a few iterations leaves the
-    descent no move at all"""
+    """... but at least this many Ipopt iterations times buses (a count of work, the same small amount
+    on any grid): on a small grid a share of a relaxation of a few iterations leaves the descent no
+    move at all"""
     improve_time_s: float = 0.0
     """the descent path's BONMIN improver: its time per step (s), at most until the time limit;
     0: no improver"""
@@ -185,10 +185,7 @@ class SolverOptions:
         b = self.descent_moves
         if isinstance(b, bool) or not isinstance(b, int) or b < 0:
             raise InputError(source, "descent_moves", b, "must be a whole number >= 0")
-        v = self.descent_effort
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
-            raise InputError(source, "descent_effort", v, "must be a number >= 0")
-        for name in ("descent_floor", "improve_time_s"):
+        for name in ("descent_effort", "descent_floor", "improve_time_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
                 raise InputError(source, name, v, "must be a number >= 0")

@@ -127,10 +127,9 @@ def make_controller(kind: str, prep: Prepared, progress: bool = False) -> Contro
     if say:
         print(f"{kind}: building the model of {prep.case.name} ({net.n_bus} buses, {len(prep.devices.banks)} banks, "
               f"{len(prep.devices.svcs)} SVCs) ...", file=sys.stderr, flush=True)
-    t = time.perf_counter()
     controller = _controller(kind, prep)
     if say:
-        print(f"{kind}: model built in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+        print(f"{kind}: model built in {controller.build_seconds:.1f} s", file=sys.stderr, flush=True)
     return controller
 
 
