@@ -24,7 +24,7 @@ from voltzone.orchestrator.cli import main
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 PLACEHOLDERS = {"path/to/case.m": str(ROOT / "tests" / "data" / "matpower" / "case3.m")}
-STEPPED = {"run", "compare", "supervise", "faults"}
+STEPPED = {"run", "compare", "supervise", "faults", "demo"}
 
 
 def shell_lines(path: Path) -> list[str]:

@@ -197,12 +197,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     columns = {}
     with atomic_dir(args.out, "demo") as tmp:
         for controller in ("centralized", "rule"):
-            cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller, progress=not args.quiet)
+            cfg = RunConfig(case="south_norway16", profile="heavy", controller=controller, steps=args.steps,
+                            progress=not args.quiet)
             prep = prepare(cfg)
             records, summary = execute(cfg, prep)
             fill_run(tmp / controller, cfg, prep, records, summary)
             columns[controller] = summary
-    print(f"\nsouth_norway16, heavy profile, 12 steps (results in {args.out}/):")
+    print(f"\nsouth_norway16, heavy profile, {len(records)} steps (results in {args.out}/):")
     print(summary_table(columns))
     return 0
 
@@ -611,6 +612,7 @@ def _run_parsers(sub) -> None:
 
     p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
     p.add_argument("--out", default="out/demo", help=f"output folder ({REPLACE_HELP})")
+    p.add_argument("--steps", type=_positive(int, "--steps"), help="run only N steps (default: the whole day, 12)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
 
 
