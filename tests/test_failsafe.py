@@ -31,7 +31,10 @@ from voltzone.zones.model import zoning_for
 SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
          "partition:0@2-3", "solver-timeout:1@3", "line-out:5@3", "line-out:2@3", "kill-orchestrator@3"]
 """the campaign (3 steps, `make study`); the default suite runs each on 2 steps, the fault at step 2"""
-FAST = {s: s.replace("@3", "@2").replace("0@2-3", "0@1-2") for s in SPECS}
+MESSAGE_FAULTS = ("drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2")
+"""faults of the messages only: the default suite injects them together, in one run"""
+FAST = [s.replace("@3", "@2").replace("0@2-3", "0@1-2") for s in SPECS if s not in MESSAGE_FAULTS]
+FAST.insert(2, ",".join(MESSAGE_FAULTS))
 DEADLINE_S = 30.0
 SETTINGS = {"profile": "heavy", "zones": "3", "deadline_s": DEADLINE_S, "heartbeat_s": 0.25,
             "heartbeat_timeout_s": 2.0, "progress": False}
@@ -63,24 +66,25 @@ def two_step_baseline(tmp_path_factory):
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("spec", SPECS)
-def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, spec, tmp_path):
+@pytest.mark.parametrize("fast", FAST)
+def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, fast, tmp_path):
+    """Each fault of the campaign on 2 steps (at step 2), the faults of the messages all in one run."""
     prep, baseline = two_step_baseline
-    fast = FAST[spec]
     cfg = SuperviseConfig(**SETTINGS, steps=2, log=str(tmp_path / "d.jsonl"))
     zone_ids = [z.id for z in zoning_for(prep.case, prep.devices, "3").zones]
     faults = parse_faults(fast, prep.case.network, zone_ids, 2)
     row = run_fault(cfg, prep, fast, faults, baseline, len(zone_ids))
     _check_row(row, tmp_path / "d.jsonl", 2)
-    kind = spec.split(":")[0].split("@")[0]
-    if kind in ("kill", "hang"):
+    kinds = {f.kind for f in faults}
+    if kinds & {"kill", "hang"}:
         assert row["fallbacks_used"] >= 1  # the zone was taken over at step 2
-    if kind == "partition":
+    if "partition" in kinds:
         assert row["steps_degraded"] == 2
-    if kind == "corrupt":
+    if "corrupt" in kinds:
         assert row["rejected"] > 0  # corrupted messages were rejected, not acted on
-    if kind == "line-out":
+    if "line-out" in kinds:
         assert row["reference"] == "centralized with the same outage"
+    spec = fast.replace("@2", "@3")
     if spec in KNOWN_SHORT:  # the measured shortfall holds on 2 steps too (7 bus-steps): it must keep holding
         assert row["new_violations_0.1kv"] > 0, f"fixed? {KNOWN_SHORT[spec]}: update KNOWN_SHORT ({row})"
     else:
