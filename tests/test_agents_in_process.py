@@ -130,8 +130,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
     boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
-    1 % of centralized on at least 10 of the 12 steps (measured: 11, the day 0.4 % above; the
-    cold first step is the one outside, +7.3 %).  See docs/decentralized.md.
+    1 % of centralized on at least 11 of the 12 steps, the cold first step within 2 % (before the
+    Newton model's walls: 10 steps, the cold one +7.3 %).  See docs/decentralized.md.
     """
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side
@@ -147,7 +147,7 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
         assert re.max_violation_kv <= 0.1, (re.step, re.max_violation_kv)
         gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
     print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
-    assert sum(g <= 1.0 for g in gaps) >= 10, gaps
+    assert sum(g <= 1.0 for g in gaps) >= 11 and gaps[0] <= 2.0, gaps
 
 
 def test_a_close_deadline_keeps_the_solvers_few(setup) -> None:
@@ -201,9 +201,9 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
 
 
 def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) -> None:
-    """case30, 2 zones, 3 peak hours: on the warm steps the first pass agrees within the gap of the
-    agreed relaxed value, so no further pass or candidate is tried.  Against the same run without the
-    test: fewer rounds, and no candidate the longer search finds is cheaper by more than the gap."""
+    """case30, 2 zones, 3 peak hours: the first pass agrees within the gap of the agreed relaxed value,
+    so no further pass or candidate is tried.  Against the same run without the test: no step takes
+    more rounds, the day fewer, and no candidate the longer search finds is cheaper by more than the gap."""
     from dataclasses import replace
 
     from voltzone.agents.candidates import CandidateSearch
@@ -230,12 +230,13 @@ def test_a_pass_within_the_gap_of_the_relaxation_ends_the_search(monkeypatch) ->
     assert any(fired)
     monkeypatch.setattr(CandidateSearch, "within_gap", lambda self, options: False)
     long = run()
-    assert short[0].extra["rounds"] == long[0].extra["rounds"]  # the cold step has no relaxed value
-    for a, b in zip(short[1:], long[1:], strict=True):
+    for a, b in zip(short, long, strict=True):
         assert a.plant_ok and a.extra["mismatch"] <= 1e-4 + 1e-9
-        assert a.extra["rounds"] < b.extra["rounds"]
+        assert a.extra["rounds"] <= b.extra["rounds"]
         assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
                                                                                           b.grid_objective)
+    assert sum(a.extra["rounds"] for a in short) < sum(b.extra["rounds"] for b in long)
+    print("rounds with the gap test", [a.extra["rounds"] for a in short], "without", [b.extra["rounds"] for b in long])
 
 
 @pytest.fixture(scope="module")
@@ -274,6 +275,8 @@ def test_the_round_savers_cost_no_more_than_the_gap(case118_evening, off: dict) 
         assert a.extra["rounds"] <= b.extra["rounds"]
         assert a.grid_objective <= b.grid_objective + prep.options.absolute_gap + 1e-6, (a.step, a.grid_objective,
                                                                                           b.grid_objective)
+    assert sum(a.extra["rounds"] for a in short) < sum(b.extra["rounds"] for b in long)
+    print("rounds with the gap test", [a.extra["rounds"] for a in short], "without", [b.extra["rounds"] for b in long])
     assert sum(a.extra["rounds"] for a in short[1:]) < sum(b.extra["rounds"] for b in long[1:])
 
 

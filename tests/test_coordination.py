@@ -24,7 +24,7 @@ from voltzone.agents.zone_model import region, shared_buses
 from voltzone.control import formulation as F
 from voltzone.control.backends import solve
 from voltzone.control.controllers import OptimalController
-from voltzone.control.envelope import value_curvature
+from voltzone.control.envelope import envelope, value_curvature
 from voltzone.grid.powerflow import run_pf
 from voltzone.orchestrator.runs import RunConfig, prepare
 from voltzone.zones.model import make_zones
@@ -107,8 +107,10 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
     load_consensus(m, dataclasses.replace(state, rho=rho))
     assert solve(m, prep.options, 60.0, "ipopt").has_solution
     held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
+    own = [m.vm[i] for i in m.OWN]
+    full = envelope(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho, watched=own)
     h = value_curvature(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho)
-    assert h is not None
+    assert h is not None and full is not None
     n = len(h)
     assert np.allclose(h, h.T) and np.linalg.eigvalsh(h).min() >= -1e-6
     env = h @ np.linalg.inv(np.eye(n) + h / rho)  # back to the envelope's Hessian rho (I - ds/dz)
@@ -120,17 +122,22 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
         for t, v in zip(targets, z, strict=True):
             F.hold(t, float(v))
         assert solve(m, prep.options, 60.0, "ipopt").has_solution
-        return np.array([c.value for c in copies])
+        return np.array([c.value for c in copies]), np.array([v.value for v in own])
 
     delta = 1e-4
-    s0 = copies_at(base_z)
+    s0, v0 = copies_at(base_z)
     ds = np.empty((n, n))
+    dv = np.empty((len(own), n))
     for c in range(n):
         z = base_z.copy()
         z[c] += delta
-        ds[:, c] = (copies_at(z) - s0) / delta
+        s1, v1 = copies_at(z)
+        ds[:, c], dv[:, c] = (s1 - s0) / delta, (v1 - v0) / delta
     env_fd = rho * (np.eye(n) - ds)
     assert np.allclose(0.5 * (env_fd + env_fd.T), env, atol=1e-2 * rho)
+    # the watched voltages of the zone's own buses (the Newton model's walls) move as the re-solves say
+    assert np.allclose(full.watched, v0, atol=1e-6)
+    assert np.allclose(full.watched_sensitivity, dv, atol=2e-2), np.abs(full.watched_sensitivity - dv).max()
 
 
 def test_warm_started_ipopt_reaches_the_cold_solution_on_moved_targets(heavy) -> None:
@@ -204,6 +211,30 @@ def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     bent = {0: (np.diag([-50.0, 4.0]), np.array([-2.0, -0.4])), 1: (np.diag([6.0, 2.0]), np.array([-12.0, 0.0]))}
     dv_bent, _ = newton_step(shared_of, bent, damping=0.0, max_step=10.0)[7]
     assert dv_bent > 0  # still downhill: the summed curvature -44 is taken as 0 (plus the floor)
+
+
+def test_the_newton_model_stops_at_a_wall_its_curvature_does_not_see() -> None:
+    """One zone, bus 7: V(z) = (dV - 1)^2 / 2 plus a band wall 1e6 max(0, dV - 0.1)^2 that the envelope's
+    active set leaves out.  Without the wall the model steps to dV = 1; with it to the minimum of the
+    piecewise quadratic, (1 + 2e5) / (1 + 2e6) (by hand), and predicts the decrease there."""
+    from voltzone.agents.coordination import NewtonModel, Walls
+
+    shared_of = {0: [7]}
+    data = {0: (np.eye(2), np.array([-1.0, 0.0]))}
+    wall = Walls(np.array([-0.1]), np.array([1e6]), np.array([[1.0, 0.0]]))
+    assert NewtonModel(shared_of, data).step(0.0, 10.0)[7][0] == pytest.approx(1.0)
+    model = NewtonModel(shared_of, data, {0: wall})
+    dv, da = model.step(0.0, 10.0)[7]
+    assert dv == pytest.approx((1 + 2e5) / (1 + 2e6), rel=1e-9) and da == pytest.approx(0.0)
+    assert model.decrease({7: (dv, 0.0)}) == pytest.approx(dv - 0.5 * dv**2 - 1e6 * (dv - 0.1) ** 2)
+    assert model.decrease({7: (0.05, 0.0)}) == pytest.approx(0.05 - 0.5 * 0.05**2)  # inside: no wall cost
+    # a wall out of reach of the largest step is not sent; the message form round-trips
+    near = Walls.near(np.array([-0.05, -0.1]), np.array([[1.0, 0.0], [0.5, 0.5]]), 1e6, 0.08)
+    assert list(near.margin) == [-0.05]  # -0.05 + 0.08 > 0, -0.1 + 0.08 < 0
+    back = Walls.of_flat(near.flat(), 2)
+    assert np.array_equal(back.rows, near.rows) and np.array_equal(back.weight, near.weight)
+    assert Walls.of_flat(near.flat()[:-1], 2) is None  # a torn row
+    assert Walls.of_flat([-0.1, -1.0, 1.0, 0.0], 2) is None  # a negative weight
 
 
 def test_a_rejected_newton_step_is_cut_back_to_the_minimum_along_it() -> None:

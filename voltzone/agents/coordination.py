@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import pyomo.environ as pyo
@@ -54,6 +55,9 @@ class Coordination:
     """Levenberg-Marquardt damping: start, smallest, largest"""
     backtrack: tuple[float, float] = (0.1, 0.5)
     """bounds of :meth:`NewtonModel.backtrack` (the usual safeguards of a quadratic line search)"""
+    newton_walls: bool = True
+    """each zone sends the :class:`Walls` of its envelope (the band limits within reach) and the Newton
+    model holds them; off: the second-order model alone"""
 
     def check(self, source: str = "settings") -> None:
         """Refuse constants that cannot work, naming the field (InputError)."""
@@ -74,6 +78,8 @@ class Coordination:
         if not 0 < low <= start <= high:
             raise InputError(source, "coordination.newton_damping", self.newton_damping,
                              "needs 0 < smallest <= start <= largest")
+        if not isinstance(self.newton_walls, bool):
+            raise InputError(source, "coordination.newton_walls", self.newton_walls, "must be true or false")
         lo, hi = self.backtrack
         if not 0 < lo <= hi < 1:
             raise InputError(source, "coordination.backtrack", self.backtrack, "needs 0 < low <= high < 1")
@@ -255,6 +261,51 @@ def combined_curvature(shared: list[int], shared_of: dict[int, list[int]], their
     return (v * np.clip(w, c.curvature_floor, c.rho_max)) @ v.T
 
 
+@dataclass(frozen=True)
+class Walls:
+    """A zone's soft limits that the active set of its envelope leaves out: the voltage band of the
+    buses inside it that a target step within the largest trust radius could push out.  Wall i costs
+    w_i max(0, a_i + s_i' dz)^2: a_i the margin (pu, <= 0 inside the band), s_i its derivative in the
+    zone's targets (order of :func:`shared_variables`), w_i the band's weight (objective units per pu^2).
+    Without them the second-order model of an envelope is flat up to a band limit and steep past it
+    (w_v), so its steps overshoot the limit and are rejected round after round."""
+
+    margin: np.ndarray
+    weight: np.ndarray
+    rows: np.ndarray
+    """(walls, targets): the sensitivities s_i"""
+
+    @classmethod
+    def near(cls, margins: np.ndarray, rows: np.ndarray, weights: np.ndarray | float, reach: float) -> Walls:
+        """The walls a step of at most ``reach`` per target can get to: a_i + reach |s_i|_1 > 0."""
+        keep = margins + reach * np.abs(rows).sum(axis=1) > 0.0
+        return cls(margins[keep], np.broadcast_to(np.asarray(weights, dtype=float), margins.shape)[keep], rows[keep])
+
+    def flat(self) -> list[float]:
+        """Row by row [a_i, w_i, s_i...] (a boundary message's ``walls``)."""
+        return [float(x) for x in np.column_stack([self.margin, self.weight, self.rows]).ravel()]
+
+    @classmethod
+    def of_flat(cls, flat: list, n: int) -> Walls | None:
+        """From :meth:`flat` with ``n`` targets; None if the numbers do not fit."""
+        if not isinstance(flat, list) or len(flat) % (n + 2):
+            return None
+        arr = np.asarray(flat, dtype=float).reshape(-1, n + 2)
+        if np.any(arr[:, 1] < 0.0):
+            return None
+        return cls(arr[:, 0], arr[:, 1], arr[:, 2:])
+
+
+class ZoneEnvelope(NamedTuple):
+    """What a zone sends of its envelope in the targets of its copies (order of ``shared_variables``)."""
+
+    hessian: np.ndarray
+    gradient: np.ndarray
+    value: float
+    """its optimal value (objective units)"""
+    walls: Walls | None = None
+
+
 class NewtonModel:
     """The summed second-order model of every zone's envelope on the common targets z of the shared
     buses, built once a round from the same messages in every zone (so all get the same numbers).
@@ -262,21 +313,59 @@ class NewtonModel:
     Zone j's optimal value as a function of the targets of its copies, V_j(z), has gradient g_j and
     Hessian E_j (:func:`voltzone.control.envelope.envelope`; order: V of ``shared_of[j]``, then
     theta).  The model of sum_j V_j has gradient g = sum_j P_j' g_j and Hessian K = sum_j P_j' E_j P_j,
-    P_j picking zone j's copies out of z.
+    P_j picking zone j's copies out of z, plus the zones' :class:`Walls` (piecewise quadratic, 0 at z).
     """
 
-    def __init__(self, shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+    def __init__(self, shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
+                 walls: dict[int, Walls] | None = None) -> None:
         self.buses = sorted(set().union(*(set(shared_of[z]) for z in data)))
         self.pos = {b: k for k, b in enumerate(self.buses)}
         n = len(self.buses)
         self.k_mat = np.zeros((2 * n, 2 * n))
         self.grad = np.zeros(2 * n)
+        margins, weights, rows = [np.zeros(0)], [np.zeros(0)], [np.zeros((0, 2 * n))]
         for z in sorted(data):
             e, g = data[z]
             idx = [self.pos[b] for b in shared_of[z]] + [n + self.pos[b] for b in shared_of[z]]
             self.k_mat[np.ix_(idx, idx)] += 0.5 * (e + e.T)
             self.grad[idx] += g
+            w = (walls or {}).get(z)
+            if w is not None and len(w.margin):
+                r = np.zeros((len(w.margin), 2 * n))
+                r[:, idx] = w.rows
+                margins.append(w.margin)
+                weights.append(w.weight)
+                rows.append(r)
+        self.wall_margin, self.wall_weight = np.concatenate(margins), np.concatenate(weights)
+        self.wall_rows = np.vstack(rows)
         self._eig: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _wall_cost(self, dz: np.ndarray) -> float:
+        r = np.maximum(self.wall_margin + self.wall_rows @ dz, 0.0)
+        return float(self.wall_weight @ r**2)
+
+    def _past_walls(self, k_mat: np.ndarray, dz: np.ndarray) -> np.ndarray:
+        """The minimum of g'd + d'K d / 2 + the walls' cost (convex: ``k_mat`` positive definite), by
+        Newton's method on the walls each point is past (a semismooth Newton iteration) with an
+        Armijo line search, from the minimum ``dz`` without walls."""
+
+        def cost(d: np.ndarray) -> float:
+            return float(self.grad @ d + 0.5 * d @ k_mat @ d) + self._wall_cost(d)
+
+        s, a, w = self.wall_rows, self.wall_margin, self.wall_weight
+        for _ in range(50):
+            r = a + s @ dz
+            on = r > 0.0
+            sw = s[on] * (2.0 * w[on])[:, None]
+            grad = self.grad + k_mat @ dz + sw.T @ r[on]
+            d = -np.linalg.solve(k_mat + sw.T @ s[on], grad)
+            slope, base, t = float(grad @ d), cost(dz), 1.0
+            while cost(dz + t * d) > base + 1e-4 * t * slope and t > 1e-6:
+                t *= 0.5
+            dz = dz + t * d
+            if t * float(np.max(np.abs(d), initial=0.0)) <= 1e-9:
+                break
+        return dz
 
     def vector(self, step: dict[int, tuple[float, float]]) -> np.ndarray:
         """``step`` (bus -> (dV, dtheta)) as a vector of the model's order (buses it lacks left out)."""
@@ -297,6 +386,8 @@ class NewtonModel:
         w, v = self._eig
         floor = 1e-9 * max(1.0, float(np.max(np.abs(w), initial=0.0)))
         dz = -(v / (np.maximum(w, 0.0) + damping + floor)) @ (v.T @ self.grad)
+        if len(self.wall_margin) and np.any(self.wall_margin + self.wall_rows @ dz > 0.0):
+            dz = self._past_walls((v * (np.maximum(w, 0.0) + damping + floor)) @ v.T, dz)
         biggest = float(np.max(np.abs(dz), initial=0.0))
         if biggest > max_step:
             dz *= max_step / biggest
@@ -304,10 +395,10 @@ class NewtonModel:
         return {b: (float(dz[self.pos[b]]), float(dz[n + self.pos[b]])) for b in self.buses}
 
     def decrease(self, step: dict[int, tuple[float, float]]) -> float:
-        """The decrease of the summed value the model predicts for ``step``: -(g'dz + dz'K dz / 2), K as
-        given (not projected)."""
+        """The decrease of the summed value the model predicts for ``step``: -(g'dz + dz'K dz / 2 + the
+        walls' cost), K as given (not projected)."""
         dz = self.vector(step)
-        return float(-(self.grad @ dz + 0.5 * dz @ self.k_mat @ dz))
+        return float(-(self.grad @ dz + 0.5 * dz @ self.k_mat @ dz)) - self._wall_cost(dz)
 
     def backtrack(self, step: dict[int, tuple[float, float]], base_value: float, value: float,
                   bounds: tuple[float, float] = Coordination.backtrack) -> float | None:
@@ -371,8 +462,10 @@ class NewtonRounds:
         self.base, self.damping, self.rejections = None, self.c.newton_damping[0], 0
 
     def advance(self, shared_of: dict[int, list[int]], data: dict[int, tuple[np.ndarray, np.ndarray]],
-                total: float, complete: bool, settle_tol: float, kink_tol: float, step_tol: float) -> bool:
-        """One round: ``data`` zone -> (Hessian, gradient) of its envelope at :attr:`targets`, ``total``
+                total: float, complete: bool, settle_tol: float, kink_tol: float, step_tol: float,
+                walls: dict[int, Walls] | None = None) -> bool:
+        """One round: ``data`` zone -> (Hessian, gradient) of its envelope at :attr:`targets` (and its
+        :class:`Walls`), ``total``
         their summed value (``complete``: every zone's is in it).  A point whose value rose is rejected
         (a line search back along the step, else a damped step from the last accepted point, the
         damping ten times higher); an accepted one lowers the damping threefold.  True once settled:
@@ -384,7 +477,7 @@ class NewtonRounds:
         if worse and self.damping < high:
             self.rejections += 1
             if self.rejections >= 2 and total - base[2] <= kink_tol:
-                self.base = (dict(self.targets), NewtonModel(shared_of, data), total)  # settle at this point
+                self.base = (dict(self.targets), NewtonModel(shared_of, data, walls), total)  # settle at this point
                 return True
             self.damping = min(high, 10.0 * self.damping)
             self.radius, self.clipped = max(self.c.newton_max_step, self.radius / 4.0), False
@@ -399,7 +492,7 @@ class NewtonRounds:
         self.damping = start if base is None else max(low, self.damping / 3.0)
         if base is not None and self.clipped:  # a whole-radius step was accepted: allow a longer one
             self.radius = min(self.c.newton_max_radius, 2.0 * self.radius)
-        model = NewtonModel(shared_of, data)
+        model = NewtonModel(shared_of, data, walls)
         step = model.step(self.damping, self.radius)
         # the value the model expects at its own minimum, where that lies within the trust radius
         # (farther out the model is not trusted): a candidate whose expected value is clearly above an

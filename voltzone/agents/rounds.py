@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from voltzone.agents.candidates import Candidate, CandidateSearch
-from voltzone.agents.coordination import NewtonRounds, combined_curvature, spread, update
+from voltzone.agents.coordination import NewtonRounds, Walls, ZoneEnvelope, combined_curvature, spread, update
 from voltzone.agents.settings import AgentSettings
 from voltzone.agents.step_state import StepState
 from voltzone.agents.zone_model import ZoneModel
@@ -36,7 +36,7 @@ class Phase(StrEnum):
     """The kind of round an ``exchange`` zone is in (sent in its boundary messages)."""
 
     RELAX = "relax"
-    """bank steps continuous, agreed by ADMM (a cold model) or Newton rounds"""
+    """bank steps continuous, agreed by Newton rounds (ADMM: a cold model without the walls)"""
     CURVATURE = "curvature"
     """every zone sends the curvature of its value function in its shared voltages"""
     INTEGER = "integer"
@@ -85,7 +85,7 @@ class ZoneRounds:
         if exchange:
             st.cons = zm.consensus(vm, va)
         rounds = cls(zm, st, agent, options, zone, zone_ids, devices, step)
-        if exchange and agent.relax == "newton" and not cold:
+        if exchange and agent.relax == "newton" and (not cold or agent.coordination.newton_walls):
             st.phase = Phase.NEWTON  # with no steps frozen: the relaxed problem
             rounds.start_newton(st.last_values)
         return rounds
@@ -143,9 +143,9 @@ class ZoneRounds:
         if self.st.phase == Phase.CURVATURE and self.st.my_curvature is not None:
             extra["curvature"] = [float(x) for x in self.st.my_curvature.ravel()]
         if (self.st.phase == Phase.NEWTON or self._merged_integer_round()) and self.st.my_envelope is not None:
-            e, g, value = self.st.my_envelope
+            e, g, value, walls = self.st.my_envelope
             extra = {"curvature": [float(x) for x in e.ravel()], "gradient": [float(x) for x in g],
-                     "value": float(value)}
+                     "value": float(value), "walls": None if walls is None else walls.flat()}
         body = BoundaryBody(
             vm={b: v for b, (v, _) in self.st.mine.items()}, va={b: a for b, (_, a) in self.st.mine.items()},
             steps={b.bus: int(n) for b, n in zip(self.zm.banks, steps, strict=True)}, phase=str(self.st.phase),
@@ -215,14 +215,15 @@ class ZoneRounds:
                 self.st.search.configs[c] = tuple(sorted(config.items()))
         return mine
 
-    def _their_envelope(self, msg: Message) -> tuple[np.ndarray, np.ndarray, float] | None:
+    def _their_envelope(self, msg: Message) -> ZoneEnvelope | None:
         b: BoundaryBody = msg.body
         n = 2 * len(self.shared_of.get(msg.sender, ()))
         e, g, value = b.curvature, b.gradient, b.value
         if not (isinstance(e, list) and isinstance(g, list) and len(e) == n * n and len(g) == n
                 and isinstance(value, int | float)):
             return None
-        return np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value)
+        walls = None if b.walls is None else Walls.of_flat(b.walls, n)
+        return ZoneEnvelope(np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value), walls)
 
     def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
         """Every zone's envelope of this round into :meth:`NewtonRounds.advance`; True once settled.
@@ -232,6 +233,7 @@ class ZoneRounds:
         settling), a silent one or one whose solve failed on all its copies.
         """
         data: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        walls: dict[int, Walls] = {}
         total = 0.0
         complete = True
         for z in self.zone_ids:
@@ -253,11 +255,13 @@ class ZoneRounds:
                 zt = np.array([tg[b][0] for b in buses] + [tg[b][1] for b in buses])
                 data[z] = (self.coord.newton_rho * np.diag(hold), self.coord.newton_rho * hold * (zt - s_last))
                 continue
-            data[z] = (env[0], env[1])
-            total += env[2]
+            data[z] = (env.hessian, env.gradient)
+            total += env.value
+            if env.walls is not None:
+                walls[z] = env.walls
         tol = self.settings.relaxed_decrease_tol if self.st.frozen is None else self.settings.newton_decrease_tol
         settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, self.settings.newton_decrease_tol,
-                                         self.settings.newton_tol)
+                                         self.settings.newton_tol, walls)
         if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
             n = self.st.newton
             logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
@@ -302,7 +306,7 @@ class ZoneRounds:
         if self.round == 1:  # the same messages in every zone
             self.st.admm_step = any(msg.body.phase == Phase.RELAX for msg in got.values())
         if self.round == 1 and self.st.phase == Phase.NEWTON and self.st.admm_step:
-            # a zone with a cold model (restarted, rebuilt) relaxes with ADMM: so does every zone
+            # a zone with a cold model (restarted, rebuilt) and no walls relaxes with ADMM: so does every zone
             self.st.phase, self.st.phase_round = Phase.RELAX, 0
         elif self._END[self.st.phase](self, got, states, mismatch):
             return

@@ -73,9 +73,10 @@ class AgentSettings:
     at whole steps; the relaxed rounds no longer favour half steps everywhere)"""
     relax: str = "newton"
     """how the relaxed phase (bank steps continuous) agrees: ``admm`` or ``newton`` (the Newton rounds
-    of the polish; the curvature then comes with them).  A cold model (its first step, restarted, or
-    rebuilt after an outage) starts with ADMM, and then every zone does (from round 2): from the
-    measured state Newton did not converge"""
+    of the polish; the curvature then comes with them).  Without the Newton model's walls
+    (``coordination.newton_walls``) a cold model (its first step, restarted, or rebuilt after an
+    outage) starts with ADMM, and then every zone does (from round 2): from the measured state
+    Newton rounds without walls did not converge"""
     polish: str = "newton"
     """how the continuous part is agreed after the integer round: ``newton`` (every zone sends the
     gradient and Hessian of its optimal value in the common targets; all take the same Newton

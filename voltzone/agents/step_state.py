@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from voltzone.agents.candidates import CandidateSearch
-from voltzone.agents.coordination import ConsensusState, NewtonRounds
+from voltzone.agents.coordination import ConsensusState, NewtonRounds, ZoneEnvelope
 from voltzone.control.controllers import StepInput
 
 Values = dict[int, tuple[float, float]]
@@ -52,7 +52,7 @@ class StepState:
     decision: object | None = None
     """this zone's best decision so far"""
     my_curvature: np.ndarray | None = None
-    my_envelope: tuple[np.ndarray, np.ndarray, float] | None = None
+    my_envelope: ZoneEnvelope | None = None
     newton: NewtonRounds | None = None
     """the Newton rounds under way (their targets, trust region and damping)"""
     q_integer: np.ndarray | None = None

@@ -12,9 +12,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pyomo.environ as pyo
 
 from voltzone.agents.coordination import (
     ConsensusState,
+    Walls,
+    ZoneEnvelope,
     add_consensus_terms,
     coordination_variables,
     free_boundary,
@@ -28,7 +31,7 @@ from voltzone.control.backends import prepare_solvers, solve
 from voltzone.control.controllers import Decision, OptimalController, StepInput
 from voltzone.control.descent import local_search
 from voltzone.control.devices import DeviceSet
-from voltzone.control.envelope import envelope, prepare_sensitivity, value_curvature
+from voltzone.control.envelope import ACTIVE_TOL, Envelope, envelope, prepare_sensitivity, value_curvature
 from voltzone.control.status import Status
 from voltzone.grid.network import Network
 from voltzone.settings import Settings
@@ -134,24 +137,44 @@ class ZoneModel:
                                c.curvature_rho)
 
     def envelope(self, inp: StepInput, targets: Values, lam: tuple[dict, dict], frozen: np.ndarray | None,
-                 limit: float) -> tuple[tuple[np.ndarray, np.ndarray, float] | None, Decision | None]:
+                 limit: float) -> tuple[ZoneEnvelope | None, Decision | None]:
         """The zone pulled to the common ``targets`` (the multipliers ``lam`` as the linear term, the
-        steps ``frozen`` where given): the Hessian, gradient and value of its envelope in the targets,
-        and the decision there; (None, None) where the solve failed."""
-        m, rho = self.model, self.settings.agent.coordination.newton_rho
+        steps ``frozen`` where given): its envelope in the targets, and the decision there; (None, None)
+        where the solve failed."""
+        m, c = self.model, self.settings.agent.coordination
+        rho = c.newton_rho
         z_vm = {b: targets[b][0] for b in self.shared}
         z_va = {b: targets[b][1] for b in self.shared}
         lam_vm, lam_va = lam
         load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=rho))
         held = [] if frozen is None else [(m.n[k], float(frozen[k])) for k in m.K]
-        env = envelope(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m), rho)
+        own = list(m.OWN) if c.newton_walls else []
+        watched = [m.vm[i] for i in own] + [m.eps[i] for i in own]
+        env = envelope(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m), rho, watched)
         if env is None:
             return None, None
         z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
         lam_v = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
         # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
-        out = (env.hessian, rho * (z - env.copies) - lam_v, env.result.objective)
+        out = ZoneEnvelope(env.hessian, rho * (z - env.copies) - lam_v, env.result.objective,
+                           self._walls(env, own) if own else None)
         return out, self.controller.decision_from_model(inp, env.result)
+
+    def _walls(self, env: Envelope, own: list[int]) -> Walls:
+        """The band limits of the buses inside their band (slack 0: not in the envelope's active set)
+        that a step within the largest trust radius could reach.  A wall's weight is what holding
+        the voltage past it costs the zone: the band's weight w_v in series with a spring of the
+        zone's own compliance c at the bus (its devices push back), 1 / (2c + 1 / w_v)."""
+        m, k = self.model, len(own)
+        v, eps = env.watched[:k], env.watched[k:]
+        sens, comp = env.watched_sensitivity[:k], env.watched_compliance[:k]
+        inside = (eps <= ACTIVE_TOL) & (comp > 0.0)  # as the envelope's active set: its slack held at 0
+        vmin, vmax = self.net.vmin_pu[own], self.net.vmax_pu[own]
+        band = 1.0 / (2.0 * comp[inside] + 1.0 / float(pyo.value(m.w_v)))
+        margins = np.concatenate([(v - vmax)[inside], (vmin - v)[inside]])
+        rows = np.vstack([sens[inside], -sens[inside]])
+        weights = np.concatenate([band, band])
+        return Walls.near(margins, rows, weights, self.settings.agent.coordination.newton_max_radius)
 
     def integer(self, inp: StepInput, limit: float, start: np.ndarray | None, descend: bool,
                 gap_test: bool) -> Decision | None:

@@ -71,6 +71,9 @@ class BoundaryBody:
     """row-major Hessian of its value (curvature round) or of its envelope in the targets (Newton)"""
     gradient: list | None = None
     value: float | None = None
+    walls: list | None = None
+    """Newton rounds: the band limits within reach, row by row [margin, weight, sensitivities...]
+    (:class:`~voltzone.agents.coordination.Walls`)"""
     sent_at: float | None = None
     """the sender's wall clock when the round's message was first sent (s since the epoch): its
     receivers measure the message latency (meaningful where the clocks agree, as on one host)"""

@@ -24,6 +24,10 @@ from voltzone.control.status import Status
 logger = logging.getLogger(__name__)
 
 
+ACTIVE_TOL = 1e-6
+"""a constraint or bound this close to its limit is in the active set of :func:`envelope`"""
+
+
 def prepare_sensitivity(model: pyo.ConcreteModel) -> None:
     """Build the KKT functions of :func:`envelope` for a model before its first step."""
     sess, _ = session(model)
@@ -52,14 +56,16 @@ class KktParts:
 
 
 def _kkt_solve(parts: KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tuple[int, int], free: np.ndarray,
-               rows_g: np.ndarray, tpos: list[int], dense_max: int) -> np.ndarray:
+               rows_g: np.ndarray, tpos: list[int], dense_max: int, forces: np.ndarray) -> np.ndarray:
     """Solve [H_ff + reg I, A_f'; A_f, -reg I] [dx_f; dmu] = -[H_ft; A_t] (see :func:`envelope`): H the
     Hessian of the Lagrangian and A the active constraint rows ``rows_g`` (nonzeros ``h_val``, ``j_val``),
-    f the ``free`` variables, t the targets ``tpos``.  Active rows without a free variable constrain
+    f the ``free`` variables, t the targets ``tpos``; then one more column per index into ``free`` of
+    ``forces``: a unit force on that variable, [e; 0].  Active rows without a free variable constrain
     nothing that moves and are left out; a tiny regularisation keeps the system regular where active
     rows repeat each other."""
     nx, ng = shape
     reg = 1e-10
+    nf = len(free)
     if nx <= dense_max:
         hess = np.zeros((nx, nx))
         hess[parts.h_row, parts.h_col] = h_val
@@ -67,13 +73,15 @@ def _kkt_solve(parts: KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tup
         jac[parts.j_row, parts.j_col] = j_val
         act = jac[rows_g]
         act = act[np.any(act[:, free] != 0.0, axis=1)]
-        nf, na = len(free), len(act)
+        na = len(act)
         kkt = np.zeros((nf + na, nf + na))
         kkt[:nf, :nf] = hess[np.ix_(free, free)] + reg * np.eye(nf)
         kkt[nf:, :nf] = act[:, free]
         kkt[:nf, nf:] = act[:, free].T
         kkt[nf:, nf:] = -reg * np.eye(na)
-        return np.linalg.solve(kkt, -np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]]))
+        push = np.zeros((nf + na, len(forces)))
+        push[forces, np.arange(len(forces))] = 1.0
+        return np.linalg.solve(kkt, np.hstack([-np.vstack([hess[np.ix_(free, tpos)], act[:, tpos]]), push]))
     # sparse: the system's triplets picked out of H's and A's by index arithmetic, one sparse LU
     col = np.full(nx, -1)
     col[free] = np.arange(len(free))
@@ -86,7 +94,7 @@ def _kkt_solve(parts: KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tup
     moving_rows = np.unique(jr[in_act & (col[jc] >= 0) & (j_val != 0.0)])  # as the dense path: by value
     row = np.full(ng, -1)
     row[moving_rows] = np.arange(len(moving_rows))
-    nf, na = len(free), len(moving_rows)
+    na = len(moving_rows)
     hr, hc = col[parts.h_row], col[parts.h_col]
     hh = (hr >= 0) & (hc >= 0)
     ja = (row[jr] >= 0) & (col[jc] >= 0)
@@ -95,7 +103,8 @@ def _kkt_solve(parts: KktParts, h_val: np.ndarray, j_val: np.ndarray, shape: tup
     kkt = sparse.csc_array((np.concatenate([h_val[hh], a_v, a_v, np.r_[np.full(nf, reg), np.full(na, -reg)]]),
                             (np.concatenate([hr[hh], a_r, a_c, diag]), np.concatenate([hc[hh], a_c, a_r, diag]))),
                            shape=(nf + na, nf + na))
-    rhs = np.zeros((nf + na, len(tpos)))
+    rhs = np.zeros((nf + na, len(tpos) + len(forces)))
+    rhs[forces, len(tpos) + np.arange(len(forces))] = 1.0
     ht = (hr >= 0) & (tcol[parts.h_col] >= 0)
     np.add.at(rhs, (hr[ht], tcol[parts.h_col][ht]), -h_val[ht])
     jt = (row[jr] >= 0) & (tcol[jc] >= 0)
@@ -112,6 +121,14 @@ class Envelope:
     """s*(z): the copies at the solution"""
     hessian: np.ndarray
     """E = rho (I - ds*/dz): the Hessian of the optimal value in z (objective units per unit^2)"""
+    watched: np.ndarray | None = None
+    """the values of the ``watched`` variables at the solution"""
+    watched_sensitivity: np.ndarray | None = None
+    """their derivatives in the targets at the solution's active set (one row per watched variable)"""
+    watched_compliance: np.ndarray | None = None
+    """how far each watched variable moves under a unit force on it (unit^2 per objective unit), the
+    targets held: a limit it is pushed past by d costs about d^2 / (2 compliance) to hold (0: it does
+    not move, held or at an active bound)"""
 
 
 def envelope(
@@ -122,9 +139,10 @@ def envelope(
     targets: list[pyo.Var],
     copies: list[pyo.Var],
     rho: float,
+    watched: list[pyo.Var] = (),
 ) -> Envelope | None:
     """Solve a model whose objective pulls its ``copies`` to ``targets`` with rho/2 |copies - targets|^2
-    (continuous, Ipopt) and differentiate the solution in the targets.
+    (continuous, Ipopt) and differentiate the solution in the targets (also the ``watched`` variables').
 
     ``held``: (Pyomo variable, value) pairs held for this solve besides the model's own held
     variables (``rho`` and the targets are held by the model).  The optimal value as a function of
@@ -159,7 +177,7 @@ def envelope(
     # the active set from the primal slacks: Ipopt's barrier leaves multipliers of ~1e-7 on
     # constraints far from their bounds, so their size would mark inactive rows as active
     g = np.asarray(out["g"]).ravel()
-    near = 1e-6
+    near = ACTIVE_TOL
     rows_g = np.flatnonzero((sess.lbg == sess.ubg) | (g - sess.lbg <= near) | (sess.ubg - g <= near))
     rows_x = np.flatnonzero((lbx == ubx) | (x - lbx <= near) | (ubx - x <= near))
     # the held variables and those at an active bound do not move (dx = 0), except the targets (dx = e_z):
@@ -168,9 +186,14 @@ def envelope(
     fixed = np.zeros(nx, dtype=bool)
     fixed[rows_x] = True
     free = np.flatnonzero(~fixed)
+    free_at = np.full(nx, -1)
+    free_at[free] = np.arange(len(free))
+    wpos = [sess.position.get(id(v)) for v in watched]
+    pushed = [k for k, p in enumerate(wpos) if p is not None and free_at[p] >= 0]
     try:
         with np.errstate(all="raise"):
-            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos, opts.dense_kkt_max)
+            sol_f = _kkt_solve(parts, h_val, j_val, (nx, len(sess.lbg)), free, rows_g, tpos, opts.dense_kkt_max,
+                               np.array([free_at[wpos[k]] for k in pushed], dtype=int))
         if not np.all(np.isfinite(sol_f)):
             raise FloatingPointError("non-finite sensitivity")
     except (np.linalg.LinAlgError, RuntimeError, FloatingPointError) as exc:
@@ -180,15 +203,19 @@ def envelope(
     nf = len(free)
     n = len(tpos)
     dx = np.zeros((nx, n))
-    dx[free] = sol_f[:nf]
+    dx[free] = sol_f[:nf, :n]
+    compliance = np.zeros(len(wpos))
+    compliance[pushed] = sol_f[[free_at[wpos[k]] for k in pushed], n + np.arange(len(pushed))]
     dx[tpos, np.arange(n)] = 1.0
     ds = np.array([dx[p] if p is not None else np.zeros(n) for p in cpos])
+    w_val = np.array([x[p] if p is not None else float(v.value) for p, v in zip(wpos, watched, strict=True)])
+    w_sens = np.array([dx[p] if p is not None else np.zeros(n) for p in wpos]).reshape(len(wpos), n)
     for var, val in zip(sess.variables, x, strict=True):
         var.set_value(float(val), skip_validation=True)
     s_star = np.array([float(v.value) for v in copies])
     result = SolveResult(Status.OPTIMAL, float(out["f"]), None, seconds,
                          build + time.perf_counter() - t0 - seconds, None, "ipopt", ret)
-    return Envelope(result, s_star, rho * (np.eye(n) - ds))
+    return Envelope(result, s_star, rho * (np.eye(n) - ds), w_val, w_sens, compliance)
 
 
 def value_curvature(
