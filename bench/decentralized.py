@@ -1,11 +1,13 @@
 """Decentralized ``exchange`` with 3 agent processes over Zenoh against centralized, on the same steps.
 
 Run: .venv/bin/python bench/decentralized.py [--case south_norway16] [--profile heavy] [--steps 12] [--start 0]
-     [--zones 3] [--max-share 0.6] [--own-trajectory]
+     [--zones 3] [--max-share 0.6] [--own-trajectory] [--no-walls]
 Prints per-step wall time, rounds and messages, the objective (whole, at the plant) of both and
 their ratio, and the steps where exchange is within 1 % of centralized.  By default both decide
 every step from the same state (centralized's trajectory, ``side_by_side``); ``--own-trajectory``
-runs each closed loop on its own decisions (``voltzone compare``).
+runs each closed loop on its own decisions (``voltzone compare``).  ``--no-walls``: the agents'
+Newton model without the zones' band walls (``coordination.newton_walls``; a cold step then starts
+with ADMM), the coordination before them.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from dataclasses import replace
 
 from record import recorded
 
-from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
+from voltzone.agents.coordination import Coordination
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.orchestrator.compare import MethodResult, compare, controller_for, zoning_of
 from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
 from voltzone.orchestrator.simulate import side_by_side
@@ -31,6 +34,7 @@ def main() -> None:
     ap.add_argument("--zones", type=int, default=3)
     ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
     ap.add_argument("--own-trajectory", action="store_true")
+    ap.add_argument("--no-walls", action="store_true", help="the Newton model without the zones' band walls")
     ap.add_argument("--max-share", type=float, default=0.6,
                     help="largest zone as a share of the buses (the partitioner's cap)")
     args = ap.parse_args()
@@ -46,7 +50,8 @@ def main() -> None:
         zoning = zoning_of(prep, args.zones, args.max_share)
         print(f"{args.case}, {args.profile}, steps {args.start + 1}-{args.start + len(prep.injections)}: zones of "
               f"{'/'.join(str(len(z.buses)) for z in zoning.zones)} buses")
-        with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS) as ctrl:
+        agent = AgentSettings(coordination=Coordination(newton_walls=not args.no_walls))
+        with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS, agent=agent) as ctrl:
             c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
                                 [ctrl], prep.injections, progress=False)
         cen, exc = MethodResult(c, {}), MethodResult(e, {})
@@ -71,6 +76,10 @@ def main() -> None:
     print(f"s over all steps: centralized {ct_day:.2f}, exchange {et_day:.2f}, ratio {et_day / ct_day:.2f}")
     day_c = sum(r.grid_objective or 0.0 for r in cen.records)
     day_e = sum(r.grid_objective or 0.0 for r in exc.records)
+    warm = [r.extra["rounds"] for r in exc.records[1:]]
+    if warm:
+        print(f"rounds: cold step {exc.records[0].extra['rounds']}, warm steps median {statistics.median(warm):g}, "
+              f"mean {statistics.mean(warm):.1f}")
     print(f"steps with exchange within 1 % of centralized: {within} of {len(cen.records)}; "
           f"day {day_e:.4f} against {day_c:.4f} ({100 * (day_e - day_c) / day_c:+.2f} %)")
 

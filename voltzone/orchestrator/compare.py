@@ -32,15 +32,16 @@ def zoning_of(prep: Prepared, zones: int | str, max_share: float = 0.6) -> Zonin
 
 @contextmanager
 def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
-                   max_rounds: int, deployment: Deployment | None = None) -> Iterator[Controller]:
+                   max_rounds: int, deployment: Deployment | None = None,
+                   agent: AgentSettings | None = None) -> Iterator[Controller]:
     """The controller of ``method``; decentralized ones with their agents (in process, or one
     process each over Zenoh, launched here or, with ``deployment.external``, started elsewhere),
-    stopped when the block ends."""
+    stopped when the block ends; ``agent``: the agents' settings (default: the defaults)."""
     net = prep.case.network
     if method not in COORDINATIONS:
         yield make_controller(method, prep, cfg.progress)
         return
-    settings = prep.settings(AgentSettings(method=method, max_rounds=max_rounds))
+    settings = prep.settings(replace(agent or AgentSettings(), method=method, max_rounds=max_rounds))
     if transport == "inprocess":
         with in_process(net, prep.devices, zoning, settings) as ctrl:
             yield ctrl
