@@ -58,7 +58,7 @@ def _check(net: Network, devs: DeviceSet, zoning, k: int) -> None:
     for z in zoning.zones:
         assert nx.is_connected(g.subgraph(z.buses))
         assert set(z.buses) & dev
-        assert len(z.buses) <= int(0.6 * net.n_bus)
+        assert 2 <= len(z.buses) <= int(0.6 * net.n_bus)  # no single-bus zone (MIN_BUSES)
 
 
 def _random_ci(net: Network, coupling, sizes: list[int], seeds=range(5)) -> float:
@@ -87,6 +87,36 @@ def test_zones_respect_constraints_and_beat_random(name: str, k: int) -> None:
     assert 0.0 <= zoning.coupling_index <= 1.0
     rnd = _random_ci(net, sensitivity(net, pf), [len(z.buses) for z in zoning.zones])
     assert zoning.coupling_index < rnd
+
+
+def test_neighbour_control_by_hand() -> None:
+    """Three PQ buses, zones {0, 1} and {2}, devices at buses 1 and 2: bus 0 answers its own device
+    (bus 1) with 0.2 and the neighbour's (bus 2) with 0.5, bus 1 with 1.0 and 0.1, so zone 0's ratio
+    is max(0.5 / 0.2, 0.1 / 1.0) = 2.5; zone 2 (bus 2) answers 1.0 against 0.3: 0.3."""
+    from voltzone.grid.sensitivity import Coupling
+    from voltzone.zones.coupling import neighbour_control
+
+    s = np.array([[1.0, 0.2, 0.5], [0.3, 1.0, 0.1], [0.4, 0.3, 1.0]])
+    ratios = neighbour_control(Coupling(np.arange(3), s), np.array([0, 0, 1]), np.array([False, True, True]))
+    assert ratios == pytest.approx([2.5, 0.3])
+    # a zone whose only device sits where no PQ row is (a generator bus) has no figure
+    none = neighbour_control(Coupling(np.arange(2), s[:2, :2]), np.array([0, 0, 1]), np.array([False, True, True]))
+    assert none[1] is None
+
+
+def test_poor_cuts_are_recorded_and_warned(tmp_path: Path, capsys) -> None:
+    """case300 in 4 zones holds zones that neighbours' devices move more than twice as much as their
+    own (warned, recorded in zones.json); south_norway16's 3 zones hold none."""
+    from voltzone.orchestrator.cli import main
+
+    assert main(["zones", "--case", "case300", "--k", "4", "--out", str(tmp_path / "z")]) == 0
+    err = capsys.readouterr().err
+    doc = json.loads((tmp_path / "z" / "zones.json").read_text())
+    poor = [z["id"] for z in doc["zones"] if z["cut"]["poor"]]
+    assert poor and all(f"warning: zone {z}:" in err for z in poor)
+    assert all(z["cut"]["neighbour_control"] > 2.0 for z in doc["zones"] if z["cut"]["poor"])
+    assert main(["zones", "--case", "south_norway16", "--k", "3"]) == 0
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_deterministic_for_a_seed() -> None:
@@ -138,7 +168,7 @@ def test_zone_file_round_trip(tmp_path: Path, capsys) -> None:
     assert (out / "zones.png").stat().st_size > 10_000
     raw = json.loads((out / "zones.json").read_text())
     assert set(raw) == {"zones", "coupling_index", "method", "seed", "case", "operating_point"}
-    assert set(raw["zones"][0]) == {"id", "buses", "boundary_buses", "tie_lines", "devices"}
+    assert set(raw["zones"][0]) == {"id", "buses", "boundary_buses", "tie_lines", "devices", "cut"}
     case = load_case("south_norway16")
     again = load_zones(out / "zones.json", case.network, case_device_set(case),
                        operating_point(case, case_device_set(case))[0])

@@ -264,16 +264,24 @@ def cmd_zones(args: argparse.Namespace) -> int:
                             seed=args.seed, coupling=coupling)
         zoning = replace(zoning, operating_point=point)
     rows = [(z.id, len(z.buses), bus_ranges(z.buses), len(z.banks), len(z.svcs), len(z.boundary_buses),
+             "-" if z.neighbour_control is None else f"{z.neighbour_control:.2f}",
              " ".join(map(str, z.tie_lines)) or "-") for z in zoning.zones]
     print(f"{case.name}: {len(zoning.zones)} zones ({zoning.method}, seed {zoning.seed}), "
           f"coupling index {zoning.coupling_index:.4f}, sensitivities at {point}")
-    print(format_table(["zone", "buses", "bus ids", "banks", "svcs", "boundary", "tie lines"], rows))
+    print(format_table(["zone", "buses", "bus ids", "banks", "svcs", "boundary", "nbr/own", "tie lines"], rows))
+    _warn_poor_cuts(zoning)
     if args.out:
         with atomic_dir(args.out, "zones") as tmp:
             write_zones(zoning, tmp / "zones.json")
             zones_figure(case.network, zoning, tmp / "zones.png", seed=args.seed)
         print(f"written {args.out}/zones.json and {args.out}/zones.png")
     return 0
+
+
+def _warn_poor_cuts(zoning) -> None:
+    """A warning line on stderr for each zone that is a poor cut for ``exchange`` (docs/decentralized.md)."""
+    for line in zoning.poor_cuts() if zoning is not None else ():
+        print(f"voltzone: warning: {line}", file=sys.stderr)
 
 
 def _deployment(args: argparse.Namespace):
@@ -299,6 +307,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     zones = len(out.zoning.zones) if out.zoning else args.zones
     print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {zones} zones:")
     print(out.table())
+    _warn_poor_cuts(out.zoning)
     if args.out:
         C.write(args.out, cfg, prep, out)
         print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json and figures")

@@ -1,7 +1,12 @@
 """How strongly a zoning's zones are coupled: the share of dV/dQ sensitivity between them.
 
 The sensitivities come from :mod:`voltzone.grid.sensitivity`.  The coupling index of a zoning is
-the share of sum_{i != j} |S_ij| over PQ pairs that lies between zones.
+the share of sum_{i != j} |S_ij| over PQ pairs that lies between zones.  The neighbour-control
+ratio of a zone says whether it can move its own voltages: for each of its PQ buses i, the largest
+|dV_i/dQ_j| of a device bus j of another zone against the largest of a device bus of its own; the
+zone's figure is the largest over its buses.  Above :data:`POOR_CUT` some bus of the zone answers
+a neighbour's device more than any of its own, and ``exchange`` has to agree it by coordination
+alone.
 """
 
 from __future__ import annotations
@@ -24,4 +29,29 @@ def coupling_index(coupling: Coupling, zone_of: np.ndarray) -> float:
     return float(s[cross].sum() / total) if total > 0 else 0.0
 
 
-__all__ = ["coupling_index"]
+POOR_CUT = 2.0
+"""a zone whose neighbour-control ratio exceeds this is a poor cut for ``exchange`` (a warning); a
+heuristic threshold, between the zonings of the small grids that exchange agrees on and case300's"""
+
+
+def neighbour_control(coupling: Coupling, zone_of: np.ndarray, device: np.ndarray) -> list[float | None]:
+    """Per zone (0 .. max(zone_of)): its neighbour-control ratio (see the module), None where no PQ
+    bus of the zone answers a device of its own (it has no device at a PQ bus).  ``zone_of`` gives
+    the zone of every network bus position, ``device`` whether a bank or SVC sits there."""
+    z = zone_of[coupling.index]
+    dev = device[coupling.index]
+    s = np.abs(coupling.s)
+    out: list[float | None] = []
+    for zone in range(int(zone_of.max()) + 1):
+        mine = z == zone
+        own, other = mine & dev, ~mine & dev
+        if not mine.any() or not own.any():
+            out.append(None)
+            continue
+        inside = s[np.ix_(mine, own)].max(axis=1)
+        outside = s[np.ix_(mine, other)].max(axis=1) if other.any() else np.zeros(int(mine.sum()))
+        out.append(float(np.max(outside / np.maximum(inside, 1e-300))))
+    return out
+
+
+__all__ = ["coupling_index", "neighbour_control", "POOR_CUT"]

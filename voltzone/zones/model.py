@@ -19,7 +19,7 @@ from voltzone.grid.network import Network
 from voltzone.grid.powerflow import PowerFlowResult
 from voltzone.grid.sensitivity import Coupling, sensitivity
 from voltzone.outputs import atomic_file
-from voltzone.zones.coupling import coupling_index
+from voltzone.zones.coupling import POOR_CUT, coupling_index, neighbour_control
 from voltzone.zones.partition import partition
 
 
@@ -33,6 +33,13 @@ class Zone:
     tie_lines: tuple[int, ...]
     banks: tuple[int, ...]
     svcs: tuple[int, ...]
+    neighbour_control: float | None = None
+    """its neighbour-control ratio (:mod:`voltzone.zones.coupling`; None: no own device at a PQ bus)"""
+
+    @property
+    def poor_cut(self) -> bool:
+        """Some bus of the zone answers a neighbour's device more than any of its own."""
+        return self.neighbour_control is None or self.neighbour_control > POOR_CUT
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -41,6 +48,7 @@ class Zone:
             "boundary_buses": list(self.boundary_buses),
             "tie_lines": list(self.tie_lines),
             "devices": {"banks": list(self.banks), "svcs": list(self.svcs)},
+            "cut": {"neighbour_control": self.neighbour_control, "poor": self.poor_cut},
         }
 
 
@@ -54,6 +62,13 @@ class Zoning:
     """the case the zoning was made for (recorded in zones.json and checked on loading)"""
     operating_point: str | None = None
     """where the sensitivities were taken, e.g. "profile light, step 1", "base case" or "B''" """
+
+    def poor_cuts(self) -> list[str]:
+        """One line per zone that is a poor cut for ``exchange`` (empty: none)."""
+        return [f"zone {z.id}: " + ("no own device moves its voltages" if z.neighbour_control is None else
+                                    f"a neighbour's device moves a bus of it {z.neighbour_control:.2f} times as much "
+                                    "as its own best") + ": a poor cut for exchange"
+                for z in self.zones if z.poor_cut]
 
     def zone_of(self, bus: int) -> int:
         for z in self.zones:
@@ -95,6 +110,11 @@ def describe(net: Network, devices: DeviceSet, groups: Sequence[set[int] | Seque
             svcs=tuple(sorted(s.bus for s in devices.svcs if s.bus in owned)),
         ))
     positions = np.array([zone_of_id[int(b)] for b in net.bus_ids])
+    idx = net.bus_index
+    device = np.zeros(net.n_bus, dtype=bool)
+    device[[idx[b] for b in (*devices.bank_buses, *devices.svc_buses)]] = True
+    ratios = neighbour_control(coupling, positions, device)
+    zones = [replace(z, neighbour_control=r) for z, r in zip(zones, ratios, strict=True)]
     return Zoning(tuple(zones), coupling_index(coupling, positions), method, seed)
 
 

@@ -6,7 +6,9 @@ Weights are the dV/dQ similarity W of :mod:`voltzone.grid.sensitivity` between
 * ``greedy`` (default): agglomerative clustering, average linkage on W, where
   only zones joined by a branch may merge (so zones stay connected), no zone
   grows beyond ``max_share`` of the buses, and zones without a device merge
-  first; it stops at k zones.  Average linkage merges the most strongly coupled
+  first; it stops at k zones.  A zone of fewer than ``min_buses`` buses left over
+  (a lone bus with a device) merges into its most coupled neighbour, and the
+  largest zone that can be split in two such zones is split.  Average linkage merges the most strongly coupled
   zone pair first, which is the greedy way of keeping the cross-zone share of
   W, the coupling index, low.
 * ``spectral``: k-means (scipy) on the leading eigenvectors of the normalised
@@ -31,6 +33,9 @@ from voltzone.errors import InputError
 from voltzone.grid.network import Network
 
 PARTITIONERS = ("greedy", "spectral", "louvain")
+MIN_BUSES = 2
+"""fewest buses of a zone by default: a zone of one bus has its only voltage on its boundary, and
+``exchange`` agrees it by coordination alone"""
 
 
 def branch_graph(net: Network) -> nx.Graph:
@@ -41,12 +46,18 @@ def branch_graph(net: Network) -> nx.Graph:
 class _Problem:
     """Graph, similarity and constraints of one partitioning request."""
 
-    def __init__(self, g: nx.Graph, w: np.ndarray, devices: np.ndarray, max_share: float) -> None:
+    def __init__(self, g: nx.Graph, w: np.ndarray, devices: np.ndarray, max_share: float,
+                 min_buses: int = 1) -> None:
         self.g = g
         self.w = w
         self.devices = devices
         self.n = len(devices)
         self.max_size = max(1, int(np.floor(max_share * self.n + 1e-9)))
+        self.min_buses = min_buses
+
+    def fits(self, nodes: set[int]) -> bool:
+        """A zone may be this: a device in it and at least ``min_buses`` buses."""
+        return len(nodes) >= self.min_buses and self.has_device(nodes)
 
     def has_device(self, nodes: set[int]) -> bool:
         return bool(self.devices[list(nodes)].any())
@@ -108,7 +119,8 @@ def _cross(p: _Problem, a: set[int], b: set[int]) -> float:
 
 
 def _repair(p: _Problem, parts: Sequence[set[int]], k: int | None, ignore_cap: bool = False) -> list[set[int]]:
-    """Split disconnected zones, merge device-less and surplus zones into neighbours, split to reach k."""
+    """Split disconnected zones, merge device-less, too small and surplus zones into neighbours, split
+    to reach k."""
     zones = [set(c) for part in parts for c in nx.connected_components(p.g.subgraph(part))]
 
     def neighbours(z: set[int]) -> list[int]:
@@ -116,7 +128,7 @@ def _repair(p: _Problem, parts: Sequence[set[int]], k: int | None, ignore_cap: b
         return [i for i, other in enumerate(zones) if other is not z and other & touch]
 
     while True:
-        bad = [z for z in zones if not p.has_device(z)]
+        bad = [z for z in zones if not p.fits(z)]
         if not bad and (k is None or len(zones) <= k):
             break
         target = bad[0] if bad else min(zones, key=len)
@@ -126,11 +138,36 @@ def _repair(p: _Problem, parts: Sequence[set[int]], k: int | None, ignore_cap: b
         zones[best] = zones[best] | target
         zones = [z for z in zones if z is not target]
     while k is not None and len(zones) < k:
-        big = max((z for z in zones if p.devices[list(z)].sum() >= 2 and len(z) >= 2), key=len, default=None)
-        if big is None:
-            raise InputError("--k", "k", k, "cannot reach k zones with a device in each")
-        zones = [z for z in zones if z is not big] + _greedy(p, 2, big, cap=len(big))
+        zones = _split_one(p, zones, k)
     return zones
+
+
+def _split_one(p: _Problem, zones: list[set[int]], k: int) -> list[set[int]]:
+    """``zones`` with its largest zone that splits in two zones that fit (:meth:`_Problem.fits`) so split."""
+    for big in sorted((z for z in zones if p.devices[list(z)].sum() >= 2 and len(z) >= 2 * p.min_buses),
+                      key=len, reverse=True):
+        parts = _greedy(p, 2, big, cap=len(big))
+        if len(parts) == 2:
+            small, large = sorted(parts, key=len)
+            parts = _grow(p, small, large)
+        if parts is not None and len(parts) == 2 and all(p.fits(part) and p.connected(part) for part in parts):
+            return [z for z in zones if z is not big] + list(parts)
+    raise InputError("--k", "k", k, f"cannot reach k zones of at least {p.min_buses} buses with a device in each")
+
+
+def _grow(p: _Problem, small: set[int], large: set[int]) -> tuple[set[int], set[int]] | None:
+    """``small`` grown to ``min_buses`` by the buses of ``large`` most coupled to it whose move keeps
+    ``large`` connected and with a device; None where no such bus is left."""
+    while len(small) < p.min_buses:
+        near = sorted({u for v in small for u in p.g[v]} & large, key=lambda u: (-float(p.w[u, list(small)].sum()), u))
+        for u in near:
+            rest = large - {u}
+            if p.has_device(rest) and p.connected(rest):
+                small, large = small | {u}, rest
+                break
+        else:
+            return None
+    return small, large
 
 
 def _movable(p: _Problem, zones: list[set[int]], v: int, here: int) -> bool:
@@ -205,7 +242,7 @@ def _refine(p: _Problem, zones: list[set[int]], rounds: int = 30) -> list[set[in
         for v in range(p.n):
             here = int(zone_of[v])
             candidates = {int(zone_of[u]) for u in p.g[v]} - {here}
-            if not candidates or len(zones[here]) == 1 or v in arts[here]:
+            if not candidates or len(zones[here]) <= p.min_buses or v in arts[here]:
                 continue
             if p.devices[v] and devices[here] == 1:
                 continue
@@ -247,17 +284,9 @@ def _louvain(p: _Problem, seed: int) -> list[set[int]]:
     return [set(c) for c in nx.community.louvain_communities(g, weight="weight", seed=seed)]
 
 
-def partition(
-    net: Network,
-    w: np.ndarray,
-    device_buses: set[int],
-    k: int | str,
-    method: str = "greedy",
-    max_share: float = 0.6,
-    seed: int = 0,
-    restarts: int = 8,
-) -> list[set[int]]:
-    """Zones as sets of bus positions.  ``k``: an integer >= 1, or ``"auto"`` (Louvain's choice)."""
+def _check_request(net: Network, device_buses: set[int], k: int | str, method: str, max_share: float,
+                   min_buses: int) -> np.ndarray:
+    """Refuse a request no partition can meet (InputError naming the option); the device mask."""
     if method not in PARTITIONERS:
         raise InputError("--method", "method", method, f"known: {', '.join(PARTITIONERS)}")
     if not 0 < max_share <= 1:
@@ -277,7 +306,26 @@ def partition(
         if k * int(np.floor(max_share * net.n_bus + 1e-9)) < net.n_bus:
             raise InputError("--max-share", "max_share", max_share,
                              f"{k} zones of at most this share cannot hold all {net.n_bus} buses")
-    p = _Problem(branch_graph(net), w, mask, max_share)
+    if k != "auto" and k * min_buses > net.n_bus:
+        raise InputError("--k", "k", k, f"{k} zones of at least {min_buses} buses need more than {net.n_bus} buses")
+    return mask
+
+
+def partition(
+    net: Network,
+    w: np.ndarray,
+    device_buses: set[int],
+    k: int | str,
+    method: str = "greedy",
+    max_share: float = 0.6,
+    seed: int = 0,
+    restarts: int = 8,
+    min_buses: int = MIN_BUSES,
+) -> list[set[int]]:
+    """Zones as sets of bus positions.  ``k``: an integer >= 1, or ``"auto"`` (Louvain's choice); every
+    zone holds a device and at least ``min_buses`` buses."""
+    mask = _check_request(net, device_buses, k, method, max_share, min_buses)
+    p = _Problem(branch_graph(net), w, mask, max_share, min_buses)
     if k == 1:
         return [set(range(net.n_bus))]
     if method == "louvain" or k == "auto":
@@ -288,6 +336,8 @@ def partition(
     else:
         zones = _greedy(p, int(k))
     best = _refine(p, zones)
+    if not all(p.fits(z) for z in best):  # a lone bus with a device left over: merged, another zone split
+        best = _refine(p, _enforce_cap(p, _repair(p, best, len(best))))
     # a few seeded restarts from random connected partitions of the same sizes, refined the same way:
     # local search from one start can stall in a poor local optimum of the cross-zone weight
     rng_sizes = [len(z) for z in best]
