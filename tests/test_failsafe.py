@@ -183,6 +183,22 @@ def test_bad_fault_specs_are_named(spec, field):
     assert spec in str(exc.value)
 
 
+def test_n_minus_1_is_every_line_outage_that_islands_nothing():
+    """case14: 20 branches, branch 14 (7-8) the only link of bus 8, so 19 outages; south_norway16's
+    19 branches form no radial link.  Other specs stay as they are, in order."""
+    from voltzone.orchestrator.fault_campaign import contingencies
+
+    net = load_case("case14").network
+    specs, left_out = contingencies(["kill:1@2", "n-1@3"], net, 3)
+    assert left_out == [14] and specs[0] == "kill:1@2"
+    assert specs[1:] == [f"line-out:{b.id}@3" for b in net.branches if b.id != 14]
+    sn = load_case("south_norway16").network
+    specs, left_out = contingencies(["n-1"], sn, 4)
+    assert left_out == [] and specs == [f"line-out:{b.id}@2" for b in sn.branches]  # step 2 by default
+    with pytest.raises(InputError, match="n-1@5"):
+        contingencies(["n-1@5"], sn, 4)
+
+
 def test_faults_cli_bad_spec_one_line_nothing_written(tmp_path, capsys):
     out = tmp_path / "f"
     assert main(["faults", "--steps", "2", "--inject", "kill:1@2,hang:7@1", "--out", str(out)]) == 2

@@ -484,7 +484,8 @@ def _add_supervise_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", help="objective weight overrides, e.g. w_loss=0")
     p.add_argument("--inject", help="comma-separated fault specs: " + "kill:ZONE@STEP, hang:ZONE@STEP, drop:RATE, "
                    "delay:MS, duplicate:RATE, reorder:RATE, corrupt:RATE, partition:ZONE@STEP-STEP, "
-                   "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based)")
+                   "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based); "
+                   "voltzone faults also takes n-1[@STEP]: every single line outage that islands nothing")
     p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
     _add_agent_settings(p, "a zone silent this long is taken over")
     p.add_argument("--quiet", action="store_true", help="no progress display")

@@ -3,7 +3,8 @@
 Each SPEC gets its own run (fresh agents, its own decision log) and one row: steps completed,
 steps degraded, fallbacks used, plant violations above 0.1 kV against the fault-free run (for a
 line-out against the centralized controller facing the same outage), the new ones among them,
-the longest step and the rejected messages.
+the longest step and the rejected messages.  ``n-1[@STEP]`` stands for one ``line-out`` run per
+in-service branch whose outage leaves the grid connected (:func:`contingencies`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.orchestrator.decision_log import DecisionLog
 from voltzone.orchestrator.runs import Prepared
@@ -34,6 +36,33 @@ from voltzone.orchestrator.supervisor import (
 from voltzone.outputs import atomic_dir
 
 THRESHOLD_KV = 0.1
+N_MINUS_1 = re.compile(r"n-1(?:@(\d+))?")
+
+
+def contingencies(specs: list[str], net: Network, steps: int) -> tuple[list[str], list[int]]:
+    """``specs`` with each ``n-1[@STEP]`` replaced by ``line-out:LINE@STEP`` for every in-service branch
+    (STEP 1-based, by default 2, or 1 on a one-step run), except those whose outage islands part of
+    the grid; returns the specs and the branches left out so."""
+    import networkx as nx
+
+    out: list[str] = []
+    left_out: list[int] = []
+    branches = net.in_service_branches
+    pair = [tuple(sorted((br.from_bus, br.to_bus))) for br in branches]
+    parallel = {e: pair.count(e) for e in set(pair)}
+    bridges = {tuple(sorted(e)) for e in nx.bridges(net.graph)}
+    for spec in specs:
+        m = N_MINUS_1.fullmatch(spec.strip())
+        if m is None:
+            out.append(spec)
+            continue
+        step = int(m[1]) if m[1] else min(2, steps)
+        if not 1 <= step <= steps:
+            raise InputError("--inject", "SPEC", spec.strip(), f"step must be between 1 and {steps}")
+        islanding = [br.id for br, e in zip(branches, pair, strict=True) if e in bridges and parallel[e] == 1]
+        left_out = sorted(set(left_out) | set(islanding))
+        out += [f"line-out:{br.id}@{step}" for br in branches if br.id not in islanding]
+    return out, left_out
 
 
 def violating(net: Network, records: list[dict], threshold_kv: float = THRESHOLD_KV) -> set[tuple[int, int]]:
@@ -149,6 +178,10 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
     zoning = zoning_for(prep.case, prep.devices, cfg.zones)
     zone_ids = [z.id for z in zoning.zones]
     n = len(prep.injections)
+    specs, islanding = contingencies(specs, net, n)
+    if islanding and progress:
+        print(f"n-1: {len(islanding)} branches left out, their outage islands part of the grid: "
+              f"{' '.join(map(str, islanding))}", file=sys.stderr)
     parsed = [(s, parse_faults(s, net, zone_ids, n)) for s in specs]  # all specs checked before anything runs
 
     def say(text: str) -> None:
@@ -200,4 +233,4 @@ def table_rows(result: dict) -> tuple[list[str], list[list[object]]]:
     return [c for c, _ in COLUMNS], [[r[k] for _, k in COLUMNS] for r in result["rows"]]
 
 
-__all__ = ["campaign", "run_fault", "violating", "table_rows"]
+__all__ = ["campaign", "contingencies", "run_fault", "violating", "table_rows"]
