@@ -378,3 +378,28 @@ def test_a_second_ctrl_c_while_agents_end_still_ends_every_one() -> None:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+
+
+def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_resort() -> None:
+    """south_norway16 heavy, the first step, exchange capped at 5 rounds: the copies are still apart
+    when the cap ends the step.  Without the last resort the step is the zones' (round-cap, unconverged);
+    with it the centralized controller's decision of the same step (the same bank steps as a
+    centralized run), its stop reason ``last-resort`` and the record saying why."""
+    from voltzone.orchestrator.runs import make_controller
+
+    prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
+    net = prep.case.network
+    zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
+    central = simulate(net, prep.devices, prep.weights, make_controller("centralized", prep), prep.injections,
+                       progress=False)
+    with decentralized(prep, zoning, max_rounds=5) as ctrl:
+        capped = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert all(r.stop_reason == "round-cap" and r.extra["unconverged"] for r in capped)
+    with decentralized(prep, zoning, max_rounds=5) as ctrl:
+        ctrl.last_resort = make_controller("centralized", prep)
+        rescued = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    for r, c in zip(rescued, central, strict=True):
+        assert r.stop_reason == "last-resort" and r.bank_steps == c.bank_steps
+        assert r.grid_objective == pytest.approx(c.grid_objective, rel=1e-6)
+        assert "round-cap" in r.extra["last_resort"] and set(r.extra["decided_by"].values()) == {"centralized"}
+    assert summarize(net, rescued)["stop_reasons"] == {"last-resort": 1}

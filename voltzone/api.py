@@ -53,10 +53,14 @@ def controller(p: Problem, method: str = "centralized") -> Controller:
 
 
 def decentralized(p: Problem, zoning: Zoning, method: str = "exchange",
-                  agent: AgentSettings | None = None) -> DecentralizedController:
-    """One agent per zone in this process (``independent`` or ``exchange``); use with ``with``."""
+                  agent: AgentSettings | None = None, last_resort: bool = False) -> DecentralizedController:
+    """One agent per zone in this process (``independent`` or ``exchange``); use with ``with``.
+    ``last_resort``: a step the zones stop before they agree is decided by the centralized controller."""
     settings = p.settings(agent or AgentSettings(method=method))
-    return in_process(p.case.network, p.devices, zoning, settings)
+    central = make_controller("centralized", p) if last_resort else None  # built before any agent starts
+    ctrl = in_process(p.case.network, p.devices, zoning, settings)
+    ctrl.last_resort = central
+    return ctrl
 
 
 def simulate(p: Problem, ctrl: Controller, progress: bool = False) -> list[StepRecord]:

@@ -25,6 +25,9 @@ class StopReason(StrEnum):
     """``max_rounds`` ran out before they agreed: the best candidate agreed so far"""
     DEADLINE = "deadline"
     """the step's deadline came first: the best candidate agreed so far"""
+    LAST_RESORT = "last-resort"
+    """the zones stopped before their copies agreed, and the orchestrator's centralized controller
+    decided the step (``last_resort``)"""
     FALLBACK = "fallback"
     """a zone had nothing safe and held its previous steps"""
     TAKEOVER = "takeover"

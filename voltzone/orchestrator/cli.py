@@ -303,7 +303,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     deployment.resolve()  # bad endpoints are refused before any work
     cfg = _run_config(args, "centralized")
     prep = prepare(cfg)
-    out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds, deployment)
+    out = C.compare(cfg, prep, methods, args.zones, args.transport, args.max_rounds, deployment, args.last_resort)
     zones = len(out.zoning.zones) if out.zoning else args.zones
     print(f"\n{prep.case.name}, {prep.profile}, {len(prep.injections)} steps, {zones} zones:")
     print(out.table())
@@ -613,6 +613,9 @@ def _run_parsers(sub) -> None:
                    help="zone agents in this process, or one process each over Zenoh")
     p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,
                    help="coordination rounds per step at most")
+    p.add_argument("--last-resort", action="store_true",
+                   help="a step the zones stop before they agree (round cap or deadline) is decided by the "
+                        "centralized controller; the step record says so and why")
     p.add_argument("--out", help="write compare.json and, per method, steps.csv, summary.json and figures into "
                    f"this folder ({REPLACE_HELP})")
     _add_deployment_options(p)

@@ -33,17 +33,20 @@ def zoning_of(prep: Prepared, zones: int | str, max_share: float = 0.6) -> Zonin
 @contextmanager
 def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
                    max_rounds: int, deployment: Deployment | None = None,
-                   agent: AgentSettings | None = None) -> Iterator[Controller]:
+                   agent: AgentSettings | None = None, last_resort: bool = False) -> Iterator[Controller]:
     """The controller of ``method``; decentralized ones with their agents (in process, or one
     process each over Zenoh, launched here or, with ``deployment.external``, started elsewhere),
-    stopped when the block ends; ``agent``: the agents' settings (default: the defaults)."""
+    stopped when the block ends; ``agent``: the agents' settings (default: the defaults);
+    ``last_resort``: the centralized controller decides a step the zones did not agree on."""
     net = prep.case.network
     if method not in COORDINATIONS:
         yield make_controller(method, prep, cfg.progress)
         return
     settings = prep.settings(replace(agent or AgentSettings(), method=method, max_rounds=max_rounds))
+    central = make_controller("centralized", prep, cfg.progress) if last_resort else None
     if transport == "inprocess":
         with in_process(net, prep.devices, zoning, settings) as ctrl:
+            ctrl.last_resort = central
             yield ctrl
         return
     deployment = deployment or Deployment()
@@ -55,6 +58,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         settings.write(settings_file)
         zt = ZenohTransport(ZenohSettings(listen=endpoints))
         ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, settings)
+        ctrl.last_resort = central
         ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
         procs = []
         try:
@@ -74,8 +78,9 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
 
 
 def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,
-               max_rounds: int, deployment: Deployment | None = None) -> list[StepRecord]:
-    with controller_for(method, prep, zoning, transport, cfg, max_rounds, deployment) as ctrl:
+               max_rounds: int, deployment: Deployment | None = None, last_resort: bool = False) -> list[StepRecord]:
+    with controller_for(method, prep, zoning, transport, cfg, max_rounds, deployment,
+                        last_resort=last_resort) as ctrl:
         return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, cfg.progress)
 
 
@@ -103,8 +108,9 @@ class Comparison:
 
 def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str | Zoning,
             transport: str = "inprocess", max_rounds: int = DEFAULT_MAX_ROUNDS,
-            deployment: Deployment | None = None) -> Comparison:
-    """Every method on the same steps; ``zones``: a number of zones, a zones.json or a zoning."""
+            deployment: Deployment | None = None, last_resort: bool = False) -> Comparison:
+    """Every method on the same steps; ``zones``: a number of zones, a zones.json or a zoning;
+    ``last_resort``: the coordinations' unagreed steps decided by the centralized controller."""
     for m in methods:
         if m not in METHODS:
             raise InputError("--methods", "methods", m, f"known: {', '.join(METHODS)}")
@@ -116,7 +122,7 @@ def compare(cfg: RunConfig, prep: Prepared, methods: list[str], zones: int | str
     results = {}
     for m in methods:
         t0 = time.perf_counter()
-        records = run_method(m, prep, zoning, transport, cfg, max_rounds, deployment)
+        records = run_method(m, prep, zoning, transport, cfg, max_rounds, deployment, last_resort)
         summary = summarize(prep.case.network, records)
         summary["wall_seconds_per_step"] = (time.perf_counter() - t0) / len(records)
         summary["rounds_per_step"] = statistics.mean(r.extra.get("rounds", 0) for r in records)

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from voltzone.agents.zone_agent import ZoneAgent, drive
 from voltzone.bus.codec import DecisionBody, Message, StepBody, StopBody, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
-from voltzone.control.controllers import Decision, RuleController, StepInput
+from voltzone.control.controllers import Controller, Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.plant import plant_flow
 from voltzone.control.status import Status, StopReason
@@ -90,6 +90,9 @@ class DecentralizedController:
         """(first step, other steps) solver time limits for every zone (s); None: each agent's own"""
         self.last_seen: dict[int, float] = {}
         self.closed = False
+        self.last_resort: Controller | None = None
+        """a centralized controller of the whole grid that decides a step the zones stopped before they
+        agreed (round cap or deadline, copies apart); None: the zones' decision, safety-checked"""
 
     @property
     def rejected(self) -> int:
@@ -194,7 +197,30 @@ class DecentralizedController:
                     self.transport.publish(key(self.run, "step"), encode(msg))
                     resend = now + 5.0
                 self.transport.wait(0.005)
-        return self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0, vm if measured is not None else None)
+        decision = self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0,
+                                  vm if measured is not None else None)
+        if self.last_resort is not None and decision.extra["unconverged"]:
+            decision = self._decided_centrally(inp, decision)
+        return decision
+
+    def _decided_centrally(self, inp: StepInput, agreed: Decision) -> Decision:
+        """The zones stopped before their copies agreed: the centralized controller decides the step; the
+        zones' decision stays where it finds nothing usable or a line is out (its model has every line)."""
+        extra = agreed.extra
+        why = f"{extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
+        if self.outages:
+            extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
+            return agreed
+        t0 = time.perf_counter()
+        alt = self.last_resort.decide(inp)
+        if alt.status in (Status.ERROR, Status.INFEASIBLE):
+            extra["last_resort"] = f"not used: {why}, and the centralized controller found nothing ({alt.status})"
+            return agreed
+        extra = {**(alt.extra or {}), **extra, "stop_reason": str(StopReason.LAST_RESORT), "safety": None,
+                 "last_resort": f"centralized: the zones stopped by {why}",
+                 "decided_by": {str(z.id): "centralized" for z in self.zoning.zones}}
+        return replace(alt, seconds=agreed.seconds + time.perf_counter() - t0, extra=extra,
+                       message=f"{agreed.message}; decided by the centralized last resort")
 
     def _assemble(self, inp: StepInput, got: dict[int, Message], boundary_msgs: int, wall: float,
                   measured_vm: np.ndarray | None) -> Decision:
