@@ -130,8 +130,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
     boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
-    1 % of centralized on at least 11 of the 12 steps, the cold first step within 2 % (before the
-    Newton model's walls: 10 steps, the cold one +7.3 %).  See docs/decentralized.md.
+    1 % of centralized on at least 11 of the 12 steps, the cold first step within 2 %.  See
+    docs/decentralized.md.
     """
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side

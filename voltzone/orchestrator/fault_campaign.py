@@ -19,6 +19,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import networkx as nx
 import numpy as np
 
 from voltzone.errors import InputError
@@ -43,14 +44,12 @@ def contingencies(specs: list[str], net: Network, steps: int) -> tuple[list[str]
     """``specs`` with each ``n-1[@STEP]`` replaced by ``line-out:LINE@STEP`` for every in-service branch
     (STEP 1-based, by default 2, or 1 on a one-step run), except those whose outage islands part of
     the grid; returns the specs and the branches left out so."""
-    import networkx as nx
-
-    out: list[str] = []
-    left_out: list[int] = []
     branches = net.in_service_branches
     pair = [tuple(sorted((br.from_bus, br.to_bus))) for br in branches]
-    parallel = {e: pair.count(e) for e in set(pair)}
     bridges = {tuple(sorted(e)) for e in nx.bridges(net.graph)}
+    islanding = [br.id for br, e in zip(branches, pair, strict=True) if e in bridges and pair.count(e) == 1]
+    out: list[str] = []
+    used = False
     for spec in specs:
         m = N_MINUS_1.fullmatch(spec.strip())
         if m is None:
@@ -59,10 +58,9 @@ def contingencies(specs: list[str], net: Network, steps: int) -> tuple[list[str]
         step = int(m[1]) if m[1] else min(2, steps)
         if not 1 <= step <= steps:
             raise InputError("--inject", "SPEC", spec.strip(), f"step must be between 1 and {steps}")
-        islanding = [br.id for br, e in zip(branches, pair, strict=True) if e in bridges and parallel[e] == 1]
-        left_out = sorted(set(left_out) | set(islanding))
+        used = True
         out += [f"line-out:{br.id}@{step}" for br in branches if br.id not in islanding]
-    return out, left_out
+    return out, islanding if used else []
 
 
 def violating(net: Network, records: list[dict], threshold_kv: float = THRESHOLD_KV) -> set[tuple[int, int]]:
