@@ -96,7 +96,8 @@ def _zone_model(prep, zoning, zone_id: int):
 @pytest.mark.parametrize("kkt", ["dense", "sparse"])
 def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt) -> None:
     """value_curvature's KKT solution against finite differences of re-solved NLPs, with the KKT
-    system solved dense (a small zone's default) and by sparse LU (a large zone's)."""
+    system solved dense (a small zone's default) and by sparse LU (a large zone's); the same for the
+    watched voltages' sensitivities and compliance (the Newton model's walls)."""
     prep, zoning = heavy
     prep = dataclasses.replace(prep, options=dataclasses.replace(
         prep.options, dense_kkt_max=10**9 if kkt == "dense" else 0))
@@ -138,6 +139,17 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
     # the watched voltages of the zone's own buses (the Newton model's walls) move as the re-solves say
     assert np.allclose(full.watched, v0, atol=1e-6)
     assert np.allclose(full.watched_sensitivity, dv, atol=2e-2), np.abs(full.watched_sensitivity - dv).max()
+    # ... and their compliance is their response to a force: the consensus multiplier of an owned
+    # shared bus is a linear force -lambda on its voltage, so dV/dlambda = -compliance
+    owned = set(m.OWN)
+    i = next(i for i in m.SH if i in owned)
+    k = list(m.OWN).index(i)
+    lam0, dl = float(m.l_vm[i].value), 1e-2
+    F.hold(m.l_vm[i], lam0 + dl)
+    _, v1 = copies_at(base_z)
+    F.hold(m.l_vm[i], lam0)
+    assert full.watched_compliance[k] > 0.0
+    assert (v1[k] - v0[k]) / dl == pytest.approx(-full.watched_compliance[k], rel=5e-2)
 
 
 def test_warm_started_ipopt_reaches_the_cold_solution_on_moved_targets(heavy) -> None:
