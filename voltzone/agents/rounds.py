@@ -444,7 +444,7 @@ class ZoneRounds:
             theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
             self.st.q_integer = combined_curvature(
                 self.shared, self.shared_of,
-                {z: None if e is None else unsmoothed(e[0], self.coord.newton_rho) for z, e in theirs.items()},
+                {z: None if e is None else unsmoothed(e.hessian, self.coord.newton_rho) for z, e in theirs.items()},
                 self.st.cons.rho)
             # the integer round expands the neighbours around the agreed point: the targets there,
             # and the multipliers that agree them (the neighbours' marginal values)

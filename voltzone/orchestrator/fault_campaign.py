@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,12 +45,8 @@ def contingencies(specs: list[str], net: Network, steps: int) -> tuple[list[str]
     """``specs`` with each ``n-1[@STEP]`` replaced by ``line-out:LINE@STEP`` for every in-service branch
     (STEP 1-based, by default 2, or 1 on a one-step run), except those whose outage islands part of
     the grid; returns the specs and the branches left out so."""
-    branches = net.in_service_branches
-    pair = [tuple(sorted((br.from_bus, br.to_bus))) for br in branches]
-    bridges = {tuple(sorted(e)) for e in nx.bridges(net.graph)}
-    islanding = [br.id for br, e in zip(branches, pair, strict=True) if e in bridges and pair.count(e) == 1]
     out: list[str] = []
-    used = False
+    islanding: list[int] | None = None
     for spec in specs:
         m = N_MINUS_1.fullmatch(spec.strip())
         if m is None:
@@ -58,9 +55,18 @@ def contingencies(specs: list[str], net: Network, steps: int) -> tuple[list[str]
         step = int(m[1]) if m[1] else min(2, steps)
         if not 1 <= step <= steps:
             raise InputError("--inject", "SPEC", spec.strip(), f"step must be between 1 and {steps}")
-        used = True
-        out += [f"line-out:{br.id}@{step}" for br in branches if br.id not in islanding]
-    return out, islanding if used else []
+        if islanding is None:
+            islanding = _islanding_branches(net)
+        out += [f"line-out:{br.id}@{step}" for br in net.in_service_branches if br.id not in islanding]
+    return out, islanding or []
+
+
+def _islanding_branches(net: Network) -> list[int]:
+    """The in-service branches whose outage splits the grid: bridges of the graph with no parallel twin."""
+    pairs = [tuple(sorted((br.from_bus, br.to_bus))) for br in net.in_service_branches]
+    twins = Counter(pairs)
+    bridges = {tuple(sorted(e)) for e in nx.bridges(net.graph)}
+    return [br.id for br, e in zip(net.in_service_branches, pairs, strict=True) if e in bridges and twins[e] == 1]
 
 
 def violating(net: Network, records: list[dict], threshold_kv: float = THRESHOLD_KV) -> set[tuple[int, int]]:

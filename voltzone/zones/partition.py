@@ -170,13 +170,6 @@ def _grow(p: _Problem, small: set[int], large: set[int]) -> tuple[set[int], set[
     return small, large
 
 
-def _movable(p: _Problem, zones: list[set[int]], v: int, here: int) -> bool:
-    rest = zones[here] - {v}
-    if not rest or (p.devices[v] and not p.has_device(rest)):
-        return False
-    return p.connected(rest)
-
-
 def _leaving(p: _Problem, zone: set[int], v: int, cut_vertex: bool) -> set[int] | None:
     """The buses that leave ``zone`` with its boundary bus ``v``: ``v`` alone, or for a cut vertex ``v``
     and every pocket but the largest part; None where what stays would hold no device."""
