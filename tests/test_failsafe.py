@@ -3,9 +3,6 @@ the message guard, TLS, and bad input."""
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -205,49 +202,3 @@ def test_faults_cli_bad_spec_one_line_nothing_written(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "hang:7@1" in err[0]
     assert not out.exists()
-
-
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test certificate")
-def test_zenoh_tls_loopback(tmp_path):
-    """A message over TLS on loopback, with a throw-away CA and server certificate made here.
-
-    (rustls, under Zenoh, refuses a self-signed certificate that is its own CA, so the test makes a
-    CA and signs the server's certificate with it.)"""
-    import time
-
-    from voltzone.bus.transport import ZenohSettings, ZenohTransport, free_loopback_port
-
-    def ssl(*args: str) -> None:
-        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
-
-    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
-        "-subj", "/CN=voltzone-test-ca", "-addext", "basicConstraints=critical,CA:TRUE",
-        "-addext", "keyUsage=critical,keyCertSign")
-    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "server.csr", "-subj", "/CN=localhost")
-    (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
-    ssl("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
-        "cert.pem", "-days", "1", "-extfile", "ext.cnf")
-    port = free_loopback_port()
-    tls = {"root_ca_certificate": str(tmp_path / "ca.pem"), "listen_private_key": str(tmp_path / "key.pem"),
-           "listen_certificate": str(tmp_path / "cert.pem")}
-
-    def config(role: str, endpoint: str) -> Path:
-        conf = {"mode": "peer", role: {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}},
-                "transport": {"link": {"tls": tls}}}
-        path = tmp_path / f"{role}.json5"
-        path.write_text(json.dumps(conf))
-        return path
-
-    server = ZenohTransport(ZenohSettings(config_file=str(config("listen", f"tls/localhost:{port}"))))
-    client = ZenohTransport(ZenohSettings(config_file=str(config("connect", f"tls/localhost:{port}"))))
-    try:
-        sub = server.subscribe("voltzone/tls/**")
-        deadline = time.monotonic() + 20
-        while sub.queue.empty() and time.monotonic() < deadline:
-            client.publish("voltzone/tls/hello", b"over tls")
-            time.sleep(0.1)
-        assert not sub.queue.empty()
-        assert sub.queue.get_nowait()[1] == b"over tls"
-    finally:
-        client.close()
-        server.close()

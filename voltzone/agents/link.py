@@ -16,6 +16,7 @@ from enum import StrEnum
 
 from voltzone.bus.codec import BoundaryBody, DecisionBody, HeartbeatBody, Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
+from voltzone.bus.pki import Credentials
 from voltzone.bus.transport import Transport, key
 
 
@@ -32,13 +33,16 @@ class Mode(StrEnum):
 
 class AgentLink:
     def __init__(self, transport: Transport, run: str, zone: int, zones: list[int], clock: Callable[[], float],
-                 header: Callable[[], tuple[int, int]], cut: Callable[[], bool] | None = None) -> None:
-        """``header``: the (step, round) a heartbeat or a repeated decision carries, read when it is sent."""
+                 header: Callable[[], tuple[int, int]], cut: Callable[[], bool] | None = None,
+                 credentials: Credentials | None = None) -> None:
+        """``header``: the (step, round) a heartbeat or a repeated decision carries, read when it is sent;
+        ``credentials``: the zone's identity (records signed, and only signed ones taken in)."""
         self.transport, self.run, self.zone, self.clock, self.header = transport, run, zone, clock, header
         self.cut = cut or (lambda: False)
         """a network cut (fault injection): while it returns True nothing is sent and everything received is lost"""
         self.seq = sequence_start()
-        self.guard = MessageGuard(run, set(zones))
+        self.signer = credentials.signer() if credentials is not None else None
+        self.guard = MessageGuard(run, set(zones), credentials.keyring() if credentials is not None else None)
         self.mode = Mode.IDLE
         self._lock = threading.RLock()  # the heartbeat thread sends too
         self._decision: DecisionBody | None = None
@@ -82,7 +86,7 @@ class AgentLink:
             msg = Message.of(self.run, step, rnd, self.zone, self.seq, body)
             if self.cut():
                 return 0
-            data = encode(msg)
+            data = encode(msg, self.signer)
             self.transport.publish(key(self.run, "zone", self.zone, msg.kind), data)
             return len(data)
 

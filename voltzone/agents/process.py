@@ -19,7 +19,8 @@ from pathlib import Path
 from voltzone.agents.settings import AgentSettings
 from voltzone.agents.zone_agent import ZoneAgent
 from voltzone.bus.faults import FaultyTransport, parse_fault_spec
-from voltzone.bus.transport import ENDPOINT, ZenohSettings, ZenohTransport, free_loopback_port
+from voltzone.bus.pki import Credentials
+from voltzone.bus.transport import ZenohSettings, ZenohTransport, free_loopback_port
 from voltzone.control.options import SolverOptions, Weights
 from voltzone.control.placement import controlled_case
 from voltzone.errors import InputError
@@ -30,35 +31,59 @@ from voltzone.zones.model import zoning_for
 
 @dataclass(frozen=True)
 class Deployment:
-    """Where an orchestrator meets its zone agents over Zenoh."""
+    """Where an orchestrator meets its zone agents over Zenoh, and with which identities."""
 
     run: str | None = None
     """the run id shared with the agents (a random one where None)"""
     listen: tuple[str, ...] = ()
-    """the orchestrator's Zenoh endpoints (a free port on 127.0.0.1 where empty)"""
+    """the orchestrator's Zenoh endpoints (a free port on 127.0.0.1 where empty and ``connect`` is too)"""
     external: bool = False
     """the agents are started elsewhere (by hand, on other machines): wait for them, launch none"""
     wait_s: float = 120.0
     """how long to wait for every zone's agent (s)"""
+    connect: tuple[str, ...] = ()
+    """Zenoh routers to go through (``voltzone router``): the orchestrator and the agents it launches
+    connect to them"""
+    pki: str | None = None
+    """a PKI folder (``voltzone pki``): mutual TLS on every link, every record signed and checked"""
 
     def resolve(self) -> tuple[str, tuple[str, ...]]:
-        """The run id and the listen endpoints, chosen where not given; bad endpoints are refused."""
-        for e in self.listen:
-            if not ENDPOINT.match(e):
-                raise InputError("--listen", "listen", e, "not a Zenoh endpoint such as tcp/127.0.0.1:7447")
+        """The run id and the endpoints the agents connect to, chosen where not given; bad endpoints
+        (or a bad PKI folder) are refused."""
         if self.run is not None and not RUN_ID.match(self.run):
             raise InputError("--run", "run", self.run, "letters, digits, '-' and '_' only (it names Zenoh keys)")
         if self.wait_s <= 0:
             raise InputError("--wait", "wait", self.wait_s, "must be positive (s)")
-        return (self.run or uuid.uuid4().hex[:8],
-                self.listen or (f"tcp/127.0.0.1:{free_loopback_port()}",))
+        self.credentials()
+        scheme = "tls" if self.pki else "tcp"
+        listen = self.listen or (() if self.connect else (f"{scheme}/127.0.0.1:{free_loopback_port()}",))
+        self._session(listen).check()
+        return self.run or uuid.uuid4().hex[:8], self.connect or listen
+
+    def credentials(self, identity: str = "orchestrator") -> Credentials | None:
+        return Credentials.load(self.pki, identity) if self.pki else None
+
+    def check_agents(self, zone_ids: list[int]) -> None:
+        """With a PKI and agents launched here: every zone's identity is there, before any starts."""
+        if self.pki and not self.external:
+            for z in zone_ids:
+                self.credentials(f"zone{z}")
+
+    def _session(self, listen: tuple[str, ...]) -> ZenohSettings:
+        creds = self.credentials()
+        return ZenohSettings(listen=listen, connect=self.connect, tls=creds.tls() if creds else None)
+
+    def session(self, endpoints: tuple[str, ...]) -> ZenohSettings:
+        """The orchestrator's Zenoh session, given the endpoints :meth:`resolve` chose."""
+        return self._session(self.listen if self.connect else endpoints)
 
     def announce(self, run: str, endpoints: tuple[str, ...], zones: str) -> None:
         """Tell the operator how to start the agents this orchestrator waits for."""
         if self.external:
             ends = " ".join(f"--endpoint {e}" for e in endpoints)
+            pki = f" --pki {self.pki}" if self.pki else ""
             print(f"waiting up to {self.wait_s:g} s for the agents of run {run}; start them with: "
-                  f"voltzone agents --run {run} --zones {zones} {ends}", file=sys.stderr, flush=True)
+                  f"voltzone agents --run {run} --zones {zones} {ends}{pki}", file=sys.stderr, flush=True)
 
 
 RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -96,6 +121,13 @@ class AgentConfig:
     """fault injection: while the file ``cut-<zone>`` exists in this folder the agent is cut off the bus"""
     connect_timeout_s: float = 30.0
     """after this long without reaching any ``connect`` endpoint the agent says so (and keeps trying)"""
+    pki: str | None = None
+    """a PKI folder (``voltzone pki``): mutual TLS, records signed with the identity's key"""
+    identity: str | None = None
+    """the agent's identity in ``pki`` (default ``zone<zone>``)"""
+
+    def credentials(self) -> Credentials | None:
+        return Credentials.load(self.pki, self.identity or f"zone{self.zone}") if self.pki else None
 
     def solve_settings(self, case: Case) -> Settings:
         """The settings file's, or those built from the case and the fields above."""
@@ -113,7 +145,9 @@ def run_agent(cfg: AgentConfig) -> int:
     net = case.network
     settings = cfg.solve_settings(case)
     zoning = zoning_for(case, devices, cfg.zones)
-    zenoh = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config))
+    creds = cfg.credentials()
+    zenoh = ZenohTransport(ZenohSettings(listen=cfg.listen, connect=cfg.connect, config_file=cfg.zenoh_config,
+                                         tls=creds.tls() if creds else None))
     transport = zenoh
     if cfg.net_faults:
         transport = FaultyTransport(zenoh, parse_fault_spec(cfg.net_faults, seed=cfg.zone))
@@ -121,7 +155,7 @@ def run_agent(cfg: AgentConfig) -> int:
     if cfg.cut_dir:
         flag = Path(cfg.cut_dir) / f"cut-{cfg.zone}"
         cut = flag.exists
-    agent = ZoneAgent(net, devices, settings, zoning, cfg.zone, transport, cfg.run, cut=cut)
+    agent = ZoneAgent(net, devices, settings, zoning, cfg.zone, transport, cfg.run, cut=cut, credentials=creds)
     agent.start()
     parent = os.getppid()
     unreached = UnreachedWarning(cfg, zenoh)
@@ -192,6 +226,8 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
             argv += ["--net-faults", cfg.net_faults]
         if cfg.cut_dir:
             argv += ["--cut-dir", cfg.cut_dir]
+        if cfg.pki:
+            argv += ["--pki", cfg.pki]
         argv += ["--no-svc"] * cfg.no_svc
         if cfg.free_q is not None:
             argv += ["--free-q" if cfg.free_q else "--no-free-q"]

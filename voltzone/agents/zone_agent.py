@@ -28,6 +28,7 @@ from voltzone.agents.rounds import Phase, ZoneRounds
 from voltzone.agents.step_state import StepState
 from voltzone.agents.zone_model import ZoneModel
 from voltzone.bus.codec import BoundaryBody, Message, StepBody
+from voltzone.bus.pki import Credentials
 from voltzone.bus.transport import Transport
 from voltzone.control.devices import DeviceSet
 from voltzone.errors import InputError
@@ -65,7 +66,7 @@ class StepTraffic:
 class ZoneAgent:
     def __init__(self, net: Network, devices: DeviceSet, settings: Settings, zoning: Zoning, zone_id: int,
                  transport: Transport, run: str, clock: Callable[[], float] = time.monotonic,
-                 cut: Callable[[], bool] | None = None) -> None:
+                 cut: Callable[[], bool] | None = None, credentials: Credentials | None = None) -> None:
         self._configure(settings)
         self._settings_text = ""
         self.zoning = zoning
@@ -73,7 +74,8 @@ class ZoneAgent:
         self.zone_ids = [z.id for z in zoning.zones]
         self.base_net, self.devices = net, devices
         self.run, self.clock = run, clock
-        self.link = AgentLink(transport, run, self.zone.id, self.zone_ids, clock, lambda: (self.step, self.round), cut)
+        self.link = AgentLink(transport, run, self.zone.id, self.zone_ids, clock, lambda: (self.step, self.round), cut,
+                              credentials)
         self.outages: tuple[int, ...] = ()
         self._build(net)
         self.step = -1
@@ -278,7 +280,7 @@ class ZoneAgent:
     def _publish(self) -> None:
         """Send the step's decision (repeated with the next heartbeats)."""
         body = dataclasses.replace(self.rounds.decision_body(self.clock() - self.st.t0, self.digest),
-                                   **self.traffic.fields())
+                                   **self.traffic.fields(), rejected=self.rejected)
         self.link.offer_decision(self.step, self.round, body, self.settings.decision_repeats)
         self.decisions_sent += 1
 

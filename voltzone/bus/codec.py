@@ -10,8 +10,11 @@ build the record (:meth:`Message.of`), the codec checks a received payload again
 fields and their types, and receivers read :attr:`Message.body`.
 
 On the wire a record is its msgpack bytes followed by their CRC-32, so a corrupted message is
-rejected before it is unpacked.  Numbers inside lists and maps must be finite.  Malformed input
-raises :class:`DecodeError` and is counted in :data:`REJECTED`.
+rejected before it is unpacked.  In a deployment with identities (:mod:`voltzone.bus.pki`) the
+sender's Ed25519 signature of the msgpack bytes comes between them: a receiver holding the
+keyring refuses a record its sender did not sign (:class:`SignatureError`), whoever forwarded it.
+Numbers inside lists and maps must be finite.  Malformed input raises :class:`DecodeError` and
+is counted in :data:`REJECTED`.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from typing import Any
 import msgpack
 
 VERSION = 2
+SIGNATURE_BYTES = 64
+"""an Ed25519 signature"""
 KINDS = ("step", "boundary", "decision", "heartbeat", "stop")
 REJECTED: Counter[str] = Counter()
 """reason -> count of rejected messages in this process"""
@@ -110,6 +115,8 @@ class DecisionBody:
     """median latency of the boundary messages the zone received in the step (s)"""
     peak_rss_mb: float | None = None
     """peak resident memory of the zone's process so far (MiB)"""
+    rejected: int | None = None
+    """messages the zone's guard rejected so far (schema, signature, run, sender, key, replay)"""
 
 
 @dataclass(frozen=True)
@@ -152,6 +159,10 @@ class DecodeError(ValueError):
     """A payload that is not a valid voltzone message."""
 
 
+class SignatureError(DecodeError):
+    """A well-formed record its sender did not sign (forged, altered, or signed by another key)."""
+
+
 @dataclass(frozen=True)
 class Message:
     kind: str
@@ -180,12 +191,14 @@ def seal(body: bytes) -> bytes:
     return body + zlib.crc32(body).to_bytes(4, "big")
 
 
-def encode(msg: Message) -> bytes:
-    return seal(msgpack.packb(
+def encode(msg: Message, signer=None) -> bytes:
+    """The wire bytes of ``msg``; with a :class:`~voltzone.bus.pki.Signer`, signed by it."""
+    body = msgpack.packb(
         {"v": msg.v, "kind": msg.kind, "run": msg.run, "step": msg.step, "round": msg.round, "sender": msg.sender,
          "seq": msg.seq, "payload": msg.payload},
         use_bin_type=True,
-    ))
+    )
+    return seal(body + signer.sign(body) if signer is not None else body)
 
 
 def _reject(reason: str) -> DecodeError:
@@ -202,12 +215,37 @@ def _numbers(xs: Any) -> bool:
     return set(map(type, xs)) <= _NUMBER_TYPES and all(map(math.isfinite, xs))
 
 
-def decode(data: bytes) -> Message:
-    """Check the seal, decode and validate; raise :class:`DecodeError` (counted) on anything malformed."""
+def decode(data: bytes, keyring=None) -> Message:
+    """Check the seal, decode and validate; raise :class:`DecodeError` (counted) on anything malformed.
+    With a :class:`~voltzone.bus.pki.Keyring` the record must carry its sender's signature."""
     if len(data) < 5 or zlib.crc32(data[:-4]).to_bytes(4, "big") != data[-4:]:
         raise _reject("checksum")
+    body, signature = data[:-4], b""
+    if keyring is not None:
+        body, signature = body[:-SIGNATURE_BYTES], body[-SIGNATURE_BYTES:]
     try:
-        raw = msgpack.unpackb(data[:-4], raw=False, strict_map_key=False)
+        msg = _decode_body(body)
+    except DecodeError:
+        if keyring is not None and _is_record(data[:-4]):  # a well-formed record without a signature
+            REJECTED["signature"] += 1
+            raise SignatureError("unsigned") from None
+        raise
+    if keyring is not None and not keyring.verify(msg.sender, body, signature):
+        REJECTED["signature"] += 1
+        raise SignatureError("signature")
+    return msg
+
+
+def _is_record(body: bytes) -> bool:
+    try:
+        return isinstance(msgpack.unpackb(body, raw=False, strict_map_key=False), dict)
+    except Exception:  # noqa: BLE001 - any garbage
+        return False
+
+
+def _decode_body(body: bytes) -> Message:
+    try:
+        raw = msgpack.unpackb(body, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several types for truncated or garbage input
         raise _reject(f"unpack: {type(exc).__name__}") from None
     if not isinstance(raw, dict):

@@ -4,12 +4,16 @@ Every receiver (zone agent, orchestrator) passes raw payloads through a :class:`
 A message is dropped, and its reason counted, when it
 
 * fails the codec's schema (``schema``),
+* is not signed by its sender, where the run has identities (``signature``),
 * belongs to another run (``run``),
 * comes from a sender that is not part of this run or is the wrong sender for its kind
   (``sender``: only the orchestrator, id -1, sends ``step`` and ``stop``; only zones send the rest),
+  or arrived on a key that is not its sender's (``key``: zone Z publishes on ``zone/Z/...`` only),
 * repeats or precedes a sequence number already seen from that sender for that kind of message
   (``replay``; each kind travels on its own key, ordered within it but not across keys); senders
-  start their sequence at a microsecond clock, so a restarted sender is not mistaken for a replay,
+  start their sequence at a microsecond clock, so a restarted sender is not mistaken for a replay;
+  a record is checked (signature included) before its number is taken, so a forged record with a
+  huge number cannot lock the real sender out,
 * is about an earlier step (``stale``; heartbeats excepted).  Stale messages are ordinary in an
   asynchronous system (a repeated decision that crossed the next step), so they are counted
   apart from the rejections.
@@ -20,7 +24,8 @@ from __future__ import annotations
 import time
 from collections import Counter
 
-from voltzone.bus.codec import DecodeError, Message, decode
+from voltzone.bus.codec import DecodeError, Message, SignatureError, decode
+from voltzone.bus.transport import key
 
 ORCHESTRATOR = -1
 _FROM_ORCHESTRATOR = ("step", "stop")
@@ -32,18 +37,29 @@ def sequence_start() -> int:
     return time.time_ns() // 1000
 
 
+def key_of(msg: Message) -> str:
+    """The key its sender publishes ``msg`` on."""
+    return key(msg.run, "step") if msg.kind in _FROM_ORCHESTRATOR else key(msg.run, "zone", msg.sender, msg.kind)
+
+
 class MessageGuard:
-    def __init__(self, run: str, zones: set[int]) -> None:
+    def __init__(self, run: str, zones: set[int], keyring=None) -> None:
+        """``keyring``: the senders' public keys (:class:`~voltzone.bus.pki.Keyring`); every record must
+        then carry its sender's signature."""
         self.run = run
         self.zones = set(zones)
+        self.keyring = keyring
         self.last_seq: dict[tuple[int, str], int] = {}
         self.rejected: Counter[str] = Counter()
         self.stale = 0
 
-    def admit(self, data: bytes, current_step: int | None = None) -> Message | None:
-        """The decoded message, or None (counted) if it must be dropped."""
+    def admit(self, data: bytes, current_step: int | None = None, on_key: str | None = None) -> Message | None:
+        """The decoded message, or None (counted) if it must be dropped; ``on_key``: the key it came on."""
         try:
-            msg = decode(data)
+            msg = decode(data, self.keyring)
+        except SignatureError:
+            self.rejected["signature"] += 1
+            return None
         except DecodeError:
             self.rejected["schema"] += 1
             return None
@@ -53,6 +69,9 @@ class MessageGuard:
         if (msg.kind in _FROM_ORCHESTRATOR) != (msg.sender == ORCHESTRATOR) or (
                 msg.sender != ORCHESTRATOR and msg.sender not in self.zones):
             self.rejected["sender"] += 1
+            return None
+        if on_key is not None and on_key != key_of(msg):
+            self.rejected["key"] += 1
             return None
         stream = (msg.sender, msg.kind)  # one key per kind: ordered within it, not across keys
         if msg.seq <= self.last_seq.get(stream, -1):
@@ -69,10 +88,10 @@ class MessageGuard:
         ``discard``, as under a network cut, all are taken off and lost)."""
         out = []
         while not sub.queue.empty():
-            _, data = sub.queue.get_nowait()
+            on_key, data = sub.queue.get_nowait()
             if discard:
                 continue
-            msg = self.admit(data, current_step)
+            msg = self.admit(data, current_step, on_key)
             if msg is not None:
                 out.append(msg)
         return out
@@ -87,8 +106,8 @@ class MessageGuard:
 
     @property
     def total(self) -> int:
-        """Rejected messages (schema, run, sender, replay); stale ones are in :attr:`stale`."""
+        """Rejected messages (schema, signature, run, sender, key, replay); stale ones are in :attr:`stale`."""
         return sum(self.rejected.values())
 
 
-__all__ = ["MessageGuard", "sequence_start", "ORCHESTRATOR"]
+__all__ = ["MessageGuard", "sequence_start", "key_of", "ORCHESTRATOR"]

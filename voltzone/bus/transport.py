@@ -19,6 +19,7 @@ liveliness tokens ``voltzone/<run>/alive/<name>``.
 from __future__ import annotations
 
 import fnmatch
+import json
 import queue
 import re
 import socket
@@ -26,6 +27,8 @@ import threading
 import time
 from dataclasses import dataclass
 from typing import Protocol
+
+from voltzone.errors import InputError
 
 ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 """the form of a Zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``"""
@@ -192,6 +195,53 @@ class ZenohSettings:
     config_file: str | None = None
     """a full Zenoh JSON5 config (multi-machine: routers, TLS, authentication); overrides the rest"""
     multicast_scouting: bool = False
+    tls: dict | None = None
+    """Zenoh's ``transport/link/tls`` section (mutual TLS: :meth:`voltzone.bus.pki.Credentials.tls`);
+    every endpoint must then be ``tls/...``"""
+    access_control: dict | None = None
+    """Zenoh's ``access_control`` section (:func:`voltzone.bus.access.access_control`)"""
+
+    def check(self) -> None:
+        """Refuse endpoints that are not Zenoh endpoints, or not TLS ones where TLS is on."""
+        for option, ends in (("--listen", self.listen), ("--connect", self.connect)):
+            for e in ends:
+                if not ENDPOINT.match(e):
+                    raise InputError(option, option[2:], e, "not a Zenoh endpoint such as tcp/127.0.0.1:7447")
+                if self.tls is not None and not e.startswith("tls/"):
+                    raise InputError(option, option[2:], e, "with --pki every endpoint is tls/HOST:PORT")
+
+    def config(self):
+        """The Zenoh config of a session."""
+        import zenoh
+
+        if self.config_file:
+            return zenoh.Config.from_file(self.config_file)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", f'"{self.mode}"')
+        conf.insert_json5("scouting/multicast/enabled", "true" if self.multicast_scouting else "false")
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.tls is not None:
+            conf.insert_json5("transport/link/tls", json.dumps(self.tls))
+        if self.access_control is not None:
+            conf.insert_json5("access_control", json.dumps(self.access_control))
+        return conf
+
+
+def open_session(settings: ZenohSettings):
+    """A Zenoh session; a session that cannot open (a client that reaches no router, an endpoint that
+    cannot be bound) is a one-line :class:`~voltzone.errors.InputError`."""
+    import zenoh
+
+    settings.check()
+    try:
+        return zenoh.open(settings.config())
+    except zenoh.ZError as exc:
+        ends = ", ".join(settings.connect or settings.listen) or "(none)"
+        reason = str(exc).split(" at /")[0].strip()
+        raise InputError("zenoh", "endpoints", ends, f"cannot open the session: {reason}") from None
 
 
 class _ZenohSubscription:
@@ -211,19 +261,7 @@ class _ZenohSubscription:
 
 class ZenohTransport:
     def __init__(self, settings: ZenohSettings) -> None:
-        import zenoh
-
-        if settings.config_file:
-            conf = zenoh.Config.from_file(settings.config_file)
-        else:
-            conf = zenoh.Config()
-            conf.insert_json5("mode", f'"{settings.mode}"')
-            conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
-            if settings.listen:
-                conf.insert_json5("listen/endpoints", "[" + ",".join(f'"{e}"' for e in settings.listen) + "]")
-            if settings.connect:
-                conf.insert_json5("connect/endpoints", "[" + ",".join(f'"{e}"' for e in settings.connect) + "]")
-        self.session = zenoh.open(conf)
+        self.session = open_session(settings)
         self.publishers: dict[str, object] = {}
         self.subs: list[_ZenohSubscription] = []
         self.tokens: list[object] = []

@@ -288,7 +288,7 @@ def _deployment(args: argparse.Namespace):
     from voltzone.agents.process import Deployment
 
     return Deployment(run=args.run, listen=tuple(args.listen or ()), external=args.agents == "external",
-                      wait_s=args.wait)
+                      wait_s=args.wait, connect=tuple(args.connect or ()), pki=args.pki)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -323,6 +323,8 @@ def cmd_agents(args: argparse.Namespace) -> int:
     case, devices = controlled_case(load_case(args.case), args.devices, no_svc=args.no_svc, free_q=args.free_q)
     zoning = zoning_for(case, devices, args.zones)
     cfg = AgentConfig(connect=tuple(args.endpoint or ()), **_agent_fields(args))
+    for z in zoning.zones:  # every identity is checked before any agent starts
+        replace(cfg, zone=z.id).credentials()
     procs = launch(cfg, [z.id for z in zoning.zones])
     print(f"started {len(procs)} agents (pids {' '.join(str(p.pid) for p in procs)}) for run {args.run}",
           flush=True)
@@ -338,9 +340,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from voltzone.agents.process import AgentConfig, run_agent
 
     fields = {**_agent_fields(args), "zone": args.zone}
-    return run_agent(AgentConfig(connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
-                                 zenoh_config=args.zenoh_config, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
-                                 connect_timeout_s=args.connect_timeout, **fields))
+    cfg = AgentConfig(connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                      zenoh_config=args.zenoh_config, net_faults=args.net_faults or "", cut_dir=args.cut_dir,
+                      connect_timeout_s=args.connect_timeout, identity=args.identity, **fields)
+    cfg.credentials()
+    return run_agent(cfg)
 
 
 def _agent_fields(args: argparse.Namespace) -> dict:
@@ -356,7 +360,35 @@ def _agent_fields(args: argparse.Namespace) -> dict:
     return {"case": args.case, "zones": args.zones, "zone": -1, "run": args.run, "settings": args.settings,
             "method": args.method, "max_rounds": args.max_rounds, "heartbeat_s": args.heartbeat,
             "heartbeat_timeout_s": args.heartbeat_timeout, "weights": args.weights, "devices": args.devices,
-            "no_svc": args.no_svc, "free_q": args.free_q}
+            "no_svc": args.no_svc, "free_q": args.free_q, "pki": args.pki}
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from voltzone.bus.router import RouterConfig, serve
+
+    cfg = RouterConfig(listen=tuple(args.listen), connect=tuple(args.connect or ()), pki=args.pki,
+                       identity=args.identity)
+    cfg.settings().check()
+    return serve(cfg)
+
+
+def cmd_pki(args: argparse.Namespace) -> int:
+    from voltzone.bus import pki
+
+    if args.action == "init":
+        if args.names:
+            raise InputError("pki init", "names", " ".join(args.names), "init takes only the folder")
+        path = pki.init(args.dir, **({"days": args.days} if args.days else {}))
+        print(f"CA written: {path} (its key {Path(args.dir) / pki.CA_KEY} stays here: issue certificates on this "
+              "host, copy ca.pem and the certificates to every host)")
+        return 0
+    if not args.names:
+        raise InputError("pki issue", "names", "", "name at least one identity (orchestrator, zoneN, router...)")
+    hosts = tuple(args.host) if args.host else pki.DEFAULT_HOSTS
+    paths = pki.issue(args.dir, args.names, hosts, **({"days": args.days} if args.days else {}))
+    for p in paths:
+        print(f"issued {p} and its key {p.with_suffix('.key')} (TLS hosts: {', '.join(hosts)})")
+    return 0
 
 
 def _is_device_file(path: Path) -> bool:
@@ -497,12 +529,21 @@ def _add_deployment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append",
                    help="Zenoh endpoint this orchestrator listens on, e.g. tcp/0.0.0.0:7447 "
                         "(default: a free port on 127.0.0.1)")
+    p.add_argument("--connect", action="append",
+                   help="a Zenoh router to go through (voltzone router), e.g. tls/ROUTER:7447: this orchestrator "
+                        "and the agents it launches connect to it (then it listens only on --listen)")
+    _add_pki(p, "the orchestrator's identity is 'orchestrator', each launched agent's 'zoneN'")
     p.add_argument("--agents", default="launch", choices=["launch", "external"],
                    help="launch one agent process per zone here, or wait for agents started elsewhere "
                         "(`voltzone agents --run RUN --endpoint ...`)")
     p.add_argument("--wait", type=_positive(float, "--wait"), default=120.0,
                    help="how long to wait for every zone's agent, s (for agents launched here: that long per agent "
                         "a core builds in turn, from the last one that showed up, while their processes run)")
+
+
+def _add_pki(p: argparse.ArgumentParser, who: str) -> None:
+    p.add_argument("--pki", help=f"a PKI folder (voltzone pki): mutual TLS on every link (tls/ endpoints) and every "
+                   f"record signed by its sender and checked; {who}")
 
 
 def _add_free_q(p: argparse.ArgumentParser) -> None:
@@ -524,6 +565,7 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--devices", help="device set of the case or a device file")
     p.add_argument("--no-svc", action="store_true", help="drop the SVCs from the device set")
     _add_free_q(p)
+    _add_pki(p, "an agent's identity is 'zoneN' (its zone)")
 
 
 def _add_agent_settings(p: argparse.ArgumentParser, heartbeat_help: str = "a zone silent this long is skipped") -> None:
@@ -645,6 +687,21 @@ def _agent_parsers(sub) -> None:
                    help="say which endpoints cannot be reached after this long, s (the agent keeps trying)")
     p.add_argument("--net-faults", help="fault injection on this agent's messages, e.g. drop=0.2,delay=50")
     p.add_argument("--cut-dir", help="fault injection: cut off the bus while DIR/cut-ZONE exists")
+    p.add_argument("--identity", help="this agent's identity in --pki (default: zoneN of its zone)")
+
+    p = _sub(sub, "router", "run a site's Zenoh router (mutual TLS and access control with --pki)", cmd_router)
+    p.add_argument("--listen", action="append", required=True, help="endpoint to listen on, e.g. tls/0.0.0.0:7447")
+    p.add_argument("--connect", action="append", help="the router of another site, e.g. tls/SITE2:7447")
+    p.add_argument("--pki", help="a PKI folder (voltzone pki): mutual TLS on every link, access control by identity")
+    p.add_argument("--identity", default="router", help="the router's identity in --pki")
+
+    p = _sub(sub, "pki", "identities of a deployment: a CA, and a key and certificate per process", cmd_pki)
+    p.add_argument("action", choices=["init", "issue"], help="init: create the CA; issue: certificates for NAMEs")
+    p.add_argument("dir", help="the PKI folder")
+    p.add_argument("names", nargs="*", help="issue: identities (orchestrator, zoneN, router..., observer...)")
+    p.add_argument("--host", action="append", help="issue: host name or IP address the certificates are valid "
+                   "for in TLS (repeatable; default: localhost and 127.0.0.1)")
+    p.add_argument("--days", type=_positive(int, "--days"), help="validity, days (default: CA 3650, others 365)")
 
 
 

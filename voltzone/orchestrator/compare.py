@@ -13,7 +13,7 @@ from pathlib import Path
 
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
 from voltzone.agents.settings import COORDINATIONS, DEFAULT_MAX_ROUNDS, AgentSettings
-from voltzone.bus.transport import ZenohSettings, ZenohTransport
+from voltzone.bus.transport import ZenohTransport
 from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
 from voltzone.orchestrator import tables as T
@@ -51,13 +51,15 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         return
     deployment = deployment or Deployment()
     run, endpoints = deployment.resolve()
+    deployment.check_agents([z.id for z in zoning.zones])
     # the agents read the zoning and the settings from files, so they hold exactly the orchestrator's
     with tempfile.TemporaryDirectory(prefix="voltzone-zones-") as tmp:
         zones_file, settings_file = Path(tmp) / "zones.json", Path(tmp) / "settings.json"
         write_zones(zoning, zones_file)
         settings.write(settings_file)
-        zt = ZenohTransport(ZenohSettings(listen=endpoints))
-        ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, settings)
+        zt = ZenohTransport(deployment.session(endpoints))
+        ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, settings,
+                                       credentials=deployment.credentials())
         ctrl.last_resort = central
         ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
         procs = []
@@ -67,7 +69,8 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
             else:
                 procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run,
                                            settings=str(settings_file), connect=endpoints, devices=cfg.devices,
-                                           no_svc=cfg.no_svc, free_q=cfg.free_q), [z.id for z in zoning.zones])
+                                           no_svc=cfg.no_svc, free_q=cfg.free_q, pki=deployment.pki),
+                               [z.id for z in zoning.zones])
             launched = dict(zip([z.id for z in zoning.zones], procs, strict=True)) if procs else None
             ctrl.wait_for_agents(deployment.wait_s, endpoints, launched, cfg.progress)
             yield ctrl

@@ -23,6 +23,7 @@ import numpy as np
 from voltzone.agents.zone_agent import ZoneAgent, drive
 from voltzone.bus.codec import DecisionBody, Message, StepBody, StopBody, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
+from voltzone.bus.pki import Credentials
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.controllers import Controller, Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
@@ -69,7 +70,10 @@ class DecentralizedController:
     """``independent`` or ``exchange`` over a transport; ``agents`` given: in-process, driven here."""
 
     def __init__(self, net: Network, devices: DeviceSet, zoning: Zoning, transport: Transport, run: str,
-                 settings: Settings, agents: list[ZoneAgent] | None = None, failsafe: FailSafe | None = None) -> None:
+                 settings: Settings, agents: list[ZoneAgent] | None = None, failsafe: FailSafe | None = None,
+                 credentials: Credentials | None = None) -> None:
+        """``credentials``: the orchestrator's identity: its records are signed, and only the zones'
+        signed records are taken in."""
         self.name = settings.agent.method
         self.settings, self.digest = settings, settings.digest()
         self._settings_text = json.dumps(settings.to_json(), separators=(",", ":"))
@@ -80,7 +84,9 @@ class DecentralizedController:
         self.sub_bnd = transport.subscribe(key(run, "zone", "*", "boundary"))
         self.sub_hb = transport.subscribe(key(run, "zone", "*", "heartbeat"))
         self.alive = transport.watch_alive(run)
-        self.guard = MessageGuard(run, {z.id for z in zoning.zones})
+        self.guard = MessageGuard(run, {z.id for z in zoning.zones},
+                                  credentials.keyring() if credentials is not None else None)
+        self.signer = credentials.signer() if credentials is not None else None
         self.seq = sequence_start()
         self.rule = RuleController(net, devices)
         self.outages: tuple[int, ...] = ()
@@ -158,7 +164,7 @@ class DecentralizedController:
             boundary_va={int(b): float(a) for b, a in zip(ids, va, strict=True)},
             deadline_s=self.failsafe.step_deadline_s, out_branches=list(self.outages),
             solver_time_limit_s=self._limits(inp.step), settings=self._settings_text))
-        self.transport.publish(key(self.run, "step"), encode(msg))
+        self.transport.publish(key(self.run, "step"), encode(msg, self.signer))
         got: dict[int, Message] = {}
         boundary_msgs = 0
         zones = {z.id for z in self.zoning.zones}
@@ -194,7 +200,7 @@ class DecentralizedController:
             while not collect():
                 now = time.monotonic()
                 if boundary_msgs == 0 and not got and now > resend:  # the step may have been lost: send again
-                    self.transport.publish(key(self.run, "step"), encode(msg))
+                    self.transport.publish(key(self.run, "step"), encode(msg, self.signer))
                     resend = now + 5.0
                 self.transport.wait(0.005)
         decision = self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0,
@@ -283,7 +289,10 @@ class DecentralizedController:
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
                    "unconverged": unconverged, "safety": safety, "stop_reason": str(stop),
                    "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
-                   "silent_zones": sorted(silent), "rejected": self.rejected, **traffic},
+                   "silent_zones": sorted(silent), "rejected": self.rejected,
+                   "rejected_by": dict(sorted(self.guard.rejected.items())),
+                   "zones_rejected": {str(z): m.body.rejected for z, m in sorted(got.items())
+                                      if m.body.rejected is not None}, **traffic},
         )
 
     def _rule_takeover(self, inp: StepInput, steps: np.ndarray, setp: np.ndarray, missing: list[int],
@@ -406,7 +415,7 @@ class DecentralizedController:
         self.closed = True
         self.seq += 1
         self.transport.publish(key(self.run, "step"), encode(Message.of(self.run, -1, 0, ORCHESTRATOR, self.seq,
-                                                                        StopBody())))
+                                                                        StopBody()), self.signer))
         for agent in self.agents or ():
             agent.stop()
         self.sub_dec.close()

@@ -23,7 +23,7 @@ import numpy as np
 
 from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
 from voltzone.agents.settings import AgentSettings
-from voltzone.bus.transport import ZenohSettings, ZenohTransport, wait_alive
+from voltzone.bus.transport import ZenohTransport, wait_alive
 from voltzone.control.controllers import Decision, OptimalController
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
@@ -187,15 +187,16 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
     if external and (faults or cfg.pids_file):
         raise InputError("--agents", "agents", "external", "faults and --pids-file need the agents launched here")
     run, endpoints = cfg.deployment.resolve()
+    cfg.deployment.check_agents(zone_ids)
     settings = prep.settings(AgentSettings(method=cfg.method, max_rounds=cfg.max_rounds, heartbeat_s=cfg.heartbeat_s,
                                            heartbeat_timeout_s=cfg.heartbeat_timeout_s))
     with tempfile.TemporaryDirectory(prefix="voltzone-cuts-") as cuts:
         settings.write(Path(cuts) / "settings.json")
-        transport = ZenohTransport(ZenohSettings(listen=endpoints))
+        transport = ZenohTransport(cfg.deployment.session(endpoints))
         agents = _Agents(AgentConfig(
             case=cfg.case, zones=cfg.zones, zone=-1, run=run, settings=str(Path(cuts) / "settings.json"),
             connect=endpoints, devices=cfg.devices,
-            net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()), cut_dir=cuts))
+            net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()), cut_dir=cuts, pki=cfg.deployment.pki))
         ctrl = None
         try:
             if external:
@@ -205,7 +206,8 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
                     agents.start(z)
                 agents.write_pids(cfg.pids_file)
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
-                                           failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s))
+                                           failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s),
+                                           credentials=cfg.deployment.credentials())
             ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints, None if external else dict(agents.procs))
             state, outages = _state(log, prep)
             ctrl.set_outages(outages)

@@ -1,0 +1,244 @@
+"""Identities of a deployment: the PKI, signed records, mutual TLS and access control through a router,
+and a run under attack deciding as without it.  Zenoh traffic stays on 127.0.0.1."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from voltzone.bus import pki
+from voltzone.bus.codec import BoundaryBody, Message, StopBody, encode
+from voltzone.bus.guard import MessageGuard
+from voltzone.bus.pki import Credentials
+from voltzone.bus.router import RouterConfig, serve
+from voltzone.bus.transport import ZenohSettings, ZenohTransport, free_loopback_port, key
+from voltzone.errors import InputError
+
+NAMES = ["orchestrator", "zone0", "zone1", "zone2", "router", "observer"]
+
+
+@pytest.fixture(scope="module")
+def pki_dir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("pki")
+    pki.init(d)
+    pki.issue(d, NAMES)
+    return d
+
+
+def _boundary(sender: int, seq: int, run: str = "r1", step: int = 0) -> Message:
+    return Message.of(run, step, 1, sender, seq, BoundaryBody(vm={3: 1.01}, va={3: 0.0}, steps={}, phase="relax",
+                                                               residual=0.0, stable=0))
+
+
+def _resealed(data: bytes, edit) -> bytes:
+    """``data`` with its body changed by ``edit`` and a correct CRC again (only a signature can tell)."""
+    body = edit(data[:-4])
+    return body + zlib.crc32(body).to_bytes(4, "big")
+
+
+def test_the_pki_issues_identities_that_chain_to_its_ca_and_refuses_any_other(pki_dir, tmp_path) -> None:
+    creds = Credentials.load(pki_dir, "zone1")
+    assert set(creds.keyring().keys) == {-1, 0, 1, 2}  # router and observer send no records
+    assert oct((pki_dir / "zone1.key").stat().st_mode & 0o777) == "0o600"
+    assert oct((pki_dir / pki.CA_KEY).stat().st_mode & 0o777) == "0o600"
+    with pytest.raises(InputError, match="holds a CA already"):
+        pki.init(pki_dir)
+    # a certificate of another CA, dropped into the folder, is refused by name
+    other = tmp_path / "other"
+    pki.init(other)
+    pki.issue(other, ["zone5"])
+    bad = tmp_path / "bad"
+    shutil.copytree(pki_dir, bad)
+    shutil.copy(other / "zone5.pem", bad / "zone5.pem")
+    shutil.copy(other / "zone5.key", bad / "zone5.key")
+    with pytest.raises(InputError, match=r"zone5\.pem: issuer=.*not issued by the CA"):
+        Credentials.load(bad, "zone5")
+    with pytest.raises(InputError, match=r"zone5\.pem: issuer"):
+        Credentials.load(bad, "zone1").keyring()
+    # a key that is not the certificate's, a missing identity, a name that is no identity
+    shutil.copy(pki_dir / "zone0.key", bad / "zone2.key")
+    with pytest.raises(InputError, match=r"zone2\.key: key=.*does not match zone2\.pem"):
+        Credentials.load(bad, "zone2")
+    with pytest.raises(InputError, match=r"zone9\.pem: certificate=.*missing"):
+        Credentials.load(pki_dir, "zone9")
+    with pytest.raises(InputError, match="identity='mallory'"):
+        Credentials.load(pki_dir, "mallory")
+
+
+def test_pki_commands_write_the_folder_and_refuse_bad_input_in_one_line(tmp_path) -> None:
+    cli = [sys.executable, "-m", "voltzone.orchestrator.cli", "pki"]
+    d = tmp_path / "p"
+    ok = subprocess.run([*cli, "init", str(d)], capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    ok = subprocess.run([*cli, "issue", str(d), "orchestrator", "zone0", "--host", "10.0.0.1"],
+                        capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    assert Credentials.load(d, "zone0").keyring().keys.keys() == {-1, 0}
+    for argv, said in (([*cli, "init", str(d)], "holds a CA already"),
+                       ([*cli, "issue", str(d), "zone0", "eve"], "name='eve'"),
+                       ([*cli, "issue", str(tmp_path / "none"), "zone0"], "ca.pem: certificate"),
+                       ([*cli, "issue", str(d), "zone0", "--host", "a b"], "host='a b'")):
+        bad = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and said in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert sorted(p.name for p in d.iterdir()) == ["ca.key", "ca.pem", "orchestrator.key", "orchestrator.pem",
+                                                   "zone0.key", "zone0.pem"]  # nothing half-written
+
+
+def test_only_records_signed_by_their_sender_are_admitted(pki_dir) -> None:
+    zone1 = Credentials.load(pki_dir, "zone1").signer()
+    guard = MessageGuard("r1", {0, 1, 2}, Credentials.load(pki_dir, "orchestrator").keyring())
+    on1 = key("r1", "zone", 1, "boundary")
+    signed = encode(_boundary(1, 10), zone1)
+    assert guard.admit(signed, 0, on1) is not None
+    assert guard.admit(signed, 0, on1) is None  # the same record again: a replay
+    assert guard.admit(encode(_boundary(1, 11)), 0, on1) is None  # unsigned
+    # one changed byte in the payload (the CRC made right again): only the signature sees it
+    tampered = _resealed(encode(_boundary(1, 12), zone1), lambda b: b.replace(b"relax", b"relaz"))
+    assert guard.admit(tampered, 0, on1) is None
+    # zone 1's key signing a record of zone 2, with a huge sequence number, on either key
+    forged = encode(_boundary(2, 2**62), zone1)
+    assert guard.admit(forged, 0, key("r1", "zone", 2, "boundary")) is None
+    assert guard.admit(forged, 0, on1) is None
+    assert guard.rejected == {"replay": 1, "signature": 4}
+    # the forgery did not lock the real zone 2 out
+    zone2 = Credentials.load(pki_dir, "zone2").signer()
+    assert guard.admit(encode(_boundary(2, 13), zone2), 0, key("r1", "zone", 2, "boundary")) is not None
+    # a well-signed record on another zone's key
+    assert guard.admit(encode(_boundary(2, 14), zone2), 0, on1) is None
+    assert guard.rejected["key"] == 1
+    # without a keyring a signed record does not decode (the two sides must agree)
+    assert MessageGuard("r1", {0, 1, 2}).admit(encode(_boundary(1, 15), zone1), 0) is None
+
+
+def _session(pki_dir: Path | None, identity: str, endpoint: str, mode: str = "client") -> ZenohTransport:
+    tls = Credentials.load(pki_dir, identity).tls() if pki_dir else {"root_ca_certificate": None}
+    return ZenohTransport(ZenohSettings(mode=mode, connect=(endpoint,), tls=tls))
+
+
+@pytest.fixture
+def router(pki_dir):
+    endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
+    stop = threading.Event()
+    thread = threading.Thread(target=serve, args=(RouterConfig((endpoint,), pki=str(pki_dir)), stop), daemon=True)
+    thread.start()
+    time.sleep(0.5)
+    yield endpoint
+    stop.set()
+    thread.join(10)
+
+
+def _drain(sub, wait_s: float = 1.0) -> list[tuple[str, bytes]]:
+    time.sleep(wait_s)
+    out = []
+    while not sub.queue.empty():
+        out.append(sub.queue.get_nowait())
+    return out
+
+
+def test_the_router_holds_links_to_mutual_tls_and_each_identity_to_its_keys(pki_dir, router, tmp_path) -> None:
+    orch = _session(pki_dir, "orchestrator", router)
+    zone1 = _session(pki_dir, "zone1", router)
+    observer = _session(pki_dir, "observer", router)
+    try:
+        sub = orch.subscribe("voltzone/r1/zone/**")
+        seen = observer.subscribe("voltzone/r1/**")
+        time.sleep(0.5)
+        zone1.publish(key("r1", "zone", 1, "boundary"), b"own")
+        zone1.publish(key("r1", "zone", 2, "boundary"), b"as zone 2")
+        zone1.publish(key("r1", "step"), b"a step")
+        observer.publish(key("r1", "step"), b"observer step")
+        assert [d for _, d in _drain(sub)] == [b"own"]
+        # the observer reads (its own step is delivered only inside its own session)
+        assert sorted(d for _, d in _drain(seen, 0.1)) == [b"observer step", b"own"]
+        # no certificate, or one of another CA: the router refuses the link (a client cannot open)
+        other = tmp_path / "other"
+        pki.init(other)
+        pki.issue(other, ["zone1"])
+        for creds in (None, other):
+            with pytest.raises(InputError, match="cannot open the session"):
+                _session(creds, "zone1", router)
+        with pytest.raises(InputError, match="every endpoint is tls"):
+            _session(pki_dir, "zone1", router.replace("tls/", "tcp/"))
+    finally:
+        for s in (orch, zone1, observer):
+            s.close()
+
+
+class _Attacker(threading.Thread):
+    """Holds zone 1's certificate and key: replays what it sees, publishes as zone 2 and as the
+    orchestrator, and signs zone 2 records of huge sequence numbers with zone 1's key."""
+
+    def __init__(self, pki_dir: Path, endpoint: str, run: str) -> None:
+        super().__init__(daemon=True)
+        self.creds, self.endpoint, self.run_id = Credentials.load(pki_dir, "zone1"), endpoint, run
+        self.stop, self.sent = threading.Event(), 0
+
+    def run(self) -> None:  # noqa: C901 - one loop of every attack
+        t = _session(self.creds.folder, "zone1", self.endpoint)
+        subs = [t.subscribe(key(self.run_id, "step")), t.subscribe(key(self.run_id, "zone", "*", "boundary"))]
+        signer, seq, replayed = self.creds.signer(), 2**62, set()
+        try:
+            while not self.stop.wait(0.02):
+                for k, data in (m for sub in subs for m in _drain(sub, 0.0)):
+                    raw = msgpack.unpackb(data[:-68], raw=False, strict_map_key=False)
+                    if data in replayed or raw["seq"] >= 2**62:  # its own publications come back to it
+                        continue
+                    replayed.add(data)
+                    t.publish(k, data)  # replay, on the key it came on
+                    seq += 1
+                    forged = Message(raw["kind"], self.run_id, raw["step"], raw["round"], 2, seq, raw["payload"])
+                    if raw["kind"] == "boundary":
+                        t.publish(key(self.run_id, "zone", 1, "boundary"), encode(forged, signer))
+                        t.publish(key(self.run_id, "zone", 2, "boundary"), encode(forged, signer))
+                    self.sent += 3
+                t.publish(key(self.run_id, "step"), encode(Message.of(self.run_id, 0, 0, -1, seq, StopBody()), signer))
+        finally:
+            t.close()
+
+
+def _signed_run(pki_dir: Path, endpoint: str, attack: bool) -> list:
+    from voltzone.agents.process import Deployment
+    from voltzone.orchestrator.compare import controller_for, zoning_of
+    from voltzone.orchestrator.runs import RunConfig, prepare
+    from voltzone.orchestrator.simulate import simulate
+
+    cfg = RunConfig(profile="heavy", steps=2, progress=False)
+    prep = prepare(cfg)
+    zoning = zoning_of(prep, 3)
+    deployment = Deployment(connect=(endpoint,), pki=str(pki_dir), wait_s=60)
+    with controller_for("exchange", prep, zoning, "zenoh", cfg, 60, deployment) as ctrl:
+        attacker = _Attacker(pki_dir, endpoint, ctrl.run)
+        if attack:
+            attacker.start()
+        try:
+            return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, False), attacker
+        finally:
+            attacker.stop.set()
+            if attack:
+                attacker.join(10)
+
+
+def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_attempts(pki_dir, router) -> None:
+    """Orchestrator and agents (processes) through a router with access control, every record
+    signed.  The attacker's replays are refused as replays, its records as zone 2 by signature
+    (on zone 1's key) or by the router (on zone 2's), its steps by the router."""
+    clean, _ = _signed_run(pki_dir, router, attack=False)
+    attacked, attacker = _signed_run(pki_dir, router, attack=True)
+    assert attacker.sent > 10
+    for a, b in zip(clean, attacked, strict=True):
+        assert a.bank_steps == b.bank_steps
+        assert a.svc_mvar == pytest.approx(b.svc_mvar, abs=1e-9)
+        assert a.extra["fallback_zones"] == b.extra["fallback_zones"] == []
+        assert a.extra["rejected"] == 0 and a.extra["zones_rejected"] == {"0": 0, "1": 0, "2": 0}
+    last = attacked[-1].extra
+    assert last["rejected_by"].get("signature", 0) > 0 and last["rejected_by"].get("replay", 0) > 0
+    assert set(last["rejected_by"]) <= {"signature", "replay", "key"}
+    assert all(n > 0 for n in last["zones_rejected"].values())
