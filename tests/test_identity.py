@@ -106,14 +106,14 @@ def test_only_records_signed_by_their_sender_are_admitted(pki_dir) -> None:
     # zone 1's key signing a record of zone 2, with a huge sequence number, on either key
     forged = encode(_boundary(2, 2**62), zone1)
     assert guard.admit(forged, 0, key("r1", "zone", 2, "boundary")) is None
-    assert guard.admit(forged, 0, on1) is None
-    assert guard.rejected == {"replay": 1, "signature": 4}
+    assert guard.admit(forged, 0, on1) is None  # refused by its key before its signature is checked
+    assert guard.rejected == {"replay": 1, "signature": 3, "key": 1}
     # the forgery did not lock the real zone 2 out
     zone2 = Credentials.load(pki_dir, "zone2").signer()
     assert guard.admit(encode(_boundary(2, 13), zone2), 0, key("r1", "zone", 2, "boundary")) is not None
     # a well-signed record on another zone's key
     assert guard.admit(encode(_boundary(2, 14), zone2), 0, on1) is None
-    assert guard.rejected["key"] == 1
+    assert guard.rejected["key"] == 2
     # without a keyring a signed record does not decode (the two sides must agree)
     assert MessageGuard("r1", {0, 1, 2}).admit(encode(_boundary(1, 15), zone1), 0) is None
 
@@ -173,17 +173,19 @@ def test_the_router_holds_links_to_mutual_tls_and_each_identity_to_its_keys(pki_
 
 
 class _Attacker(threading.Thread):
-    """Holds zone 1's certificate and key: replays what it sees, publishes as zone 2 and as the
-    orchestrator, and signs zone 2 records of huge sequence numbers with zone 1's key."""
+    """Holds zone 1's certificate and key: replays what it sees, and publishes as zone 2 and as the
+    orchestrator (records signed with zone 1's key, sequence numbers huge), on zone 1's keys and
+    on theirs."""
 
     def __init__(self, pki_dir: Path, endpoint: str, run: str) -> None:
         super().__init__(daemon=True)
         self.creds, self.endpoint, self.run_id = Credentials.load(pki_dir, "zone1"), endpoint, run
         self.stop, self.sent = threading.Event(), 0
 
-    def run(self) -> None:  # noqa: C901 - one loop of every attack
+    def run(self) -> None:
         t = _session(self.creds.folder, "zone1", self.endpoint)
-        subs = [t.subscribe(key(self.run_id, "step")), t.subscribe(key(self.run_id, "zone", "*", "boundary"))]
+        subs = [t.subscribe(key(self.run_id, "step")), t.subscribe(key(self.run_id, "zone", "*", "boundary")),
+                t.subscribe(key(self.run_id, "zone", "*", "heartbeat"))]
         signer, seq, replayed = self.creds.signer(), 2**62, set()
         try:
             while not self.stop.wait(0.02):
@@ -195,17 +197,17 @@ class _Attacker(threading.Thread):
                     t.publish(k, data)  # replay, on the key it came on
                     seq += 1
                     forged = Message(raw["kind"], self.run_id, raw["step"], raw["round"], 2, seq, raw["payload"])
-                    if raw["kind"] == "boundary":
-                        t.publish(key(self.run_id, "zone", 1, "boundary"), encode(forged, signer))
-                        t.publish(key(self.run_id, "zone", 2, "boundary"), encode(forged, signer))
+                    for zone in (1, 2):
+                        t.publish(key(self.run_id, "zone", zone, raw["kind"]), encode(forged, signer))
                     self.sent += 3
-                t.publish(key(self.run_id, "step"), encode(Message.of(self.run_id, 0, 0, -1, seq, StopBody()), signer))
+                t.publish(key(self.run_id, "step"), encode(Message.of(self.run_id, 0, 0, -1, seq, StopBody()),
+                                                           signer))
         finally:
             t.close()
 
 
-def _signed_run(pki_dir: Path, endpoint: str, attack: bool) -> list:
-    from voltzone.agents.process import Deployment
+def _signed_run(pki_dir: Path, deployment, attacked_on: str | None) -> tuple[list, _Attacker | None]:
+    """The heavy day's first 2 steps, exchange over Zenoh, with an attacker on ``attacked_on``."""
     from voltzone.orchestrator.compare import controller_for, zoning_of
     from voltzone.orchestrator.runs import RunConfig, prepare
     from voltzone.orchestrator.simulate import simulate
@@ -213,32 +215,41 @@ def _signed_run(pki_dir: Path, endpoint: str, attack: bool) -> list:
     cfg = RunConfig(profile="heavy", steps=2, progress=False)
     prep = prepare(cfg)
     zoning = zoning_of(prep, 3)
-    deployment = Deployment(connect=(endpoint,), pki=str(pki_dir), wait_s=60)
     with controller_for("exchange", prep, zoning, "zenoh", cfg, 60, deployment) as ctrl:
-        attacker = _Attacker(pki_dir, endpoint, ctrl.run)
-        if attack:
+        attacker = _Attacker(pki_dir, attacked_on, ctrl.run) if attacked_on else None
+        if attacker:
             attacker.start()
         try:
             return simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, False), attacker
         finally:
-            attacker.stop.set()
-            if attack:
+            if attacker:
+                attacker.stop.set()
                 attacker.join(10)
 
 
 def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_attempts(pki_dir, router) -> None:
-    """Orchestrator and agents (processes) through a router with access control, every record
-    signed.  The attacker's replays are refused as replays, its records as zone 2 by signature
-    (on zone 1's key) or by the router (on zone 2's), its steps by the router."""
-    clean, _ = _signed_run(pki_dir, router, attack=False)
-    attacked, attacker = _signed_run(pki_dir, router, attack=True)
-    assert attacker.sent > 10
-    for a, b in zip(clean, attacked, strict=True):
-        assert a.bank_steps == b.bank_steps
-        assert a.svc_mvar == pytest.approx(b.svc_mvar, abs=1e-9)
-        assert a.extra["fallback_zones"] == b.extra["fallback_zones"] == []
-        assert a.extra["rejected"] == 0 and a.extra["zones_rejected"] == {"0": 0, "1": 0, "2": 0}
-    last = attacked[-1].extra
-    assert last["rejected_by"].get("signature", 0) > 0 and last["rejected_by"].get("replay", 0) > 0
-    assert set(last["rejected_by"]) <= {"signature", "replay", "key"}
-    assert all(n > 0 for n in last["zones_rejected"].values())
+    """Orchestrator and agents (processes), every record signed: without an attacker through the
+    router; with one through the router (access control: its records as zone 2 or as the
+    orchestrator never arrive, those on zone 1's keys are refused by key, replays by number); and
+    with one on a peer mesh without access control (as if a router were compromised: its records
+    as zone 2 on zone 2's keys are refused by signature)."""
+    from voltzone.agents.process import Deployment
+
+    through_router = Deployment(connect=(router,), pki=str(pki_dir), wait_s=60)
+    mesh_end = f"tls/127.0.0.1:{free_loopback_port()}"
+    mesh = Deployment(listen=(mesh_end,), pki=str(pki_dir), wait_s=60)
+    clean, _ = _signed_run(pki_dir, through_router, None)
+    for a in clean:
+        assert a.extra["fallback_zones"] == [] and a.extra["rejected"] == 0
+        assert a.extra["zones_rejected"] == {"0": 0, "1": 0, "2": 0}
+    for deployment, endpoint, reasons in ((through_router, router, {"key", "replay"}),
+                                          (mesh, mesh_end, {"key", "replay", "signature"})):
+        attacked, attacker = _signed_run(pki_dir, deployment, endpoint)
+        assert attacker.sent > 10
+        for a, b in zip(clean, attacked, strict=True):
+            assert a.bank_steps == b.bank_steps
+            assert a.svc_mvar == pytest.approx(b.svc_mvar, abs=1e-9)
+            assert b.extra["fallback_zones"] == []
+        last = attacked[-1].extra
+        assert set(last["rejected_by"]) == reasons, (endpoint, last["rejected_by"])
+        assert all(n > 0 for n in last["zones_rejected"].values()), last["zones_rejected"]

@@ -87,12 +87,20 @@ class AgentLink:
             if self.cut():
                 return 0
             data = encode(msg, self.signer)
+            if self.signer is not None:
+                self.guard.sent(data)
             self.transport.publish(key(self.run, "zone", self.zone, msg.kind), data)
             return len(data)
 
-    def drain(self, sub, step: int) -> list[Message]:
-        """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted)."""
-        return self.guard.drain(sub, step if step >= 0 else None, discard=self.cut())
+    def drain(self, sub, step: int, wanted: Callable[[Message], bool] | None = None) -> list[Message]:
+        """The admitted messages waiting on ``sub`` (those of steps before ``step`` are dropped, counted;
+        ``wanted``: see :meth:`MessageGuard.admit`)."""
+        return self.guard.drain(sub, step if step >= 0 else None, discard=self.cut(), wanted=wanted)
+
+    def crypto_s(self) -> float:
+        """Time this link spent signing and checking signatures so far (s; 0 without identities)."""
+        keyring = self.guard.keyring
+        return (self.signer.seconds if self.signer else 0.0) + (keyring.seconds if keyring else 0.0)
 
     def zones_alive(self) -> set[int]:
         """The zones whose liveliness token is up."""

@@ -46,6 +46,9 @@ class StepTraffic:
 
     compute_s: list[float] = field(default_factory=list)
     bytes_sent: int = 0
+    crypto: Callable[[], float] = lambda: 0.0
+    """the link's time spent signing and checking so far (s)"""
+    crypto_at_start: float = 0.0
     latencies_s: dict[tuple[int, int], float] = field(default_factory=dict)
     """(sender, round) -> latency of the first copy received (s)"""
 
@@ -60,6 +63,7 @@ class StepTraffic:
         lat = sorted(self.latencies_s.values())
         rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
         return {"compute_s": [round(t, 6) for t in self.compute_s], "bytes_sent": self.bytes_sent,
+                "crypto_s": self.crypto() - self.crypto_at_start,
                 "latency_s": lat[len(lat) // 2] if lat else None, "peak_rss_mb": rss_kib / 1024.0}
 
 
@@ -86,8 +90,11 @@ class ZoneAgent:
         self.stopped = False
         """the orchestrator said stop"""
         self.heard: dict[int, float] = {}
-        self.traffic = StepTraffic()
+        self.traffic = self._new_traffic()
         """the step's solve times, bytes sent and latencies seen"""
+
+    def _new_traffic(self) -> StepTraffic:
+        return StepTraffic(crypto=self.link.crypto_s, crypto_at_start=self.link.crypto_s())
 
     def _configure(self, settings: Settings) -> None:
         """Hold ``settings`` (the model is built, or rebuilt, by :meth:`_build`)."""
@@ -163,17 +170,12 @@ class ZoneAgent:
                 acted = True
             elif msg.kind == "stop":
                 self.stopped = True
-        for msg in self.link.drain(self.link.boundaries, self.step):
-            if msg.kind != "boundary" or msg.step != self.step:
-                continue
+        for msg in self.link.drain(self.link.boundaries, self.step, self._new_boundary):
             if not self._valid_boundary(msg):
                 self.guard.refuse("content")
                 continue
             self.heard[msg.sender] = now
             self.traffic.heard(msg, time.time())
-            if msg.round < self.round:
-                self.guard.late()
-                continue
             self.inbox.setdefault((msg.step, msg.round), {})[msg.sender] = msg
         if self.state in (Mode.SOLVE, Mode.WAIT) and self.clock() > self.st.deadline:
             self.rounds.late()
@@ -194,6 +196,16 @@ class ZoneAgent:
                 self._end_round(got)
                 acted = True
         return acted
+
+    def _new_boundary(self, msg: Message) -> bool:
+        """A boundary message of this step's current or a later round that the inbox does not hold (a
+        repeat is dropped before its signature is checked; one of an earlier round is counted late)."""
+        if msg.kind != "boundary" or msg.step != self.step:
+            return False
+        if msg.round < self.round:
+            self.guard.late()
+            return False
+        return msg.sender not in self.inbox.get((msg.step, msg.round), {})
 
     def _alive(self) -> set[int]:
         """The zones whose liveliness token is up."""
@@ -233,7 +245,7 @@ class ZoneAgent:
             self.heard[z] = max(self.heard.get(z, now), now)
         self.step = msg.step
         self.rounds = None
-        self.traffic = StepTraffic()
+        self.traffic = self._new_traffic()
         t0 = self.clock()
         out = tuple(sorted(int(b) for b in p.out_branches))
         if out != self.outages:

@@ -117,6 +117,8 @@ class DecisionBody:
     """peak resident memory of the zone's process so far (MiB)"""
     rejected: int | None = None
     """messages the zone's guard rejected so far (schema, signature, run, sender, key, replay)"""
+    crypto_s: float | None = None
+    """CPU time the zone spent signing its records and checking others' in the step (s)"""
 
 
 @dataclass(frozen=True)
@@ -215,25 +217,47 @@ def _numbers(xs: Any) -> bool:
     return set(map(type, xs)) <= _NUMBER_TYPES and all(map(math.isfinite, xs))
 
 
-def decode(data: bytes, keyring=None) -> Message:
-    """Check the seal, decode and validate; raise :class:`DecodeError` (counted) on anything malformed.
-    With a :class:`~voltzone.bus.pki.Keyring` the record must carry its sender's signature."""
+@dataclass(frozen=True)
+class Opened:
+    """A decoded, validated record and what its signature covers (not checked yet)."""
+
+    msg: Message
+    body: bytes
+    signature: bytes
+
+    def verify(self, keyring) -> bool:
+        """Signed by its sender (:class:`~voltzone.bus.pki.Keyring`); counted in :data:`REJECTED` if not."""
+        ok = keyring.verify(self.msg.sender, self.body, self.signature)
+        if not ok:
+            REJECTED["signature"] += 1
+        return ok
+
+
+def open_record(data: bytes, signed: bool = False) -> Opened:
+    """Check the seal, decode and validate; raise :class:`DecodeError` (counted) on anything malformed,
+    :class:`SignatureError` where a ``signed`` record has no signature.  The signature itself is
+    checked by :meth:`Opened.verify`, so that a receiver checks only the records it will use."""
     if len(data) < 5 or zlib.crc32(data[:-4]).to_bytes(4, "big") != data[-4:]:
         raise _reject("checksum")
     body, signature = data[:-4], b""
-    if keyring is not None:
+    if signed:
         body, signature = body[:-SIGNATURE_BYTES], body[-SIGNATURE_BYTES:]
     try:
-        msg = _decode_body(body)
+        return Opened(_decode_body(body), body, signature)
     except DecodeError:
-        if keyring is not None and _is_record(data[:-4]):  # a well-formed record without a signature
+        if signed and _is_record(data[:-4]):  # a well-formed record without a signature
             REJECTED["signature"] += 1
             raise SignatureError("unsigned") from None
         raise
-    if keyring is not None and not keyring.verify(msg.sender, body, signature):
-        REJECTED["signature"] += 1
+
+
+def decode(data: bytes, keyring=None) -> Message:
+    """:func:`open_record`; with a :class:`~voltzone.bus.pki.Keyring` the record must carry its
+    sender's signature (:class:`SignatureError`)."""
+    opened = open_record(data, keyring is not None)
+    if keyring is not None and not opened.verify(keyring):
         raise SignatureError("signature")
-    return msg
+    return opened.msg
 
 
 def _is_record(body: bytes) -> bool:

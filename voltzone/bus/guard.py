@@ -17,14 +17,19 @@ A message is dropped, and its reason counted, when it
 * is about an earlier step (``stale``; heartbeats excepted).  Stale messages are ordinary in an
   asynchronous system (a repeated decision that crossed the next step), so they are counted
   apart from the rejections.
+
+The signature is checked last, and only for a record the receiver will use: one its ``wanted``
+test declines (a repeat of a round message it holds) is dropped uncounted before, and the bytes
+a process signed itself need no check when they come back.
 """
 
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Callable
 
-from voltzone.bus.codec import DecodeError, Message, SignatureError, decode
+from voltzone.bus.codec import DecodeError, Message, SignatureError, open_record
 from voltzone.bus.transport import key
 
 ORCHESTRATOR = -1
@@ -49,41 +54,61 @@ class MessageGuard:
         self.run = run
         self.zones = set(zones)
         self.keyring = keyring
+        self._sent: deque[bytes] = deque(maxlen=8)
         self.last_seq: dict[tuple[int, str], int] = {}
         self.rejected: Counter[str] = Counter()
         self.stale = 0
 
-    def admit(self, data: bytes, current_step: int | None = None, on_key: str | None = None) -> Message | None:
-        """The decoded message, or None (counted) if it must be dropped; ``on_key``: the key it came on."""
+    def admit(self, data: bytes, current_step: int | None = None, on_key: str | None = None,
+              wanted: Callable[[Message], bool] | None = None) -> Message | None:
+        """The decoded message, or None (counted) if it must be dropped; ``on_key``: the key it came on.
+        ``wanted``: a receiver's test of a well-formed, current message (e.g. not a repeat of one it
+        holds); one it does not want is dropped uncounted before its signature is checked."""
         try:
-            msg = decode(data, self.keyring)
+            opened = open_record(data, self.keyring is not None)
         except SignatureError:
             self.rejected["signature"] += 1
             return None
         except DecodeError:
             self.rejected["schema"] += 1
             return None
-        if msg.run != self.run:
-            self.rejected["run"] += 1
+        msg = opened.msg
+        reason = self._header_fault(msg, on_key)
+        if reason:
+            self.rejected[reason] += 1
             return None
-        if (msg.kind in _FROM_ORCHESTRATOR) != (msg.sender == ORCHESTRATOR) or (
-                msg.sender != ORCHESTRATOR and msg.sender not in self.zones):
-            self.rejected["sender"] += 1
+        if current_step is not None and msg.kind not in ("stop", "heartbeat") and msg.step < current_step:
+            self.stale += 1
             return None
-        if on_key is not None and on_key != key_of(msg):
-            self.rejected["key"] += 1
+        if wanted is not None and not wanted(msg):
+            return None
+        if self.keyring is not None and data not in self._sent and not opened.verify(self.keyring):
+            self.rejected["signature"] += 1
             return None
         stream = (msg.sender, msg.kind)  # one key per kind: ordered within it, not across keys
         if msg.seq <= self.last_seq.get(stream, -1):
             self.rejected["replay"] += 1
             return None
         self.last_seq[stream] = msg.seq
-        if current_step is not None and msg.kind not in ("stop", "heartbeat") and msg.step < current_step:
-            self.stale += 1
-            return None
         return msg
 
-    def drain(self, sub, current_step: int | None = None, discard: bool = False) -> list[Message]:
+    def _header_fault(self, msg: Message, on_key: str | None) -> str:
+        """Why the header refuses ``msg`` ('' if it does not): run, sender, key."""
+        if msg.run != self.run:
+            return "run"
+        if (msg.kind in _FROM_ORCHESTRATOR) != (msg.sender == ORCHESTRATOR) or (
+                msg.sender != ORCHESTRATOR and msg.sender not in self.zones):
+            return "sender"
+        if on_key is not None and on_key != key_of(msg):
+            return "key"
+        return ""
+
+    def sent(self, data: bytes) -> None:
+        """Bytes this process signed and published: when they come back they need no check."""
+        self._sent.append(data)
+
+    def drain(self, sub, current_step: int | None = None, discard: bool = False,
+              wanted: Callable[[Message], bool] | None = None) -> list[Message]:
         """Every message waiting on the subscription ``sub`` that :meth:`admit` lets through (with
         ``discard``, as under a network cut, all are taken off and lost)."""
         out = []
@@ -91,7 +116,7 @@ class MessageGuard:
             on_key, data = sub.queue.get_nowait()
             if discard:
                 continue
-            msg = self.admit(data, current_step, on_key)
+            msg = self.admit(data, current_step, on_key, wanted)
             if msg is not None:
                 out.append(msg)
         return out

@@ -21,6 +21,7 @@ import datetime as dt
 import ipaddress
 import os
 import re
+import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -190,32 +191,58 @@ def _verified(path: Path, ca) -> object:
     return cert
 
 
+def _raw_public(key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+
 class Signer:
-    """Signs a record's bytes with an identity's private key."""
+    """Signs a record's bytes with an identity's private key (libsodium through PyNaCl: the X.509
+    side is the cryptography package's, the per-record signatures are libsodium's, twice as fast
+    to check)."""
 
     def __init__(self, name: str, key) -> None:
-        self.name, self.sender, self._key = name, sender_of(name), key
+        from cryptography.hazmat.primitives import serialization
+        from nacl.signing import SigningKey
+
+        seed = key.private_bytes(serialization.Encoding.Raw, serialization.PrivateFormat.Raw,
+                                 serialization.NoEncryption())
+        self.name, self.sender, self._key = name, sender_of(name), SigningKey(seed)
+        self.seconds = 0.0
+        """CPU time spent signing so far (s, of the threads that signed)"""
 
     def sign(self, data: bytes) -> bytes:
-        return self._key.sign(data)
+        t = time.thread_time()
+        signature = self._key.sign(data).signature
+        self.seconds += time.thread_time() - t
+        return signature
 
 
 class Keyring:
     """Each sender's public key, from the certificates the CA issued: verifies a record's signature."""
 
     def __init__(self, keys: dict[int, object]) -> None:
-        self.keys = keys
+        """``keys``: sender -> Ed25519 public key (the cryptography package's)."""
+        from nacl.signing import VerifyKey
+
+        self.keys = {s: VerifyKey(_raw_public(k)) for s, k in keys.items()}
+        self.seconds = 0.0
+        """CPU time spent checking signatures so far (s)"""
 
     def verify(self, sender: int, data: bytes, signature: bytes) -> bool:
-        from cryptography.exceptions import InvalidSignature
+        from nacl.exceptions import BadSignatureError
 
         key = self.keys.get(sender)
         if key is None:
             return False
+        t = time.thread_time()
         try:
-            key.verify(signature, data)
-        except InvalidSignature:
+            key.verify(data, signature)
+        except (BadSignatureError, ValueError, TypeError):
             return False
+        finally:
+            self.seconds += time.thread_time() - t
         return True
 
 

@@ -61,9 +61,16 @@ def step_traffic(decisions: list[DecisionBody]) -> dict:
     latency = max((d.latency_s for d in reports if d.latency_s is not None), default=0.0)
     slowest = [max(r) for r in itertools.zip_longest(*(d.compute_s for d in reports), fillvalue=0.0)]
     sent = sum(d.bytes_sent or 0 for d in reports)
+    crypto = [d.crypto_s for d in reports if d.crypto_s is not None]
     return {"bytes_sent": sent, "bytes_per_round": sent / max(rounds, 1), "latency_s": latency,
             "critical_path_s": sum(slowest) + latency * len(slowest),
-            "agent_peak_rss_mb": max(d.peak_rss_mb or 0.0 for d in reports)}
+            "agent_peak_rss_mb": max(d.peak_rss_mb or 0.0 for d in reports),
+            **({"zones_crypto_s": sum(crypto), "zone_crypto_max_s": max(crypto)} if crypto else {})}
+
+
+LIVENESS_REFRESH_S = 0.1
+"""a zone's boundary messages are news that it is alive at most this often (s): the orchestrator
+takes in (and checks the signature of) one per zone in that time, and counts the rest"""
 
 
 class DecentralizedController:
@@ -151,8 +158,14 @@ class DecentralizedController:
             return True
         return now - self.last_seen.get(zone, now) > self.failsafe.heartbeat_timeout_s
 
+    def crypto_s(self) -> float:
+        """Time this orchestrator spent signing and checking signatures so far (s)."""
+        keyring = self.guard.keyring
+        return (self.signer.seconds if self.signer else 0.0) + (keyring.seconds if keyring else 0.0)
+
     def decide(self, inp: StepInput) -> Decision:
         t0 = time.perf_counter()
+        crypto0 = self.crypto_s()
         measured = self._measure(inp)
         vm, va = measured if measured is not None else (np.ones(self.net.n_bus), np.zeros(self.net.n_bus))
         ids = self.net.bus_ids
@@ -174,14 +187,18 @@ class DecentralizedController:
         for z in zones:  # a step starts with a fresh heartbeat allowance
             self.last_seen[z] = max(self.last_seen.get(z, start), start)
 
-        def take(sub) -> list[Message]:
-            return [m for m in self.guard.drain(sub, inp.step) if m.step == inp.step]
+        def take(sub, wanted=None) -> list[Message]:
+            return [m for m in self.guard.drain(sub, inp.step, wanted=wanted) if m.step == inp.step]
+
+        def boundary(m: Message) -> bool:
+            """Counted; taken in (its signature checked) only as fresh news that the zone is alive."""
+            nonlocal boundary_msgs
+            boundary_msgs += m.kind == "boundary" and m.step == inp.step
+            return time.monotonic() - self.last_seen.get(m.sender, -math.inf) >= LIVENESS_REFRESH_S
 
         def collect() -> bool:
-            nonlocal boundary_msgs
             now = time.monotonic()
-            for m in take(self.sub_hb) + take(self.sub_bnd):
-                boundary_msgs += m.kind == "boundary"
+            for m in take(self.sub_hb) + take(self.sub_bnd, boundary):
                 self.last_seen[m.sender] = now
             for m in take(self.sub_dec):
                 self.last_seen[m.sender] = now
@@ -205,6 +222,8 @@ class DecentralizedController:
                 self.transport.wait(0.005)
         decision = self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0,
                                   vm if measured is not None else None)
+        if self.signer is not None:
+            decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
         if self.last_resort is not None and decision.extra["unconverged"]:
             decision = self._decided_centrally(inp, decision)
         return decision
