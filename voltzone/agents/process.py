@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -46,6 +47,9 @@ class Deployment:
     connect to them"""
     pki: str | None = None
     """a PKI folder (``voltzone pki``): mutual TLS on every link, every record signed and checked"""
+    launch_prefix: str = ""
+    """a command that each launched agent's command line follows, ``{zone}`` its zone id, e.g.
+    ``ip netns exec site{zone}`` (a command that ends in exec, so the agent keeps the process id)"""
 
     def resolve(self) -> tuple[str, tuple[str, ...]]:
         """The run id and the endpoints the agents connect to, chosen where not given; bad endpoints
@@ -55,6 +59,7 @@ class Deployment:
         if self.wait_s <= 0:
             raise InputError("--wait", "wait", self.wait_s, "must be positive (s)")
         self.credentials()
+        prefix_argv(self.launch_prefix, 0)
         scheme = "tls" if self.pki else "tcp"
         listen = self.listen or (() if self.connect else (f"{scheme}/127.0.0.1:{free_loopback_port()}",))
         self._session(listen).check()
@@ -87,6 +92,17 @@ class Deployment:
 
 
 RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def prefix_argv(template: str, zone: int) -> list[str]:
+    """The launch prefix of ``zone``'s agent (:attr:`Deployment.launch_prefix`) as argv."""
+    if not template:
+        return []
+    try:
+        return shlex.split(template.format(zone=zone))
+    except (KeyError, IndexError, ValueError) as exc:
+        raise InputError("--launch-prefix", "launch_prefix", template,
+                         f"a command with {{zone}} for the zone id ({exc})") from None
 
 
 @dataclass(frozen=True)
@@ -125,6 +141,8 @@ class AgentConfig:
     """a PKI folder (``voltzone pki``): mutual TLS, records signed with the identity's key"""
     identity: str | None = None
     """the agent's identity in ``pki`` (default ``zone<zone>``)"""
+    launch_prefix: str = ""
+    """:attr:`Deployment.launch_prefix` (for :func:`launch`)"""
 
     def credentials(self) -> Credentials | None:
         return Credentials.load(self.pki, self.identity or f"zone{self.zone}") if self.pki else None
@@ -207,8 +225,8 @@ def launch(cfg: AgentConfig, zone_ids: list[int]) -> list[subprocess.Popen]:
         env.setdefault(name, "1")
     procs = []
     for z in zone_ids:
-        argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "agent", "--case", cfg.case, "--zones", cfg.zones,
-                "--zone", str(z), "--run", cfg.run]
+        argv = [*prefix_argv(cfg.launch_prefix, z), sys.executable, "-m", "voltzone.orchestrator.cli", "agent",
+                "--case", cfg.case, "--zones", cfg.zones, "--zone", str(z), "--run", cfg.run]
         if cfg.settings:
             argv += ["--settings", cfg.settings]
         else:

@@ -288,7 +288,8 @@ def _deployment(args: argparse.Namespace):
     from voltzone.agents.process import Deployment
 
     return Deployment(run=args.run, listen=tuple(args.listen or ()), external=args.agents == "external",
-                      wait_s=args.wait, connect=tuple(args.connect or ()), pki=args.pki)
+                      wait_s=args.wait, connect=tuple(args.connect or ()), pki=args.pki,
+                      launch_prefix=args.launch_prefix or "")
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -533,6 +534,8 @@ def _add_deployment_options(p: argparse.ArgumentParser) -> None:
                    help="a Zenoh router to go through (voltzone router), e.g. tls/ROUTER:7447: this orchestrator "
                         "and the agents it launches connect to it (then it listens only on --listen)")
     _add_pki(p, "the orchestrator's identity is 'orchestrator', each launched agent's 'zoneN'")
+    p.add_argument("--launch-prefix", help="a command each launched agent runs under, {zone} its zone id, e.g. "
+                   "'ip netns exec site{zone}' (it must exec the agent, keeping its process id)")
     p.add_argument("--agents", default="launch", choices=["launch", "external"],
                    help="launch one agent process per zone here, or wait for agents started elsewhere "
                         "(`voltzone agents --run RUN --endpoint ...`)")

@@ -69,7 +69,8 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
             else:
                 procs = launch(AgentConfig(case=cfg.case, zones=str(zones_file), zone=-1, run=run,
                                            settings=str(settings_file), connect=endpoints, devices=cfg.devices,
-                                           no_svc=cfg.no_svc, free_q=cfg.free_q, pki=deployment.pki),
+                                           no_svc=cfg.no_svc, free_q=cfg.free_q, pki=deployment.pki,
+                                           launch_prefix=deployment.launch_prefix),
                                [z.id for z in zoning.zones])
             launched = dict(zip([z.id for z in zoning.zones], procs, strict=True)) if procs else None
             ctrl.wait_for_agents(deployment.wait_s, endpoints, launched, cfg.progress)

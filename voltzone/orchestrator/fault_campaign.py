@@ -97,9 +97,13 @@ def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[d
         argv += ["--profile", cfg.profile]
     if cfg.steps:
         argv += ["--steps", str(cfg.steps)]
-    for opt, val in (("--devices", cfg.devices), ("--weights", cfg.weights)):
+    dep = cfg.deployment
+    for opt, val in (("--devices", cfg.devices), ("--weights", cfg.weights), ("--pki", dep.pki),
+                     ("--launch-prefix", dep.launch_prefix), ("--run", dep.run)):
         if val:
             argv += [opt, val]
+    for opt, ends in (("--listen", dep.listen), ("--connect", dep.connect)):
+        argv += [x for e in ends for x in (opt, e)]
     log = Path(cfg.log)
     child = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     try:

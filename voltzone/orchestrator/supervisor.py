@@ -196,7 +196,8 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
         agents = _Agents(AgentConfig(
             case=cfg.case, zones=cfg.zones, zone=-1, run=run, settings=str(Path(cuts) / "settings.json"),
             connect=endpoints, devices=cfg.devices,
-            net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()), cut_dir=cuts, pki=cfg.deployment.pki))
+            net_faults=",".join(f"{k}={v}" for k, v in net_spec.items()), cut_dir=cuts, pki=cfg.deployment.pki,
+            launch_prefix=cfg.deployment.launch_prefix))
         ctrl = None
         try:
             if external:

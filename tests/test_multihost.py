@@ -1,0 +1,116 @@
+"""The orchestrator and each zone agent on its own host: Linux network namespaces on one bridge
+(tests/netns.py), TCP and mutual TLS over their real interfaces, links taken down and capped with
+``ip link`` and ``tc tbf``.  Every namespace, and every process in one, is removed afterwards.
+
+This kernel has no ``netem``: delay, loss, duplication and reordering between the hosts come from
+the agents' own fault wrapper (``voltzone.bus.faults``), as in the loopback campaign.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from netns import Lan, unavailable
+
+from voltzone.bus import pki
+
+WHY = unavailable()
+pytestmark = pytest.mark.skipif(WHY is not None, reason=f"network namespaces: {WHY}")
+
+HOSTS = ["orch", "z0", "z1", "z2"]
+CLI = [sys.executable, "-m", "voltzone.orchestrator.cli"]
+TIMING = ["--deadline", "30", "--heartbeat", "0.25", "--heartbeat-timeout", "2"]
+
+
+def _pki(folder: Path, lan: Lan) -> str:
+    pki.init(folder)
+    pki.issue(folder, ["orchestrator", "zone0", "zone1", "zone2"], hosts=(lan.addr["orch"],))
+    return str(folder)
+
+
+def _deployment(lan: Lan, folder: str) -> list[str]:
+    """Options of an orchestrator on host orch whose agents run on hosts z0, z1, z2."""
+    prefix = " ".join(lan.exec_prefix("z0")).replace("vzz0", "vzz{zone}")
+    return ["--listen", f"tls/{lan.addr['orch']}:7447", "--launch-prefix", prefix, "--pki", folder]
+
+
+def _faults(lan: Lan, folder: str, out: Path, specs: list[str], steps: int) -> dict:
+    argv = [*lan.exec_prefix("orch"), *CLI, "faults", "--steps", str(steps), *TIMING, "--quiet",
+            "--inject", ",".join(specs), "--out", str(out), *_deployment(lan, folder)]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=1500)
+    assert done.returncode == 0, done.stderr[-3000:]
+    print(done.stdout)
+    return json.loads((out / "faults.json").read_text())
+
+
+def _check(result: dict, specs: list[str], steps: int) -> None:
+    rows = {r["fault"]: r for r in result["rows"]}
+    assert set(rows) == {"none", *specs}
+    for row in rows.values():
+        assert row["steps_completed"] == steps, row
+        assert row["new_violations_0.1kv"] == 0, row
+
+
+def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) -> None:
+    """A killed agent and a zone's solver out of time, on 2 steps, over mutual TLS between hosts."""
+    specs = ["kill:1@2", "solver-timeout:1@2"]
+    with Lan(HOSTS) as lan:
+        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 2)
+    _check(result, specs, 2)
+    kill = next(r for r in result["rows"] if r["fault"] == "kill:1@2")
+    assert kill["fallbacks_used"] >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3000)
+def test_every_fault_spec_passes_with_every_process_on_its_own_host(tmp_path) -> None:
+    from test_failsafe import KNOWN_SHORT, SPECS
+
+    specs = [s for s in SPECS if s not in KNOWN_SHORT]
+    with Lan(HOSTS) as lan:
+        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 3)
+    _check(result, specs, 3)
+
+
+def _wait_steps(log: Path, n: int, proc: subprocess.Popen, timeout_s: float = 300) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if log.exists() and log.read_bytes().count(b"\n") >= n + 1:  # the header, then a line a step
+            return
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        time.sleep(0.05)
+    raise AssertionError(f"{n} steps not logged in {timeout_s} s")
+
+
+def test_a_link_taken_down_is_a_partition_and_a_capped_link_still_carries_the_run(tmp_path) -> None:
+    """Zone 2's interface goes down after step 1 and up after step 3: it is taken over meanwhile
+    and rejoins; zone 0's link is capped at 2 Mbit/s all along."""
+    log = tmp_path / "d.jsonl"
+    with Lan(HOSTS) as lan:
+        lan.cap("z0", "2mbit")
+        argv = [*lan.exec_prefix("orch"), *CLI, "supervise", "--steps", "6", *TIMING, "--quiet", "--log", str(log),
+                *_deployment(lan, _pki(tmp_path / "pki", lan))]
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            _wait_steps(log, 1, proc)
+            lan.link("z2", up=False)
+            _wait_steps(log, 3, proc)
+            lan.link("z2", up=True)
+            assert proc.wait(timeout=600) == 0, proc.stderr.read()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        qdisc = lan.run("z0", "tc", "qdisc", "show", "dev", "eth0").stdout
+    assert "tbf" in qdisc
+    records = [json.loads(line)["record"] for line in log.read_text().splitlines()[1:]]
+    assert len(records) == 6
+    fallbacks = [r["extra"]["fallback_zones"] for r in records]
+    assert fallbacks[0] == [] and any(2 in f for f in fallbacks[1:3]), fallbacks
+    assert fallbacks[-1] == [], fallbacks  # rejoined once its link was up
+    assert all(r["max_violation_kv"] < 0.1 for r in records)
