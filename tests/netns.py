@@ -70,8 +70,8 @@ class Lan:
         """Run a command on ``host``: ``ip netns exec`` execs it (the process id stays the command's)."""
         return ["ip", "netns", "exec", self.ns[host]]
 
-    def run(self, host: str, *argv: str) -> subprocess.CompletedProcess:
-        return subprocess.run([*self.exec_prefix(host), *argv], capture_output=True, text=True, timeout=30)
+    def run(self, host: str, *argv: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
+        return subprocess.run([*self.exec_prefix(host), *argv], capture_output=True, text=True, timeout=timeout_s)
 
     def link(self, host: str, up: bool) -> None:
         """Take ``host``'s interface down (a partition) or up again."""

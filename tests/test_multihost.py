@@ -48,12 +48,15 @@ def _faults(lan: Lan, folder: str, out: Path, specs: list[str], steps: int) -> d
     return json.loads((out / "faults.json").read_text())
 
 
-def _check(result: dict, specs: list[str], steps: int) -> None:
+def _check(result: dict, specs: list[str], steps: int, short: dict | None = None) -> None:
     rows = {r["fault"]: r for r in result["rows"]}
-    assert set(rows) == {"none", *specs}
-    for row in rows.values():
+    assert set(rows) == {"none", *specs, *(short or {})}
+    for spec, row in rows.items():
         assert row["steps_completed"] == steps, row
-        assert row["new_violations_0.1kv"] == 0, row
+        if spec in (short or {}):
+            assert row["new_violations_0.1kv"] > 0, f"fixed? {short[spec]}"
+        else:
+            assert row["new_violations_0.1kv"] == 0, row
 
 
 def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) -> None:
@@ -69,12 +72,13 @@ def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) ->
 @pytest.mark.slow
 @pytest.mark.timeout(3000)
 def test_every_fault_spec_passes_with_every_process_on_its_own_host(tmp_path) -> None:
+    """The loopback campaign's every SPEC on 3 steps; a known shortfall (tests/test_failsafe.py's
+    KNOWN_SHORT, an open defect of the exchange) must hold here as it does on loopback."""
     from test_failsafe import KNOWN_SHORT, SPECS
 
-    specs = [s for s in SPECS if s not in KNOWN_SHORT]
     with Lan(HOSTS) as lan:
-        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 3)
-    _check(result, specs, 3)
+        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", SPECS, 3)
+    _check(result, [s for s in SPECS if s not in KNOWN_SHORT], 3, KNOWN_SHORT)
 
 
 def _wait_steps(log: Path, n: int, proc: subprocess.Popen, timeout_s: float = 300) -> None:
@@ -114,3 +118,30 @@ def test_a_link_taken_down_is_a_partition_and_a_capped_link_still_carries_the_ru
     assert fallbacks[0] == [] and any(2 in f for f in fallbacks[1:3]), fallbacks
     assert fallbacks[-1] == [], fallbacks  # rejoined once its link was up
     assert all(r["max_violation_kv"] < 0.1 for r in records)
+
+
+def test_a_study_runs_on_dask_workers_on_other_hosts(tmp_path) -> None:
+    """Client, scheduler and two workers each on its own host; the case files come back to the
+    client (the workers write nothing)."""
+    out = tmp_path / "s"
+    with Lan(["client", "sched", "w0", "w1"]) as lan:
+        address = f"tcp://{lan.addr['sched']}:8786"
+        procs = [subprocess.Popen([*lan.exec_prefix("sched"), sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                   "--host", lan.addr["sched"], "--port", "8786", "--dashboard-address", ":0"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+        try:
+            procs += [subprocess.Popen([*lan.exec_prefix(w), sys.executable, "-m", "distributed.cli.dask_worker",
+                                        address, "--nthreads", "1", "--no-nanny", "--host", lan.addr[w]],
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for w in ("w0", "w1")]
+            done = lan.run("client", *CLI, "study", "--cases", "2", "--steps", "2", "--models", "rule,relax-round",
+                           "--scheduler", address, "--quiet", "--out", str(out))
+            assert done.returncode == 0, done.stderr[-3000:]
+        finally:
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                p.wait(timeout=30)
+    files = sorted((out / "cases").glob("*/case-*.json"))
+    assert len(files) == 4
+    pids = {json.loads(f.read_text())["ran_on"]["pid"] for f in files}
+    assert pids <= {p.pid for p in procs[1:]}

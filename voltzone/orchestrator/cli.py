@@ -439,7 +439,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         models = S.parse_models(args.models)
         cfg = S.StudyConfig(case=args.case, cases=args.cases, steps=args.steps, seed=args.seed, models=models,
                             zones=args.zones, jobs=args.jobs, out=args.out, time_limit_s=args.time_limit,
-                            first_step_time_limit_s=args.first_time_limit, progress=not args.quiet)
+                            first_step_time_limit_s=args.first_time_limit, progress=not args.quiet,
+                            scheduler=args.scheduler)
         S.check(cfg)
         done = S.run_study(cfg)
         print(f"ran {done['ran']} cases ({done['failed']} failed) in {done['seconds']:.1f} s on {done['jobs']} "
@@ -734,6 +735,8 @@ def _study_parser(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated, or 'all' ({', '.join(MODELS)})")
     p.add_argument("--zones", type=_positive(int, "--zones"), default=3, help="zones of the decentralized models")
     p.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    p.add_argument("--scheduler", help="run the cases on a Dask distributed cluster, e.g. tcp://HOST:8786 "
+                   "(its workers need voltzone installed, not this machine's files); default: local processes")
     p.add_argument("--out", default="out/study", help="study folder (a second run resumes it; a folder that holds "
                    "anything else is refused)")
     p.add_argument("--time-limit", type=_positive(float, "--time-limit"), help="solver time limit per step, s")

@@ -6,19 +6,25 @@ Layout of the study folder::
     DIR/cases/<model>/case-0007.json one finished case: its step records, or its error
     DIR/report.md, kpis.json, *.png  written by :mod:`voltzone.orchestrator.report`
 
-Cases run in worker processes (spawned, one model and case at a time).  A case file is written
-atomically by the worker that ran it, so an interrupted study resumes with the missing cases only
-and a case is never lost half-written or counted twice.
+Cases run in worker processes (spawned, one model and case at a time), or on the workers of a
+Dask distributed cluster (``--scheduler``).  Each result comes back to this process, which writes
+its case file atomically, once: an interrupted study resumes with the missing cases only, a case
+is never lost half-written or counted twice, and the workers need no shared filesystem (a case
+given as a file travels with each task).  Dask re-runs the cases of a worker lost mid-study.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
+import tempfile
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import active_children, get_context
 from pathlib import Path
@@ -79,6 +85,9 @@ class StudyConfig:
     time_limit_s: float | None = None
     first_step_time_limit_s: float | None = None
     progress: bool = True
+    scheduler: str | None = None
+    """a Dask distributed scheduler (``tcp://HOST:PORT``) whose workers run the cases; None: a local
+    process pool of ``jobs`` workers"""
 
     def identity(self) -> dict:
         """What must match for a study folder to be resumed."""
@@ -120,31 +129,49 @@ def case_path(out: Path, model: str, index: int) -> Path:
     return out / "cases" / model / f"case-{index:04d}.json"
 
 
-def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
-    """Run one model on one scenario and write its case file; returns a short status."""
+def solve_case(cfg: StudyConfig, model: str, index: int, case_file: tuple[str, str] | None = None) -> dict:
+    """Run one model on one scenario; the case file's content (its step records, or its error).
+    ``case_file`` (name, text): the grid file itself, for a worker that cannot read the client's."""
     from voltzone.orchestrator.compare import run_method, zoning_of
 
     t0 = time.perf_counter()
     result: dict = {"model": model, "case": index, "seed": cfg.seed, "steps": cfg.steps}
-    try:
-        prep, rules = prepare_model(cfg, model)
-        mw = scenario(rules, cfg.steps, cfg.seed, index)
-        prep = replace(prep, injections=[prep.case.injections_of(row) for row in mw])
-        spec = MODELS[model]
-        run = RunConfig(case=cfg.case, profile=None, devices=spec.devices, no_svc=spec.no_svc, progress=False)
-        zoning = zoning_of(prep, cfg.zones) if spec.method in COORDINATIONS else None
-        records = run_method(spec.method, prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS)
-        result["records"] = [r.to_json() for r in records]
-        result["scenario_mw"] = [[None if v != v else float(v) for v in row] for row in mw]
-    except VoltzoneError as exc:
-        result["error"] = str(exc)
-    except Exception as exc:  # a case that fails must not stop the study; keep the trace for the record
-        result["error"] = f"{type(exc).__name__}: {exc}"
-        result["trace"] = traceback.format_exc(limit=6)
+    with tempfile.TemporaryDirectory(prefix="voltzone-case-") as tmp:
+        if case_file is not None:
+            path = Path(tmp) / case_file[0]
+            path.write_text(case_file[1], encoding="utf-8")
+            cfg = replace(cfg, case=str(path))
+        try:
+            prep, rules = prepare_model(cfg, model)
+            mw = scenario(rules, cfg.steps, cfg.seed, index)
+            prep = replace(prep, injections=[prep.case.injections_of(row) for row in mw])
+            spec = MODELS[model]
+            run = RunConfig(case=cfg.case, profile=None, devices=spec.devices, no_svc=spec.no_svc, progress=False)
+            zoning = zoning_of(prep, cfg.zones) if spec.method in COORDINATIONS else None
+            records = run_method(spec.method, prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS)
+            result["records"] = [r.to_json() for r in records]
+            result["scenario_mw"] = [[None if v != v else float(v) for v in row] for row in mw]
+        except VoltzoneError as exc:
+            result["error"] = str(exc)
+        except Exception as exc:  # a case that fails must not stop the study; keep the trace for the record
+            result["error"] = f"{type(exc).__name__}: {exc}"
+            result["trace"] = traceback.format_exc(limit=6)
     result["seconds"] = time.perf_counter() - t0
-    with atomic_file(case_path(Path(cfg.out), model, index)) as fh:
+    result["ran_on"] = {"host": socket.gethostname(), "pid": os.getpid()}
+    return result
+
+
+def write_case(out: str | Path, result: dict) -> dict:
+    """Write a case file atomically (by the client, wherever the case ran); its short status."""
+    with atomic_file(case_path(Path(out), result["model"], result["case"])) as fh:
         json.dump(result, fh)
-    return {"model": model, "case": index, "error": result.get("error"), "seconds": result["seconds"]}
+    return {"model": result["model"], "case": result["case"], "error": result.get("error"),
+            "seconds": result["seconds"]}
+
+
+def run_case(cfg: StudyConfig, model: str, index: int) -> dict:
+    """Run one model on one scenario here and write its case file; its short status."""
+    return write_case(cfg.out, solve_case(cfg, model, index))
 
 
 def _worker_init() -> None:
@@ -219,36 +246,72 @@ def run_study(cfg: StudyConfig) -> dict:
     check(cfg)
     for m in dict.fromkeys(cfg.models):  # fail fast on bad input, before any worker starts
         prepare_model(cfg, m)
-    open_study(cfg)
-    todo = pending(cfg)
-    jobs = cfg.jobs or os.cpu_count() or 1
-    bar = StudyProgress(len(todo), cfg.progress)
     t0 = time.perf_counter()
-    failed = 0
-    if todo:
-        if jobs == 1:
-            for m, i in todo:
-                last = run_case(cfg, m, i)
-                failed += last["error"] is not None
-                bar.update(last)
-        else:
-            pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init)
-            try:
-                futures = {pool.submit(run_case, cfg, m, i) for m, i in todo}
-                while futures:
-                    done, futures = wait(futures, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        last = f.result()
-                        failed += last["error"] is not None
-                        bar.update(last)
-            except BaseException:  # Ctrl-C: cases under way are dropped unwritten, resume re-runs them
-                pool.shutdown(wait=False, cancel_futures=True)
-                for child in active_children():
-                    child.terminate()
-                raise
-            pool.shutdown()
+    failed, jobs = 0, cfg.jobs or os.cpu_count() or 1
+    if cfg.scheduler is None and jobs == 1:
+        open_study(cfg)
+        todo = pending(cfg)
+        bar = StudyProgress(len(todo), cfg.progress)
+        for m, i in todo:
+            last = run_case(cfg, m, i)
+            failed += last["error"] is not None
+            bar.update(last)
+    else:
+        with _executor(cfg, jobs) as (pool, jobs):  # a scheduler is reached before the folder is written
+            open_study(cfg)
+            todo = pending(cfg)
+            failed = _run_pool(cfg, todo, pool) if todo else 0
     return {"ran": len(todo), "failed": failed, "seconds": time.perf_counter() - t0, "jobs": jobs,
             "config": asdict(cfg)}
+
+
+@contextmanager
+def _executor(cfg: StudyConfig, jobs: int) -> Iterator[tuple[Executor, int]]:
+    """The local process pool, or (``cfg.scheduler``) a Dask cluster's executor; and its workers."""
+    if cfg.scheduler is None:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init)
+        try:
+            yield pool, jobs
+        except BaseException:  # Ctrl-C: cases under way are dropped unwritten, resume re-runs them
+            pool.shutdown(wait=False, cancel_futures=True)
+            for child in active_children():
+                child.terminate()
+            raise
+        pool.shutdown()
+        return
+    from voltzone.orchestrator.cluster import dask_executor
+
+    with dask_executor(cfg.scheduler) as (pool, workers):
+        yield pool, workers
+
+
+def _run_pool(cfg: StudyConfig, todo: list[tuple[str, int]], pool: Executor) -> int:
+    """Submit every case, write each result as it comes back (once: a case re-run after a lost
+    worker is not counted twice); the failed cases."""
+    case_file = _case_file(cfg) if cfg.scheduler else None
+    bar = StudyProgress(len(todo), cfg.progress)
+    futures = {pool.submit(solve_case, cfg, m, i, case_file): (m, i) for m, i in todo}
+    written: set[tuple[str, int]] = set()
+    failed = 0
+    pending_ = set(futures)
+    while pending_:
+        done, pending_ = wait(pending_, return_when=FIRST_COMPLETED)
+        for f in done:
+            if futures[f] in written:
+                continue
+            written.add(futures[f])
+            last = write_case(cfg.out, f.result())
+            failed += last["error"] is not None
+            bar.update(last)
+    return failed
+
+
+def _case_file(cfg: StudyConfig) -> tuple[str, str] | None:
+    """A case given as a file travels with each task (the workers need not share the client's files)."""
+    path = Path(cfg.case)
+    if not path.is_file():
+        return None
+    return path.name, path.read_text(encoding="utf-8")
 
 
 def load_results(out: str | Path, models: tuple[str, ...] | None = None,
@@ -276,4 +339,4 @@ def load_results(out: str | Path, models: tuple[str, ...] | None = None,
 
 
 __all__ = ["parse_models", "stored_config", "StudyConfig", "ModelSpec", "MODELS", "run_study", "run_case",
-           "load_results", "pending"]
+           "solve_case", "write_case", "load_results", "pending"]
