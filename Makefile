@@ -34,6 +34,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/zones.py
 	$(BIN)/python bench/decentralized.py
 	$(BIN)/python bench/decentralized.py --case case118 --start 12
+	$(BIN)/python bench/signing.py
+	$(BIN)/python bench/study_dask.py
 	$(BIN)/python -m pip install --quiet -e '.[test,pegase]'  # case1354pegase comes from pandapower
 	$(BIN)/python bench/scale.py
 	$(BIN)/python bench/record.py  # docs/results.md from the records in bench/results

@@ -1,6 +1,6 @@
 """The cost of signed records: per message, and per warm step of south_norway16 over Zenoh.
 
-Run: .venv/bin/python bench/signing.py [--steps 6] [--pairs 2]
+Run: .venv/bin/python bench/signing.py [--steps 6] [--pairs 3]
 
 1. Encoding and decoding a zone's boundary message of a Newton round, unsigned and signed (median
    of 2000), the signature's share of it.
@@ -72,7 +72,7 @@ def _day(folder: Path | None, steps: int) -> tuple[list[float], list[dict]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=6)
-    ap.add_argument("--pairs", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=3)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)

@@ -253,3 +253,36 @@ def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_atte
         last = attacked[-1].extra
         assert set(last["rejected_by"]) == reasons, (endpoint, last["rejected_by"])
         assert all(n > 0 for n in last["zones_rejected"].values()), last["zones_rejected"]
+
+
+def test_bad_deployment_configuration_is_one_line_naming_file_and_field(pki_dir, tmp_path, capsys) -> None:
+    """Nothing starts: each is refused before any agent or session."""
+    from voltzone.orchestrator.cli import main
+
+    partial = tmp_path / "partial"
+    shutil.copytree(pki_dir, partial)
+    (partial / "zone2.pem").unlink()
+    other = tmp_path / "other"
+    pki.init(other)
+    pki.issue(other, ["zone1"])
+    wrong_ca = tmp_path / "wrong"
+    shutil.copytree(pki_dir, wrong_ca)
+    shutil.copy(other / "zone1.pem", wrong_ca / "zone1.pem")
+    compare = ["compare", "--steps", "1", "--methods", "exchange", "--transport", "zenoh"]
+    agent = ["agent", "--zone", "1", "--run", "r1", "--connect", "tls/127.0.0.1:7447"]
+    cases = [
+        ([*compare, "--pki", str(partial)], "zone2.pem: certificate='zone2.pem': missing"),
+        ([*compare, "--pki", str(tmp_path / "none")], "--pki: pki="),
+        ([*compare, "--pki", str(pki_dir), "--listen", "tcp/127.0.0.1:7447"], "every endpoint is tls"),
+        ([*compare, "--listen", "127.0.0.1:7447"], "--listen: listen='127.0.0.1:7447': not a Zenoh endpoint"),
+        ([*agent, "--pki", str(wrong_ca)], "zone1.pem: issuer="),
+        ([*agent, "--pki", str(pki_dir), "--identity", "zone7"], "zone7.pem: certificate"),
+        (["router", "--listen", "tls/127.0.0.1:7447", "--pki", str(partial), "--identity", "router9"],
+         "router9.pem: certificate"),
+        (["router", "--listen", "nowhere"], "--listen: listen='nowhere'"),
+        ([*compare, "--launch-prefix", "ip netns exec site{zon}"], "--launch-prefix"),
+    ]
+    for argv, said in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and said in err[0], (argv, err)

@@ -68,9 +68,10 @@ def step_traffic(decisions: list[DecisionBody]) -> dict:
             **({"zones_crypto_s": sum(crypto), "zone_crypto_max_s": max(crypto)} if crypto else {})}
 
 
-LIVENESS_REFRESH_S = 0.1
-"""a zone's boundary messages are news that it is alive at most this often (s): the orchestrator
-takes in (and checks the signature of) one per zone in that time, and counts the rest"""
+LIVENESS_REFRESH_S = 0.25
+"""a zone's boundary messages are news that it is alive at most this often (s), as its heartbeats
+are by default: the orchestrator takes in (and checks the signature of) one per zone in that
+time, and counts the rest"""
 
 
 class DecentralizedController:
@@ -200,7 +201,7 @@ class DecentralizedController:
             now = time.monotonic()
             for m in take(self.sub_hb) + take(self.sub_bnd, boundary):
                 self.last_seen[m.sender] = now
-            for m in take(self.sub_dec):
+            for m in take(self.sub_dec, lambda m: m.sender not in got):  # repeats of a held one: unchecked
                 self.last_seen[m.sender] = now
                 if self._valid_decision(m):
                     got[m.sender] = m
