@@ -286,3 +286,37 @@ def test_bad_deployment_configuration_is_one_line_naming_file_and_field(pki_dir,
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and said in err[0], (argv, err)
+
+
+def test_two_sites_each_with_its_router_run_the_day_through_both(pki_dir) -> None:
+    """The orchestrator on site A's router, the agents on site B's, the routers linked (each
+    enforcing the access control, a router's link passing everything)."""
+    from voltzone.agents.process import AgentConfig, Deployment, launch, terminate
+    from voltzone.orchestrator.compare import controller_for, zoning_of
+    from voltzone.orchestrator.runs import RunConfig, prepare
+    from voltzone.orchestrator.simulate import simulate
+
+    a, b = (f"tls/127.0.0.1:{free_loopback_port()}" for _ in range(2))
+    stop = threading.Event()
+    routers = [threading.Thread(target=serve, args=(cfg, stop), daemon=True) for cfg in (
+        RouterConfig((a,), pki=str(pki_dir)), RouterConfig((b,), connect=(a,), pki=str(pki_dir), identity="router"))]
+    for r in routers:
+        r.start()
+    run = f"sites{free_loopback_port()}"
+    agents = launch(AgentConfig(case="south_norway16", zones="3", zone=-1, run=run, connect=(b,), pki=str(pki_dir)),
+                    [0, 1, 2])
+    try:
+        cfg = RunConfig(profile="heavy", steps=2, progress=False)
+        prep = prepare(cfg)
+        deployment = Deployment(run=run, connect=(a,), pki=str(pki_dir), external=True, wait_s=120)
+        with controller_for("exchange", prep, zoning_of(prep, 3), "zenoh", cfg, 60, deployment) as ctrl:
+            records = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, False)
+        for p in agents:  # the orchestrator's stop reached them through both routers
+            p.wait(timeout=60)
+    finally:
+        terminate(agents)
+        stop.set()
+        for r in routers:
+            r.join(10)
+    assert [r.extra["fallback_zones"] for r in records] == [[], []]
+    assert all(r.extra["rejected"] == 0 for r in records)
