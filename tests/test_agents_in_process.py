@@ -403,3 +403,23 @@ def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_res
         assert r.grid_objective == pytest.approx(c.grid_objective, rel=1e-6)
         assert "round-cap" in r.extra["last_resort"] and set(r.extra["decided_by"].values()) == {"centralized"}
     assert summarize(net, rescued)["stop_reasons"] == {"last-resort": 1}
+
+
+def test_with_a_line_out_the_last_resort_decides_on_the_tripped_grid() -> None:
+    """Line 5 (4-5, meshed) out from the first step, exchange capped at 5 rounds: the last resort is
+    rebuilt without the line and decides as the centralized controller facing the same outage."""
+    from voltzone.orchestrator.runs import centralized_on
+    from voltzone.orchestrator.supervisor import centralized_with_outages
+
+    prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
+    net = prep.case.network
+    zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
+    reference = centralized_with_outages(prep, {5: 0})
+    with decentralized(prep, zoning, max_rounds=5) as ctrl:
+        ctrl.use_last_resort(lambda n: centralized_on(prep, n))
+        ctrl.set_outages((5,))
+        assert 5 not in {b.id for b in ctrl.last_resort.net.in_service_branches}
+        rescued = simulate(ctrl.net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    for r, c in zip(rescued, reference, strict=True):
+        assert r.stop_reason == "last-resort" and {str(b): s for b, s in r.bank_steps.items()} == c["bank_steps"]
+        assert r.grid_objective == pytest.approx(c["grid_objective"], rel=1e-6)

@@ -39,24 +39,21 @@ def _deployment(lan: Lan, folder: str) -> list[str]:
     return ["--listen", f"tls/{lan.addr['orch']}:7447", "--launch-prefix", prefix, "--pki", folder]
 
 
-def _faults(lan: Lan, folder: str, out: Path, specs: list[str], steps: int) -> dict:
+def _faults(lan: Lan, folder: str, out: Path, specs: list[str], steps: int, *extra: str) -> dict:
     argv = [*lan.exec_prefix("orch"), *CLI, "faults", "--steps", str(steps), *TIMING, "--quiet",
-            "--inject", ",".join(specs), "--out", str(out), *_deployment(lan, folder)]
+            "--inject", ",".join(specs), "--out", str(out), *_deployment(lan, folder), *extra]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=1500)
     assert done.returncode == 0, done.stderr[-3000:]
     print(done.stdout)
     return json.loads((out / "faults.json").read_text())
 
 
-def _check(result: dict, specs: list[str], steps: int, short: dict | None = None) -> None:
+def _check(result: dict, specs: list[str], steps: int) -> None:
     rows = {r["fault"]: r for r in result["rows"]}
-    assert set(rows) == {"none", *specs, *(short or {})}
-    for spec, row in rows.items():
+    assert set(rows) == {"none", *specs}
+    for row in rows.values():
         assert row["steps_completed"] == steps, row
-        if spec in (short or {}):
-            assert row["new_violations_0.1kv"] > 0, f"fixed? {short[spec]}"
-        else:
-            assert row["new_violations_0.1kv"] == 0, row
+        assert row["new_violations_0.1kv"] == 0, row
 
 
 def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) -> None:
@@ -72,13 +69,14 @@ def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) ->
 @pytest.mark.slow
 @pytest.mark.timeout(3000)
 def test_every_fault_spec_passes_with_every_process_on_its_own_host(tmp_path) -> None:
-    """The loopback campaign's every SPEC on 3 steps; a known shortfall (tests/test_failsafe.py's
-    KNOWN_SHORT, an open defect of the exchange) must hold here as it does on loopback."""
-    from test_failsafe import KNOWN_SHORT, SPECS
+    """The loopback campaign's every SPEC on 3 steps, with the centralized last resort (rebuilt on
+    the tripped grid): no SPEC leaves a violation that the fault-free run (or, for a line out, the
+    centralized controller facing it) does not have."""
+    from test_failsafe import SPECS
 
     with Lan(HOSTS) as lan:
-        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", SPECS, 3)
-    _check(result, [s for s in SPECS if s not in KNOWN_SHORT], 3, KNOWN_SHORT)
+        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", SPECS, 3, "--last-resort")
+    _check(result, SPECS, 3)
 
 
 def _wait_steps(log: Path, n: int, proc: subprocess.Popen, timeout_s: float = 300) -> None:

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from voltzone.agents.settings import AgentSettings
 from voltzone.control.controllers import Controller
 from voltzone.control.formulation import DEFAULT_STABILITY_LIMIT
-from voltzone.orchestrator.compare import Comparison
+from voltzone.orchestrator.compare import Comparison, attach_last_resort
 from voltzone.orchestrator.compare import compare as _compare
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
 from voltzone.orchestrator.runs import METHODS, Prepared, RunConfig, make_controller, prepare
@@ -59,7 +59,7 @@ def decentralized(p: Problem, zoning: Zoning, method: str = "exchange",
     settings = p.settings(agent or AgentSettings(method=method))
     central = make_controller("centralized", p) if last_resort else None  # built before any agent starts
     ctrl = in_process(p.case.network, p.devices, zoning, settings)
-    ctrl.last_resort = central
+    attach_last_resort(ctrl, p, central)
     return ctrl
 
 

@@ -469,7 +469,7 @@ def _supervise_config(args: argparse.Namespace, log: str) -> object:
                            method=args.method, max_rounds=args.max_rounds, devices=args.devices,
                            weights=args.weights, deadline_s=args.deadline, heartbeat_s=args.heartbeat,
                            heartbeat_timeout_s=args.heartbeat_timeout, log=log,
-                           progress=not args.quiet, deployment=_deployment(args))
+                           progress=not args.quiet, deployment=_deployment(args), last_resort=args.last_resort)
 
 
 def cmd_supervise(args: argparse.Namespace) -> int:
@@ -521,6 +521,9 @@ def _add_supervise_options(p: argparse.ArgumentParser) -> None:
                    "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based); "
                    "voltzone faults also takes n-1[@STEP]: every single line outage that islands nothing")
     p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
+    p.add_argument("--last-resort", action="store_true",
+                   help="a step the zones stop before they agree is decided by the centralized controller "
+                        "(on the tripped grid while lines are out); the step record says so and why")
     _add_agent_settings(p, "a zone silent this long is taken over")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     _add_deployment_options(p)

@@ -18,7 +18,7 @@ from voltzone.control.controllers import Controller
 from voltzone.errors import InputError
 from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.decentralized import DecentralizedController, in_process
-from voltzone.orchestrator.runs import METHODS, Prepared, RunConfig, fill_run, make_controller, meta
+from voltzone.orchestrator.runs import METHODS, Prepared, RunConfig, centralized_on, fill_run, make_controller, meta
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.orchestrator.tables import format_table, kpi_rows
 from voltzone.outputs import atomic_dir
@@ -46,7 +46,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
     central = make_controller("centralized", prep, cfg.progress) if last_resort else None
     if transport == "inprocess":
         with in_process(net, prep.devices, zoning, settings) as ctrl:
-            ctrl.last_resort = central
+            attach_last_resort(ctrl, prep, central)
             yield ctrl
         return
     deployment = deployment or Deployment()
@@ -60,7 +60,7 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
         zt = ZenohTransport(deployment.session(endpoints))
         ctrl = DecentralizedController(net, prep.devices, zoning, zt, run, settings,
                                        credentials=deployment.credentials())
-        ctrl.last_resort = central
+        attach_last_resort(ctrl, prep, central)
         ctrl.time_limits = (prep.options.first_step_time_limit_s, prep.options.time_limit_s)
         procs = []
         try:
@@ -79,6 +79,12 @@ def controller_for(method: str, prep: Prepared, zoning: Zoning, transport: str, 
             ctrl.close()
             terminate(procs)
             zt.close()
+
+
+def attach_last_resort(ctrl, prep: Prepared, central: Controller | None) -> None:
+    """``central`` (built before any agent starts) decides the unagreed steps, rebuilt when lines trip."""
+    if central is not None:
+        ctrl.use_last_resort(lambda net: central if net is prep.case.network else centralized_on(prep, net))
 
 
 def run_method(method: str, prep: Prepared, zoning: Zoning, transport: str, cfg: RunConfig,

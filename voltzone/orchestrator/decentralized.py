@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -107,10 +108,19 @@ class DecentralizedController:
         self.last_resort: Controller | None = None
         """a centralized controller of the whole grid that decides a step the zones stopped before they
         agreed (round cap or deadline, copies apart); None: the zones' decision, safety-checked"""
+        self.last_resort_on: Callable[[Network], Controller] | None = None
+        """builds the last resort on the tripped grid when lines go out (:meth:`set_outages`); None: no
+        last resort while a line is out"""
 
     @property
     def rejected(self) -> int:
         return self.guard.total
+
+    def use_last_resort(self, make: Callable[[Network], Controller]) -> None:
+        """Decide the steps the zones do not agree on with ``make(net)``, a centralized controller of
+        the grid (rebuilt on the tripped grid when lines go out)."""
+        self.last_resort_on = make
+        self.last_resort = make(self.net)
 
     def set_outages(self, branch_ids: tuple[int, ...]) -> None:
         """Tripped branches from the next step on (the plant and every model lose them)."""
@@ -119,6 +129,8 @@ class DecentralizedController:
             net = net.without_branch(b)
         self.net, self.outages = net, tuple(sorted(branch_ids))
         self.rule = RuleController(net, self.devices)
+        if self.last_resort is not None and self.last_resort_on is not None:
+            self.last_resort = self.last_resort_on(net)
 
     def _measure(self, inp: StepInput) -> tuple[np.ndarray, np.ndarray] | None:
         try:
@@ -231,10 +243,10 @@ class DecentralizedController:
 
     def _decided_centrally(self, inp: StepInput, agreed: Decision) -> Decision:
         """The zones stopped before their copies agreed: the centralized controller decides the step; the
-        zones' decision stays where it finds nothing usable or a line is out (its model has every line)."""
+        zones' decision stays where it finds nothing usable, or a line is out and it cannot be rebuilt."""
         extra = agreed.extra
         why = f"{extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
-        if self.outages:
+        if self.outages and self.last_resort_on is None:
             extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
             return agreed
         t0 = time.perf_counter()

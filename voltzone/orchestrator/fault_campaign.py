@@ -92,7 +92,7 @@ def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[d
     argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "supervise", "--case", cfg.case, "--zones", cfg.zones,
             "--method", cfg.method, "--log", cfg.log, "--pids-file", str(pids), "--deadline", str(cfg.deadline_s),
             "--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s),
-            "--max-rounds", str(cfg.max_rounds), "--quiet"]
+            "--max-rounds", str(cfg.max_rounds), "--quiet", *(["--last-resort"] if cfg.last_resort else [])]
     if cfg.profile:
         argv += ["--profile", cfg.profile]
     if cfg.steps:

@@ -30,6 +30,7 @@ from voltzone.control.options import SolverOptions, Weights
 from voltzone.control.placement import controlled_case
 from voltzone.errors import InputError
 from voltzone.grid.cases import Case, load_case
+from voltzone.grid.network import Network
 from voltzone.orchestrator.simulate import StepRecord, simulate, summarize
 from voltzone.outputs import atomic_dir
 from voltzone.settings import Settings
@@ -133,8 +134,13 @@ def make_controller(kind: str, prep: Prepared, progress: bool = False) -> Contro
     return controller
 
 
-def _controller(kind: str, prep: Prepared) -> Controller:
-    net = prep.case.network
+def centralized_on(prep: Prepared, net: Network) -> Controller:
+    """The centralized controller of ``prep`` on another network of the same buses (lines out)."""
+    return _controller("centralized", prep, net)
+
+
+def _controller(kind: str, prep: Prepared, net: Network | None = None) -> Controller:
+    net = prep.case.network if net is None else net
     if kind == "centralized" and prep.options.centralized_path(prep.case.study_model) == "descent":
         return DescentController(net, prep.devices, prep.weights, prep.options, prep.stability_limit)
     if kind == "centralized":

@@ -29,7 +29,7 @@ from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.orchestrator.decentralized import DecentralizedController, FailSafe
 from voltzone.orchestrator.decision_log import DecisionLog
-from voltzone.orchestrator.runs import Prepared, RunConfig, prepare
+from voltzone.orchestrator.runs import Prepared, RunConfig, centralized_on, prepare
 from voltzone.orchestrator.simulate import PlantState, record_step
 from voltzone.outputs import atomic_file
 from voltzone.zones.model import zoning_for
@@ -139,6 +139,9 @@ class SuperviseConfig:
     progress: bool = True
     deployment: Deployment = field(default_factory=Deployment)
     """run id, listen endpoints, and whether the agents are launched here or started elsewhere"""
+    last_resort: bool = False
+    """a step the zones stop before they agree is decided by the centralized controller (rebuilt on
+    the tripped grid while lines are out)"""
 
 
 @dataclass
@@ -209,6 +212,8 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s),
                                            credentials=cfg.deployment.credentials())
+            if cfg.last_resort:
+                ctrl.use_last_resort(lambda net: centralized_on(prep, net))
             ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints, None if external else dict(agents.procs))
             state, outages = _state(log, prep)
             ctrl.set_outages(outages)
