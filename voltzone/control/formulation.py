@@ -540,6 +540,35 @@ def weight_key(m: pyo.ConcreteModel) -> tuple:
     )
 
 
+def objective_terms(
+    weights: Weights,
+    devices: DeviceSet,
+    vm_pu: np.ndarray,
+    vmin_pu: np.ndarray,
+    vmax_pu: np.ndarray,
+    steps: np.ndarray,
+    prev_steps: np.ndarray,
+    svc_mvar: np.ndarray,
+    first_step: bool,
+    injection_sum_pu: float | None = None,
+) -> dict[str, float]:
+    """The objective's terms at a decision and voltages (numpy): ``band``, ``switching``,
+    ``compensation``, ``svc``, and with ``injection_sum_pu`` (the plant's sum of injections, pu:
+    its losses) ``losses`` and ``flatness``."""
+    eps = band_excess(vm_pu, vmin_pu, vmax_pu)
+    step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
+    q = steps * step_pu if len(steps) else np.zeros(0)
+    qp = prev_steps * step_pu if len(steps) else np.zeros(0)
+    qs = np.asarray(svc_mvar) / devices.s_base_mva
+    terms = {"band": weights.w_v * np.sum(eps**2),
+             "switching": weights.switch_weight(first_step) * np.sum((q - qp) ** 2),
+             "compensation": weights.w_comp * np.sum(q**2),
+             "svc": weights.w_svc * np.sum(np.array([s.cost for s in devices.svcs]) * qs**2 if len(qs) else 0.0)}
+    if injection_sum_pu is not None:
+        terms.update(losses=weights.w_loss * injection_sum_pu, flatness=weights.w_flat * np.sum((vm_pu - 1.0) ** 2))
+    return {k: float(v) for k, v in terms.items()}
+
+
 def study_objective(
     weights: Weights,
     devices: DeviceSet,
@@ -558,18 +587,5 @@ def study_objective(
     (the plant's sum of injections, pu = its losses): the whole objective, comparable across
     controllers.
     """
-    eps = band_excess(vm_pu, vmin_pu, vmax_pu)
-    step_pu = np.array([b.step_mvar for b in devices.banks]) / devices.s_base_mva
-    q = steps * step_pu if len(steps) else np.zeros(0)
-    qp = prev_steps * step_pu if len(steps) else np.zeros(0)
-    w_sw = weights.switch_weight(first_step)
-    qs = np.asarray(svc_mvar) / devices.s_base_mva
-    value = (
-        weights.w_v * np.sum(eps**2)
-        + w_sw * np.sum((q - qp) ** 2)
-        + weights.w_comp * np.sum(q**2)
-        + weights.w_svc * np.sum(np.array([s.cost for s in devices.svcs]) * qs**2 if len(qs) else 0.0)
-    )
-    if injection_sum_pu is not None:
-        value += weights.w_loss * injection_sum_pu + weights.w_flat * np.sum((vm_pu - 1.0) ** 2)
-    return float(value)
+    return float(sum(objective_terms(weights, devices, vm_pu, vmin_pu, vmax_pu, steps, prev_steps, svc_mvar,
+                                     first_step, injection_sum_pu).values()))

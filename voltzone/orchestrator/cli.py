@@ -364,6 +364,13 @@ def _agent_fields(args: argparse.Namespace) -> dict:
             "no_svc": args.no_svc, "free_q": args.free_q, "pki": args.pki}
 
 
+def cmd_explain(args: argparse.Namespace) -> int:
+    from voltzone.orchestrator.explain import explain_text
+
+    print("\n".join(explain_text(args.dir, args.step, args.method)))
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from voltzone.bus.router import RouterConfig, serve
 
@@ -671,6 +678,12 @@ def _run_parsers(sub) -> None:
 
     _study_parser(_sub(sub, "study", "Monte Carlo study of several models (parallel, resumable) and its report",
                        cmd_study))
+
+    p = _sub(sub, "explain", "why each switching and SVC move of a step was made (measured in the plant)",
+             cmd_explain)
+    p.add_argument("dir", help="a run folder (voltzone run --out), a compare folder or a decision log")
+    p.add_argument("--step", type=_positive(int, "--step"), required=True, help="the step, 1-based")
+    p.add_argument("--method", help="in a compare folder: only this method's run")
 
     p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
     p.add_argument("--out", default="out/demo", help=f"output folder ({REPLACE_HELP})")

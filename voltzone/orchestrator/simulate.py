@@ -17,6 +17,7 @@ from voltzone.control.plant import plant_flow, verify
 from voltzone.control.status import Status
 from voltzone.errors import PowerFlowError
 from voltzone.grid.network import Network, band_excess
+from voltzone.orchestrator.explain import explain_step
 
 VIOLATION_THRESHOLDS_KV = (0.1, 0.05, 0.01)
 PLANT_FAILED = "plant-failed"
@@ -53,6 +54,8 @@ class StepRecord:
     stop_reason: str | None = None
     """why the zone agents stopped (a :class:`~voltzone.control.status.StopReason`); None: one controller"""
     extra: dict = field(default_factory=dict)
+    explanations: dict | None = None
+    """why each device moved, measured in the plant (:func:`voltzone.orchestrator.explain.explain_step`)"""
     plant_voltage: np.ndarray | None = field(default=None, repr=False, compare=False)
     """the plant's complex bus voltages (pu), where the next step's plant flow starts; not written"""
 
@@ -130,9 +133,9 @@ def record_step(
     banks = [b.bus for b in devices.banks]
     svcs = [s.bus for s in devices.svcs]
     switches = int(np.abs(decision.bank_steps - inp.prev_steps).sum())
+    start = present_voltage(net, devices, inp) if start is None else start
     try:
-        plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision,
-                       present_voltage(net, devices, inp) if start is None else start)
+        plant = verify(net, inp.p_mw, inp.q_mvar, devices, decision, start)
     except PowerFlowError as exc:
         extra = {**(decision.extra or {}), "controller_status": str(decision.status)}
         return StepRecord(
@@ -177,6 +180,7 @@ def record_step(
         grid_objective=whole,
         stop_reason=(decision.extra or {}).get("stop_reason"),
         extra=dict(decision.extra or {}),
+        explanations=explain_step(net, devices, weights, inp, decision, start, plant.svc_mvar),
         plant_voltage=pf.voltage,
     )
 
