@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint study bench clean
+.PHONY: demo test lint study bench clean browser
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -15,8 +15,17 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/voltzone demo --out out/demo
 
+# the console's browser tests drive the system's Chromium (Debian's chromium and chromium-driver,
+# no browser download); where they cannot be installed those tests are skipped and say why
+browser:
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
+	  (command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+	   (apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 || \
+	    (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium chromium-driver >/dev/null 2>&1))) || \
+	  echo "chromium and chromedriver are not installed: the console's browser tests will be skipped"
+
 # both cores: a file's tests on one worker (they share its fixtures), the docs commands spread
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/ruff check voltzone tests bench
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 

@@ -83,3 +83,19 @@ def test_explain_reads_a_run_a_compare_folder_and_a_decision_log(tmp_path, capsy
         assert main(["explain", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and said in err[0], err
+
+
+def test_a_reader_leaves_a_log_being_written_untouched(tmp_path, rule_day, capsys) -> None:
+    """explain (and the console) read a decision log a supervisor may be writing: a torn last line is
+    left out, never cut off the file."""
+    from voltzone.orchestrator.decision_log import DecisionLog
+
+    _, records = rule_day
+    log = tmp_path / "d.jsonl"
+    DecisionLog(log).append({"step": 0, "record": records[0].to_json()})
+    with open(log, "a", encoding="utf-8") as fh:
+        fh.write('{"step": 1, "rec')  # the writer is in the middle of step 2
+    before = log.read_bytes()
+    assert main(["explain", str(log), "--step", "1"]) == 0
+    assert "d.jsonl, step 1" in capsys.readouterr().out
+    assert log.read_bytes() == before

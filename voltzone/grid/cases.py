@@ -224,7 +224,8 @@ def _profiles(raw: Mapping[str, Any], source: str, buses: list[Bus]) -> dict[str
 
 
 def _case_data(raw: Mapping[str, Any], source: str) -> dict:
-    """The sections other modules read: devices, objective weights, termination, Monte Carlo."""
+    """The sections other modules read: devices, objective weights, termination, Monte Carlo, and the
+    buses' ``geo`` (latitude, longitude: the console's one-line diagram)."""
     data = {k: raw[k] for k in ("devices", "objective_weights", "termination", "monte_carlo") if k in raw}
     for k, v in data.items():
         if not isinstance(v, Mapping):
@@ -232,6 +233,13 @@ def _case_data(raw: Mapping[str, Any], source: str) -> dict:
     for k, v in data.get("devices", {}).items():
         if not isinstance(v, Mapping):
             raise InputError(source, f"devices.{k}", type(v).__name__, "expected an object (a device set)")
+    geo = {b["id"]: b["geo"] for b in raw.get("buses", []) if isinstance(b, Mapping) and "geo" in b}
+    for bus, ll in geo.items():
+        if not (isinstance(ll, list) and len(ll) == 2 and all(isinstance(x, int | float) for x in ll)
+                and -90 <= ll[0] <= 90 and -180 <= ll[1] <= 180):
+            raise InputError(source, f"buses[{bus}].geo", ll, "expected [latitude, longitude] in degrees")
+    if geo:
+        data["geo"] = geo
     return data
 
 

@@ -371,6 +371,14 @@ def cmd_explain(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_console(args: argparse.Namespace) -> int:
+    from voltzone.orchestrator.console import check_port, open_source, serve
+
+    source = open_source(args.run, args.study, args.live, args.case)
+    check_port(args.host, args.port)
+    return serve(source, args.host, args.port, args.zones)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from voltzone.bus.router import RouterConfig, serve
 
@@ -684,6 +692,16 @@ def _run_parsers(sub) -> None:
     p.add_argument("dir", help="a run folder (voltzone run --out), a compare folder or a decision log")
     p.add_argument("--step", type=_positive(int, "--step"), required=True, help="the step, 1-based")
     p.add_argument("--method", help="in a compare folder: only this method's run")
+
+    p = _sub(sub, "console", "the operator console in a browser: the grid, its zones, every decision and why",
+             cmd_console)
+    p.add_argument("--run", help="a run or compare folder, or a decision log: replay it")
+    p.add_argument("--study", help="a Monte Carlo study folder: browse its cases")
+    p.add_argument("--live", help="the decision log of a running voltzone supervise: follow it")
+    p.add_argument("--case", help="the grid (default: the run's own, else south_norway16)")
+    p.add_argument("--zones", type=_zones_arg, default="3", help="zones to colour: a number or a zones.json")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on")
+    p.add_argument("--port", type=int, default=8750, help="port to serve on")
 
     p = _sub(sub, "demo", "the main job: heavy day, centralized MINLP vs rule controller", cmd_demo)
     p.add_argument("--out", default="out/demo", help=f"output folder ({REPLACE_HELP})")

@@ -32,8 +32,11 @@ def claim_log(option: str, path: str | Path) -> Path:
 
 
 class DecisionLog:
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, repair: bool = True) -> None:
+        """``repair``: cut a torn last line off the file (the writer's side, resuming); a reader of a
+        log that is being written (``voltzone console``, ``explain``) only leaves it out."""
         self.path = Path(path)
+        self.repair = repair
         self.entries: list[dict] = self._load()
 
     def _load(self) -> list[dict]:
@@ -44,7 +47,8 @@ class DecisionLog:
                              "not a voltzone decision log; the file is left untouched")
         raw = self.path.read_bytes()
         if b"\n" not in raw:  # torn header: no step was logged
-            self.path.write_bytes(b"")
+            if self.repair:
+                self.path.write_bytes(b"")
             return []
         lines = raw.split(b"\n")[1:]
         complete, tail = lines[:-1], lines[-1]
@@ -55,7 +59,7 @@ class DecisionLog:
             except json.JSONDecodeError as exc:
                 raise InputError(str(self.path), f"line {k + 1}", line[:40].decode(errors="replace"),
                                  f"not JSON ({exc.msg})") from None
-        if tail:  # torn write of the last step: that step did not complete
+        if tail and self.repair:  # torn write of the last step: that step did not complete
             with open(self.path, "r+b") as fh:
                 fh.truncate(len(raw) - len(tail))
         for k, e in enumerate(entries):

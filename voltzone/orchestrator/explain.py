@@ -206,7 +206,7 @@ def load_runs(path: str | Path) -> dict[str, list[dict]]:
 
     p = Path(path)
     if p.is_file():
-        return {p.name: [e["record"] for e in DecisionLog(p).entries]}
+        return {p.name: [e["record"] for e in DecisionLog(p, repair=False).entries]}
     kind = output_kind(p) if p.is_dir() else None
     if kind == "run":
         return {p.name: _summary_steps(p / "summary.json")}

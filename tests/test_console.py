@@ -1,0 +1,155 @@
+"""The operator console in a real browser: headless Chromium from the system packages, driven by
+selenium (no browser download).  Skipped, saying what is missing, where Chromium or its driver is
+not installed (``make test`` installs them where it can).  Screenshots go to the test's folder."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from voltzone.bus.transport import free_loopback_port
+from voltzone.orchestrator.cli import main
+
+MISSING = [name for name in ("chromium", "chromedriver") if shutil.which(name) is None]
+try:
+    from selenium import webdriver
+    from selenium.webdriver.common.by import By
+except ImportError:
+    MISSING.append("the selenium package")
+pytestmark = pytest.mark.skipif(bool(MISSING), reason=f"the console's browser tests need {', '.join(MISSING)}")
+CLI = [sys.executable, "-m", "voltzone.orchestrator.cli"]
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 60) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else proc.returncode
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listens on {port}")
+
+
+def _console(*args: str) -> tuple[subprocess.Popen, str]:
+    port = free_loopback_port()
+    proc = subprocess.Popen([*CLI, "console", *args, "--port", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_port(port, proc)
+    return proc, f"http://127.0.0.1:{port}/"
+
+
+def _browser():
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = shutil.which("chromium")
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--window-size=1400,900"):
+        opts.add_argument(flag)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    service = webdriver.ChromeService(executable_path=shutil.which("chromedriver"))
+    return webdriver.Chrome(options=opts, service=service)
+
+
+def _ready(driver, timeout_s: float = 30) -> float:
+    """Seconds until the page has drawn the grid and the steps."""
+    t = time.monotonic()
+    while driver.execute_script("return document.body.dataset.ready") != "yes":
+        assert time.monotonic() - t < timeout_s, "the page never became ready"
+        time.sleep(0.02)
+    return time.monotonic() - t
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def rule_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("console") / "run"
+    assert main(["run", "--controller", "rule", "--steps", "2", "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+def test_the_page_shows_the_grid_and_a_switchings_reason_without_console_errors(rule_run, tmp_path) -> None:
+    proc, url = _console("--run", str(rule_run))
+    driver = _browser()
+    try:
+        driver.get(url)
+        _ready(driver)
+        assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#timeline li")) == 2
+        move = next(m for m in driver.find_elements(By.CSS_SELECTOR, "#moves li.move")
+                    if m.text.startswith("bank at bus 1:"))
+        move.click()
+        reason = driver.find_element(By.ID, "reason").text
+        assert "keeps in the band: bus 1 (" in reason and "saves" in reason and "next best" in reason
+        driver.save_screenshot(str(tmp_path / "console-run.png"))
+        assert (tmp_path / "console-run.png").stat().st_size > 10_000
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
+        csv_text = driver.execute_script("return fetch('/steps.csv').then(r => r.text())")
+        assert csv_text.splitlines()[0].startswith("run,step,status") and len(csv_text.splitlines()) == 3
+    finally:
+        driver.quit()
+        _stop(proc)
+
+
+def test_a_step_appended_by_a_running_supervise_appears_within_2_s(tmp_path) -> None:
+    log = tmp_path / "decisions.jsonl"
+    proc, url = _console("--live", str(log))  # before the log exists: the console waits for it
+    driver = _browser()
+    sup = None
+    try:
+        driver.get(url)
+        _ready(driver)
+        sup = subprocess.Popen([*CLI, "supervise", "--steps", "4", "--deadline", "30", "--heartbeat", "0.25",
+                                "--heartbeat-timeout", "2", "--quiet", "--log", str(log)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        lags, rows = [], lambda: len(driver.find_elements(By.CSS_SELECTOR, "#timeline li"))
+        while True:  # every step logged after the page loaded is timed until it shows
+            ended = sup.poll() is not None
+            logged = log.read_bytes().count(b"\n") - 1 if log.exists() else 0
+            if logged > rows():
+                t = time.monotonic()
+                while rows() < logged:
+                    assert time.monotonic() - t < 2.0, "a logged step did not appear within 2 s"
+                    time.sleep(0.02)
+                lags.append(time.monotonic() - t)
+            elif ended:
+                break
+            time.sleep(0.02)
+        assert sup.wait(timeout=120) == 0, sup.stderr.read()
+        assert rows() == 4 and len(lags) >= 1 and max(lags) < 2.0, lags
+        driver.save_screenshot(str(tmp_path / "console-live.png"))
+        assert [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
+    finally:
+        driver.quit()
+        for p in (proc, sup):
+            if p is not None:
+                _stop(p)
+
+
+def test_bad_console_input_is_one_line_and_exit_code_2(rule_run, tmp_path, capsys) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        for argv, said in ((["--run", str(tmp_path)], "not a voltzone run folder"),
+                           (["--live", str(rule_run / "summary.json")], "not a voltzone decision log"),
+                           ([], "give exactly one of"),
+                           (["--run", str(rule_run), "--port", str(port)], f"cannot listen on 127.0.0.1:{port}")):
+            assert main(["console", *argv]) == 2, argv
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and said in err[0], err

@@ -1,0 +1,221 @@
+"""The operator console (``voltzone console``): the grid, its zones and every decision with its reason,
+in a browser.
+
+A Starlette app served by uvicorn; every asset is in the package (``console_assets``), nothing
+is fetched at run time.  The page asks for:
+
+* ``/api/grid``: buses (a geographic layout where the case has one, a computed one elsewhere),
+  branches, zones and bands;
+* ``/api/steps``: the step records of the source, with their explanations;
+* ``/api/events``: server-sent events, one per step appended to a live decision log;
+* ``/steps.csv``: the step table.
+
+Sources: ``--run DIR`` (a run or compare folder, or a decision log: a finished run replayed),
+``--study DIR`` (a Monte Carlo study: one run per model and case), ``--live LOG`` (the decision log
+of a running ``voltzone supervise``, followed as it grows; one that does not exist yet is waited for).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import io
+import json
+import socket
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+from voltzone.errors import InputError
+
+ASSETS = {"console.js": "text/javascript", "console.css": "text/css"}
+POLL_S = 0.2
+"""how often a live decision log is looked at (s)"""
+
+
+@dataclass
+class Source:
+    """Where the console's steps come from: named runs, and for a live log the file followed."""
+
+    runs: dict[str, list[dict]]
+    case: str
+    live: Path | None = None
+
+    def refresh(self) -> list[dict]:
+        """A live log's steps, read again (a replayed run's are fixed)."""
+        if self.live is None or not self.live.exists():
+            return self.runs.get(self.live.name, []) if self.live is not None else []
+        from voltzone.orchestrator.decision_log import DecisionLog
+
+        records = [e["record"] for e in DecisionLog(self.live, repair=False).entries]
+        self.runs[self.live.name] = records
+        return records
+
+
+def open_source(run: str | None, study: str | None, live: str | None, case: str | None) -> Source:
+    """The console's source from exactly one of ``--run``, ``--study``, ``--live``; refused in one line."""
+    from voltzone.orchestrator.explain import load_runs
+
+    given = [(k, v) for k, v in (("--run", run), ("--study", study), ("--live", live)) if v]
+    if len(given) != 1:
+        raise InputError("console", "source", ", ".join(k for k, _ in given) or "none",
+                         "give exactly one of --run DIR, --study DIR, --live LOG")
+    option, path = given[0]
+    if option == "--study":
+        return _study_source(Path(path), case)
+    if option == "--live":
+        p = Path(path)
+        from voltzone.orchestrator.decision_log import is_decision_log
+
+        if p.exists() and not (p.is_file() and is_decision_log(p)):  # one still to come is waited for
+            raise InputError("--live", "live", path, "not a voltzone decision log (voltzone supervise --log)")
+        src = Source({p.name: []}, case or "south_norway16", live=p)
+        src.refresh()
+        return src
+    runs = load_runs(path)
+    return Source(runs, case or _case_of(Path(path)) or "south_norway16")
+
+
+def _case_of(path: Path) -> str | None:
+    for summary in [path / "summary.json", *sorted(path.glob("*/summary.json"))] if path.is_dir() else []:
+        try:
+            return json.loads(summary.read_text(encoding="utf-8")).get("case")
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def _study_source(path: Path, case: str | None) -> Source:
+    from voltzone.orchestrator.study import load_results, stored_config
+
+    cfg = stored_config(str(path), progress=False)
+    runs = {f"{m} case {c['case']}": c["records"] for m, cases in load_results(path).items() for c in cases
+            if "records" in c}
+    if not runs:
+        raise InputError("--study", "study", str(path), "holds no finished case yet")
+    return Source(runs, case or cfg.case)
+
+
+def grid_view(case_name: str, zones: str = "3") -> dict:
+    """What the page draws: buses with positions (0..1), their zone and band, and the branches."""
+    from voltzone.control.placement import controlled_case
+    from voltzone.grid.cases import load_case
+    from voltzone.zones.model import zoning_for
+
+    case, devices = controlled_case(load_case(case_name), None)
+    net = case.network
+    try:
+        zoning = zoning_for(case, devices, zones)
+        zone_of = {b: z.id for z in zoning.zones for b in z.buses}
+    except InputError:
+        zone_of = {}
+    xy = _layout(case, net)
+    return {"case": case.name, "buses": [
+        {"id": b.id, "name": b.name, "x": xy[b.id][0], "y": xy[b.id][1], "zone": zone_of.get(b.id, -1),
+         "vmin_kv": float(net.vmin_pu[i] * b.base_kv), "vmax_kv": float(net.vmax_pu[i] * b.base_kv),
+         "bank": any(d.bus == b.id for d in devices.banks), "svc": any(s.bus == b.id for s in devices.svcs)}
+        for i, b in enumerate(net.buses)],
+        "branches": [[br.from_bus, br.to_bus] for br in net.in_service_branches]}
+
+
+def _layout(case, net) -> dict[int, tuple[float, float]]:
+    """Geographic (the case's ``geo`` latitude, longitude) where every bus has one, else a spring
+    layout of the branches; scaled into the unit square."""
+    geo = (case.data or {}).get("geo", {})
+    if len(geo) == net.n_bus:
+        pos = {k: (lon * np.cos(np.radians(60.0)), -lat) for k, (lat, lon) in geo.items()}
+    else:
+        g = nx.Graph()
+        g.add_nodes_from(b.id for b in net.buses)
+        g.add_edges_from((br.from_bus, br.to_bus) for br in net.in_service_branches)
+        pos = {k: tuple(v) for k, v in nx.spring_layout(g, seed=0, iterations=60).items()}
+    xs, ys = np.array([p[0] for p in pos.values()]), np.array([p[1] for p in pos.values()])
+    span = max(xs.max() - xs.min(), ys.max() - ys.min(), 1e-9)
+    return {k: (float((x - xs.min()) / span), float((y - ys.min()) / span)) for k, (x, y) in pos.items()}
+
+
+def steps_csv(runs: dict[str, list[dict]]) -> str:
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(["run", "step", "status", "switches", "max_violation_kv", "grid_objective", "losses_mw", "seconds"])
+    for name, records in runs.items():
+        for r in records:
+            w.writerow([name, r["step"] + 1, r["status"], r["switches"], r["max_violation_kv"], r.get("grid_objective"),
+                        r.get("losses_mw"), r.get("seconds")])
+    return out.getvalue()
+
+
+def build_app(source: Source, zones: str = "3"):
+    """The Starlette app of ``source``."""
+    from starlette.applications import Starlette
+    from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+    from starlette.routing import Route
+
+    assets = files("voltzone.orchestrator").joinpath("console_assets")
+    grid = grid_view(source.case, zones)
+
+    async def index(request):
+        return HTMLResponse(assets.joinpath("index.html").read_text(encoding="utf-8"))
+
+    async def asset(request):
+        name = request.path_params["name"]
+        if name not in ASSETS:
+            return Response("not found", status_code=404)
+        return Response(assets.joinpath(name).read_text(encoding="utf-8"), media_type=ASSETS[name])
+
+    async def api_grid(request):
+        return JSONResponse(grid)
+
+    async def api_steps(request):
+        source.refresh()
+        return JSONResponse({"runs": source.runs, "live": source.live is not None})
+
+    async def events(request):
+        """The live log's steps from index ``after`` on (the page has the ones before), as they come."""
+        try:
+            sent = max(0, int(request.query_params.get("after", "0")))
+        except ValueError:
+            return Response("after: expected a step count", status_code=400)
+
+        async def stream():
+            nonlocal sent
+            while not await request.is_disconnected():
+                records = source.refresh() if source.live is not None else []
+                for rec in records[sent:]:
+                    yield f"data: {json.dumps({'run': source.live.name, 'record': rec})}\n\n"
+                sent = max(sent, len(records))
+                await asyncio.sleep(POLL_S)
+        return StreamingResponse(stream(), media_type="text/event-stream")
+
+    async def download(request):
+        return Response(steps_csv(source.runs), media_type="text/csv",
+                        headers={"Content-Disposition": "attachment; filename=steps.csv"})
+
+    return Starlette(routes=[Route("/", index), Route("/assets/{name}", asset), Route("/api/grid", api_grid),
+                             Route("/api/steps", api_steps), Route("/api/events", events),
+                             Route("/steps.csv", download)])
+
+
+def check_port(host: str, port: int) -> None:
+    """A port in use is a one-line error before the server starts."""
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise InputError("--port", "port", port, f"cannot listen on {host}:{port} ({exc.strerror})") from None
+
+
+def serve(source: Source, host: str, port: int, zones: str = "3") -> int:
+    import uvicorn
+
+    check_port(host, port)
+    app = build_app(source, zones)
+    print(f"voltzone console on http://{host}:{port}/ ({', '.join(source.runs) or 'waiting for steps'})", flush=True)
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+    return 0
+
+
+__all__ = ["Source", "open_source", "grid_view", "build_app", "serve", "steps_csv"]
