@@ -89,21 +89,26 @@ def _wait_steps(log: Path, n: int, proc: subprocess.Popen, timeout_s: float = 30
     raise AssertionError(f"{n} steps not logged in {timeout_s} s")
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_a_link_taken_down_is_a_partition_and_a_capped_link_still_carries_the_run(tmp_path) -> None:
-    """Zone 2's interface goes down after step 1 and up after step 3: it is taken over meanwhile
-    and rejoins; zone 0's link is capped at 2 Mbit/s all along."""
+    """Zone 2's interface goes down after step 1 and up after step 3: it is taken over meanwhile and
+    rejoins once Zenoh has its session back (TCP's backoff and Zenoh's lease can take some steps);
+    zone 0's link is capped at 2 Mbit/s all along."""
     log = tmp_path / "d.jsonl"
+    steps = 10
     with Lan(HOSTS) as lan:
         lan.cap("z0", "2mbit")
-        argv = [*lan.exec_prefix("orch"), *CLI, "supervise", "--steps", "6", *TIMING, "--quiet", "--log", str(log),
-                *_deployment(lan, _pki(tmp_path / "pki", lan))]
+        argv = [*lan.exec_prefix("orch"), *CLI, "supervise", "--steps", str(steps), *TIMING, "--quiet",
+                "--log", str(log), *_deployment(lan, _pki(tmp_path / "pki", lan))]
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             _wait_steps(log, 1, proc)
             lan.link("z2", up=False)
             _wait_steps(log, 3, proc)
             lan.link("z2", up=True)
-            assert proc.wait(timeout=600) == 0, proc.stderr.read()[-3000:]
+            up_after = log.read_bytes().count(b"\n") - 1
+            assert proc.wait(timeout=900) == 0, proc.stderr.read()[-3000:]
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -111,10 +116,11 @@ def test_a_link_taken_down_is_a_partition_and_a_capped_link_still_carries_the_ru
         qdisc = lan.run("z0", "tc", "qdisc", "show", "dev", "eth0").stdout
     assert "tbf" in qdisc
     records = [json.loads(line)["record"] for line in log.read_text().splitlines()[1:]]
-    assert len(records) == 6
+    assert len(records) == steps
     fallbacks = [r["extra"]["fallback_zones"] for r in records]
     assert fallbacks[0] == [] and any(2 in f for f in fallbacks[1:3]), fallbacks
-    assert fallbacks[-1] == [], fallbacks  # rejoined once its link was up
+    back = next((k for k in range(up_after, steps) if all(f == [] for f in fallbacks[k:])), None)
+    assert back is not None, f"zone 2 never rejoined: {fallbacks}"
     assert all(r["max_violation_kv"] < 0.1 for r in records)
 
 
@@ -138,7 +144,11 @@ def test_a_study_runs_on_dask_workers_on_other_hosts(tmp_path) -> None:
             for p in procs:
                 p.terminate()
             for p in procs:
-                p.wait(timeout=30)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:  # a worker whose scheduler is gone may linger
+                    p.kill()
+                    p.wait(timeout=10)
     files = sorted((out / "cases").glob("*/case-*.json"))
     assert len(files) == 4
     pids = {json.loads(f.read_text())["ran_on"]["pid"] for f in files}

@@ -53,10 +53,10 @@ def test_a_worker_killed_mid_study_has_its_case_run_again_and_none_counted_twice
                          "--no-nanny", "--host", "127.0.0.1") for _ in range(2)]
         out = tmp_path / "s"
         study = subprocess.Popen([sys.executable, "-m", "voltzone.orchestrator.cli", "study", "--cases", "4",
-                                  "--steps", "3", "--models", "centralized", "--scheduler", address, "--quiet",
+                                  "--steps", "2", "--models", "relax-round", "--scheduler", address, "--quiet",
                                   "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(study)
-        cases = out / "cases" / "centralized"
+        cases = out / "cases" / "relax-round"
         deadline = time.monotonic() + 300
         while not (cases.is_dir() and any(cases.glob("case-*.json"))) and time.monotonic() < deadline:
             assert study.poll() is None, study.stderr.read()

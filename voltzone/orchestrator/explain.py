@@ -51,6 +51,8 @@ class _Plant:
     out_of_band: np.ndarray
     """bool per bus"""
     v_kv: np.ndarray
+    voltage: np.ndarray
+    """complex bus voltages (pu)"""
 
     @property
     def objective(self) -> float:
@@ -96,7 +98,7 @@ class Explainer:
         terms = objective_terms(self.weights, self.devices, pf.vm_pu, net.vmin_pu, net.vmax_pu, steps,
                                 self.inp.prev_steps, plant.svc_mvar, self.inp.step == 0,
                                 injection_sum_pu=float(pf.p_mw.sum()) / net.base_mva)
-        return _Plant(terms, band_excess(pf.vm_pu, net.vmin_pu, net.vmax_pu) > BAND_TOL_PU, pf.v_kv)
+        return _Plant(terms, band_excess(pf.vm_pu, net.vmin_pu, net.vmax_pu) > BAND_TOL_PU, pf.v_kv, pf.voltage)
 
     def bank_alternatives(self, i: int) -> list[int]:
         """Steps of bank ``i`` to compare with the chosen one: the previous one and the chosen ±1."""
@@ -131,6 +133,7 @@ def explain_step(net: Network, devices: DeviceSet, weights: Weights, inp: StepIn
     base = ex.evaluate(steps, svc, ex.setpoints)
     if base is None:
         return {"moves": [], "explained_moves": [0, 0]}
+    ex.start = base.voltage  # one device away from the decision: its flow is the nearest start
     moved = [("bank", i, abs(float(steps[i] - inp.prev_steps[i])) * devices.banks[i].step_mvar)
              for i in range(len(steps)) if steps[i] != inp.prev_steps[i]]
     moved += [("svc", j, abs(float(svc[j] - inp.prev_svc_mvar[j]))) for j in range(len(svc)) if ex.svc_moved(j, svc)]
