@@ -67,15 +67,15 @@ def test_what_a_move_saved_is_the_objective_of_a_plant_flow_without_it(rule_day)
 def test_explain_reads_a_run_a_compare_folder_and_a_decision_log(tmp_path, capsys) -> None:
     run, cmp = tmp_path / "run", tmp_path / "cmp"
     assert main(["run", "--steps", "2", "--controller", "rule", "--quiet", "--out", str(run)]) == 0
-    assert main(["compare", "--steps", "2", "--methods", "rule,centralized", "--out", str(cmp)]) == 0
+    assert main(["compare", "--steps", "2", "--methods", "rule,relax-round", "--out", str(cmp)]) == 0
     capsys.readouterr()
     assert main(["explain", str(run), "--step", "2"]) == 0
     text = capsys.readouterr().out
     assert "bank at bus 1: step 1 -> 2: keeps buses 1 (" in text
     assert main(["explain", str(cmp), "--step", "2"]) == 0
     text = capsys.readouterr().out
-    assert "rule, step 2" in text and "centralized, step 2" in text
-    assert main(["explain", str(cmp), "--step", "1", "--method", "centralized"]) == 0
+    assert "rule, step 2" in text and "relax-round, step 2" in text
+    assert main(["explain", str(cmp), "--step", "1", "--method", "relax-round"]) == 0
     assert "rule, step" not in capsys.readouterr().out
     for argv, said in (([str(run), "--step", "3"], "has steps 1 to 2"),
                        ([str(tmp_path), "--step", "1"], "not a voltzone run folder"),

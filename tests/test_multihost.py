@@ -57,8 +57,8 @@ def _check(result: dict, specs: list[str], steps: int) -> None:
 
 
 def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) -> None:
-    """A killed agent and a zone's solver out of time, on 2 steps, over mutual TLS between hosts."""
-    specs = ["kill:1@2", "solver-timeout:1@2"]
+    """A killed agent on 2 steps, over mutual TLS between hosts (every SPEC: the slow test below)."""
+    specs = ["kill:1@2"]
     with Lan(HOSTS) as lan:
         result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 2)
     _check(result, specs, 2)

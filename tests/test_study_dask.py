@@ -53,10 +53,10 @@ def test_a_worker_killed_mid_study_has_its_case_run_again_and_none_counted_twice
                          "--no-nanny", "--host", "127.0.0.1") for _ in range(2)]
         out = tmp_path / "s"
         study = subprocess.Popen([sys.executable, "-m", "voltzone.orchestrator.cli", "study", "--cases", "4",
-                                  "--steps", "2", "--models", "relax-round", "--scheduler", address, "--quiet",
+                                  "--steps", "12", "--models", "rule", "--scheduler", address, "--quiet",
                                   "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(study)
-        cases = out / "cases" / "relax-round"
+        cases = out / "cases" / "rule"
         deadline = time.monotonic() + 300
         while not (cases.is_dir() and any(cases.glob("case-*.json"))) and time.monotonic() < deadline:
             assert study.poll() is None, study.stderr.read()
@@ -86,7 +86,10 @@ def test_a_worker_killed_mid_study_has_its_case_run_again_and_none_counted_twice
 
 @pytest.mark.parametrize("address, said", [("localhost:8786", "a Dask scheduler address"),
                                             ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler")])
-def test_a_bad_scheduler_is_one_line_and_exit_code_2(tmp_path, capsys, address, said) -> None:
+def test_a_bad_scheduler_is_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch, address, said) -> None:
+    from voltzone.orchestrator import cluster
+
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 1.0)
     out = tmp_path / "s"
     assert main(["study", "--cases", "1", "--steps", "1", "--models", "rule", "--scheduler", address,
                  "--quiet", "--out", str(out)]) == 2

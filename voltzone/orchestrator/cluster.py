@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from voltzone.errors import InputError
 
 ADDRESS = re.compile(r"^(tcp|tls|ws|wss)://\S+$")
-CONNECT_TIMEOUT_S = 15.0
+CONNECT_TIMEOUT_S = 10.0
 WORKER_WAIT_S = 60.0
 
 

@@ -36,7 +36,7 @@ from voltzone.control.plant import verify
 from voltzone.errors import InputError, PowerFlowError
 from voltzone.grid.network import Network, band_excess
 
-MAX_MOVES = 20
+MAX_MOVES = 12
 SVC_MOVE_MVAR = 1.0
 """an SVC output change below this is no move"""
 SETPOINT_MOVE_PU = 1e-4
@@ -101,9 +101,11 @@ class Explainer:
         return _Plant(terms, band_excess(pf.vm_pu, net.vmin_pu, net.vmax_pu) > BAND_TOL_PU, pf.v_kv, pf.voltage)
 
     def bank_alternatives(self, i: int) -> list[int]:
-        """Steps of bank ``i`` to compare with the chosen one: the previous one and the chosen ±1."""
+        """Steps of bank ``i`` to compare with the chosen one: the previous one (holding it), one step
+        further than chosen, and one step short of it where that is not the previous one."""
         bank, chosen, prev = self.devices.banks[i], int(self.decision.bank_steps[i]), int(self.inp.prev_steps[i])
-        near = {prev, chosen - 1, chosen + 1, prev - 1 if chosen < prev else prev + 1}
+        way = 1 if chosen > prev else -1
+        near = {prev, chosen + way, chosen - way}
         return sorted(s for s in near if bank.min_steps <= s <= bank.max_steps and s != chosen)
 
 
