@@ -153,3 +153,54 @@ def test_bad_console_input_is_one_line_and_exit_code_2(rule_run, tmp_path, capsy
             assert main(["console", *argv]) == 2, argv
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and said in err[0], err
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_case1354pegase_is_interactive_within_1_s(tmp_path) -> None:
+    """relax-round's first step of case1354pegase: the page ready, and a switching's reason shown,
+    each within 1 s (printed)."""
+    pytest.importorskip("pandapower", reason="case1354pegase comes from pandapower")
+    out = tmp_path / "r1354"
+    assert main(["run", "--case", "case1354pegase", "--controller", "relax-round", "--steps", "1", "--free-q",
+                 "--stability-limit", "off", "--quiet", "--out", str(out)]) == 0
+    proc, url = _console("--run", str(out))
+    driver = _browser()
+    try:
+        t = time.monotonic()
+        driver.get(url)
+        _ready(driver)
+        ready = time.monotonic() - t
+        assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 1354
+        move = driver.find_elements(By.CSS_SELECTOR, "#moves li.move")[0]
+        t = time.monotonic()
+        move.click()
+        while "saves" not in driver.find_element(By.ID, "reason").text:
+            assert time.monotonic() - t < 1.0, "no reason within 1 s of the click"
+            time.sleep(0.005)
+        click = time.monotonic() - t
+        driver.save_screenshot(str(tmp_path / "console-1354.png"))
+        print(f"case1354pegase: page ready {ready:.2f} s after navigation, reason {click * 1e3:.0f} ms after a click")
+        assert ready < 1.0 and [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
+    finally:
+        driver.quit()
+        _stop(proc)
+
+
+@pytest.mark.slow
+def test_a_studys_cases_are_browsed_one_run_each(tmp_path) -> None:
+    out = tmp_path / "study"
+    assert main(["study", "--cases", "2", "--steps", "2", "--models", "rule,none", "--jobs", "1", "--quiet",
+                 "--out", str(out)]) == 0
+    proc, url = _console("--study", str(out))
+    driver = _browser()
+    try:
+        driver.get(url)
+        _ready(driver)
+        names = [o.text for o in driver.find_elements(By.CSS_SELECTOR, "#run option")]
+        assert sorted(names) == ["none case 0", "none case 1", "rule case 0", "rule case 1"]
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#timeline li")) == 2
+        assert [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
+    finally:
+        driver.quit()
+        _stop(proc)

@@ -137,6 +137,18 @@ def _layout(case, net) -> dict[int, tuple[float, float]]:
     return {k: (float((x - xs.min()) / span), float((y - ys.min()) / span)) for k, (x, y) in pos.items()}
 
 
+def finite(obj):
+    """``obj`` with every NaN or infinity as None: JSON a browser can parse (a collapsed step's
+    violation is infinite, a failed step's objective NaN)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite(v) for v in obj]
+    return obj
+
+
 def steps_csv(runs: dict[str, list[dict]]) -> str:
     out = io.StringIO()
     w = csv.writer(out)
@@ -171,7 +183,7 @@ def build_app(source: Source, zones: str = "3"):
 
     async def api_steps(request):
         source.refresh()
-        return JSONResponse({"runs": source.runs, "live": source.live is not None})
+        return JSONResponse(finite({"runs": source.runs, "live": source.live is not None}))
 
     async def events(request):
         """The live log's steps from index ``after`` on (the page has the ones before), as they come."""
@@ -185,7 +197,7 @@ def build_app(source: Source, zones: str = "3"):
             while not await request.is_disconnected():
                 records = source.refresh() if source.live is not None else []
                 for rec in records[sent:]:
-                    yield f"data: {json.dumps({'run': source.live.name, 'record': rec})}\n\n"
+                    yield f"data: {json.dumps(finite({'run': source.live.name, 'record': rec}))}\n\n"
                 sent = max(sent, len(records))
                 await asyncio.sleep(POLL_S)
         return StreamingResponse(stream(), media_type="text/event-stream")

@@ -46,7 +46,7 @@ function showTimeline() {
     const li = document.createElement("li");
     li.textContent = String(k + 1);
     li.id = "step-" + (k + 1);
-    if (r.max_violation_kv > 0.1 || r.status !== "optimal") li.classList.add("bad");
+    if (r.max_violation_kv === null || r.max_violation_kv > 0.1 || r.status !== "optimal") li.classList.add("bad");
     if (k === state.step) li.classList.add("current");
     li.onclick = () => { state.step = k; showTimeline(); showStep(); };
     ol.appendChild(li);
@@ -83,8 +83,9 @@ function showStep() {
   document.getElementById("reason").textContent = "Click a switching.";
   if (!r) { document.getElementById("step-title").textContent = "Step"; return; }
   document.getElementById("step-title").textContent = "Step " + (state.step + 1);
+  const kv = r.max_violation_kv === null ? "unbounded (the plant collapsed)" : r.max_violation_kv.toFixed(3) + " kV";
   document.getElementById("step-summary").textContent = r.status + ", " + r.switches + " switchings, largest violation " +
-    r.max_violation_kv.toFixed(3) + " kV, objective at the plant " + (r.grid_objective ?? NaN).toFixed(4);
+    kv + ", objective at the plant " + (r.grid_objective === null ? "n/a" : r.grid_objective.toFixed(4));
   for (const b of state.grid.buses) {
     const c = document.getElementById("bus-" + b.id);
     c.setAttribute("fill", colour(r.plant_v_kv[String(b.id)], b));
