@@ -29,7 +29,7 @@ def _steps(prep, record) -> np.ndarray:
 
 def test_a_move_that_lifts_a_bus_into_the_band_says_so_and_what_it_saved(rule_day) -> None:
     prep, records = rule_day
-    moves = records[1].explanations["moves"]
+    moves = records[1].explained()["moves"]
     bank1 = next(m for m in moves if m["device"] == "bank" and m["bus"] == 1)
     assert (bank1["from"], bank1["to"]) == (1, 2)
     assert [b["bus"] for b in bank1["band"]] == [1]
@@ -59,7 +59,7 @@ def test_what_a_move_saved_is_the_objective_of_a_plant_flow_without_it(rule_day)
         return study_objective(prep.weights, devices, plant.pf.vm_pu, net.vmin_pu, net.vmax_pu, steps, prev,
                                plant.svc_mvar, False, injection_sum_pu=float(plant.pf.p_mw.sum()) / net.base_mva)
 
-    move = next(m for m in records[k].explanations["moves"] if m["device"] == "bank" and m["bus"] == bus)
+    move = next(m for m in records[k].explained()["moves"] if m["device"] == "bank" and m["bus"] == bus)
     assert whole(decided) == pytest.approx(records[k].grid_objective, rel=1e-9)  # the same plant as the record's
     assert move["saved"] == pytest.approx(whole(held) - whole(decided), rel=1e-6, abs=1e-9)
 

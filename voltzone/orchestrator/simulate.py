@@ -55,13 +55,23 @@ class StepRecord:
     """why the zone agents stopped (a :class:`~voltzone.control.status.StopReason`); None: one controller"""
     extra: dict = field(default_factory=dict)
     explanations: dict | None = None
-    """why each device moved, measured in the plant (:func:`voltzone.orchestrator.explain.explain_step`)"""
+    """why each device moved, measured in the plant (:func:`voltzone.orchestrator.explain.explain_step`);
+    worked out when first asked for (:meth:`explained`, and whenever the record is written)"""
     plant_voltage: np.ndarray | None = field(default=None, repr=False, compare=False)
+    explain_later: Callable[[], dict] | None = field(default=None, repr=False, compare=False)
     """the plant's complex bus voltages (pu), where the next step's plant flow starts; not written"""
 
+    def explained(self) -> dict | None:
+        """:attr:`explanations`, worked out now if they were left for later."""
+        if self.explanations is None and self.explain_later is not None:
+            self.explanations, self.explain_later = self.explain_later(), None
+        return self.explanations
+
     def to_json(self) -> dict:
+        self.explained()
         d = asdict(self)
         d.pop("plant_voltage")
+        d.pop("explain_later")
         for key in ("bank_steps", "svc_mvar", "plant_v_kv"):
             d[key] = {str(k): v for k, v in d[key].items()}
         return d
@@ -180,7 +190,7 @@ def record_step(
         grid_objective=whole,
         stop_reason=(decision.extra or {}).get("stop_reason"),
         extra=dict(decision.extra or {}),
-        explanations=explain_step(net, devices, weights, inp, decision, start, plant.svc_mvar),
+        explain_later=lambda: explain_step(net, devices, weights, inp, decision, start, plant.svc_mvar),
         plant_voltage=pf.voltage,
     )
 
