@@ -4,8 +4,6 @@ and a run under attack deciding as without it.  Zenoh traffic stays on 127.0.0.1
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 import threading
 import time
 import zlib
@@ -73,21 +71,21 @@ def test_the_pki_issues_identities_that_chain_to_its_ca_and_refuses_any_other(pk
         Credentials.load(pki_dir, "mallory")
 
 
-def test_pki_commands_write_the_folder_and_refuse_bad_input_in_one_line(tmp_path) -> None:
-    cli = [sys.executable, "-m", "voltzone.orchestrator.cli", "pki"]
+def test_pki_commands_write_the_folder_and_refuse_bad_input_in_one_line(tmp_path, capsys) -> None:
+    from voltzone.orchestrator.cli import main
+
     d = tmp_path / "p"
-    ok = subprocess.run([*cli, "init", str(d)], capture_output=True, text=True, timeout=60)
-    assert ok.returncode == 0, ok.stderr
-    ok = subprocess.run([*cli, "issue", str(d), "orchestrator", "zone0", "--host", "10.0.0.1"],
-                        capture_output=True, text=True, timeout=60)
-    assert ok.returncode == 0, ok.stderr
+    assert main(["pki", "init", str(d)]) == 0
+    assert main(["pki", "issue", str(d), "orchestrator", "zone0", "--host", "10.0.0.1"]) == 0
     assert Credentials.load(d, "zone0").keyring().keys.keys() == {-1, 0}
-    for argv, said in (([*cli, "init", str(d)], "holds a CA already"),
-                       ([*cli, "issue", str(d), "zone0", "eve"], "name='eve'"),
-                       ([*cli, "issue", str(tmp_path / "none"), "zone0"], "ca.pem: certificate"),
-                       ([*cli, "issue", str(d), "zone0", "--host", "a b"], "host='a b'")):
-        bad = subprocess.run(argv, capture_output=True, text=True, timeout=60)
-        assert bad.returncode == 2 and said in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    capsys.readouterr()
+    for argv, said in ((["init", str(d)], "holds a CA already"),
+                       (["issue", str(d), "zone0", "eve"], "name='eve'"),
+                       (["issue", str(tmp_path / "none"), "zone0"], "ca.pem: certificate"),
+                       (["issue", str(d), "zone0", "--host", "a b"], "host='a b'")):
+        assert main(["pki", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and said in err[0], err
     assert sorted(p.name for p in d.iterdir()) == ["ca.key", "ca.pem", "orchestrator.key", "orchestrator.pem",
                                                    "zone0.key", "zone0.pem"]  # nothing half-written
 
@@ -227,7 +225,9 @@ def _signed_run(pki_dir: Path, deployment, attacked_on: str | None) -> tuple[lis
                 attacker.join(10)
 
 
-def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_attempts(pki_dir, router) -> None:
+@pytest.mark.parametrize("mesh_too", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_attempts(pki_dir, router,
+                                                                                     mesh_too) -> None:
     """Orchestrator and agents (processes), every record signed: without an attacker through the
     router; with one through the router (access control: its records as zone 2 or as the
     orchestrator never arrive, those on zone 1's keys are refused by key, replays by number); and
@@ -242,8 +242,10 @@ def test_a_run_under_attack_decides_every_step_as_without_it_and_counts_the_atte
     for a in clean:
         assert a.extra["fallback_zones"] == [] and a.extra["rejected"] == 0
         assert a.extra["zones_rejected"] == {"0": 0, "1": 0, "2": 0}
-    for deployment, endpoint, reasons in ((through_router, router, {"key", "replay"}),
-                                          (mesh, mesh_end, {"key", "replay", "signature"})):
+    cases = [(through_router, router, {"key", "replay"})]
+    if mesh_too:
+        cases.append((mesh, mesh_end, {"key", "replay", "signature"}))
+    for deployment, endpoint, reasons in cases:
         attacked, attacker = _signed_run(pki_dir, deployment, endpoint)
         assert attacker.sent > 10
         for a, b in zip(clean, attacked, strict=True):

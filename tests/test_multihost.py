@@ -124,6 +124,7 @@ def test_a_link_taken_down_is_a_partition_and_a_capped_link_still_carries_the_ru
     assert all(r["max_violation_kv"] < 0.1 for r in records)
 
 
+@pytest.mark.slow
 def test_a_study_runs_on_dask_workers_on_other_hosts(tmp_path) -> None:
     """Client, scheduler and two workers each on its own host; the case files come back to the
     client (the workers write nothing)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyomo.environ as pyo
+import pytest
 
 from voltzone.control import formulation as F
 from voltzone.control.options import Weights
@@ -40,9 +41,11 @@ def test_block_rows_are_the_power_flow_jacobian() -> None:
     assert max(abs(pyo.value(c.body) - pyo.value(c.upper)) for c in rows) < 1e-9
 
 
-def test_without_svcs_the_optimiser_stays_on_the_physical_branch() -> None:
-    """Heavy day, no SVCs: every decision's voltages are the ones the plant flow finds."""
-    cfg = RunConfig(profile="heavy", controller="centralized", no_svc=True, steps=4, progress=False)
+@pytest.mark.parametrize("steps", [2, pytest.param(4, marks=pytest.mark.slow)])
+def test_without_svcs_the_optimiser_stays_on_the_physical_branch(steps: int) -> None:
+    """Heavy day, no SVCs: every decision's voltages are the ones the plant flow finds (2 steps in
+    the default suite, 4 in the slow one)."""
+    cfg = RunConfig(profile="heavy", controller="centralized", no_svc=True, steps=steps, progress=False)
     records, summary = execute(cfg)
     assert summary["plant_failures"] == 0
     assert all(r.max_opt_plant_dv_pu <= 1e-4 for r in records)

@@ -162,11 +162,11 @@ def test_study_refuses_to_mix_seeds(tmp_path, capsys):
 
 def test_resume_after_kill_runs_only_the_missing_cases(tmp_path):
     out = tmp_path / "s"
-    cmd = [sys.executable, "-m", "voltzone.orchestrator.cli", "study", "--models", "centralized", "--cases", "4",
+    cmd = [sys.executable, "-m", "voltzone.orchestrator.cli", "study", "--models", "relax-round", "--cases", "4",
            "--steps", "2", "--jobs", "1", "--out", str(out), "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        folder = out / "cases" / "centralized"
+        folder = out / "cases" / "relax-round"
         deadline = time.monotonic() + 300
         while not list(folder.glob("case-*.json")) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
