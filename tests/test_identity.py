@@ -31,6 +31,14 @@ def pki_dir(tmp_path_factory) -> Path:
     return d
 
 
+def _other_ca(tmp_path: Path, name: str) -> Path:
+    """A second CA's folder holding ``name``'s key and certificate."""
+    other = tmp_path / "other"
+    pki.init(other)
+    pki.issue(other, [name])
+    return other
+
+
 def _boundary(sender: int, seq: int, run: str = "r1", step: int = 0) -> Message:
     return Message.of(run, step, 1, sender, seq, BoundaryBody(vm={3: 1.01}, va={3: 0.0}, steps={}, phase="relax",
                                                                residual=0.0, stable=0))
@@ -50,9 +58,7 @@ def test_the_pki_issues_identities_that_chain_to_its_ca_and_refuses_any_other(pk
     with pytest.raises(InputError, match="holds a CA already"):
         pki.init(pki_dir)
     # a certificate of another CA, dropped into the folder, is refused by name
-    other = tmp_path / "other"
-    pki.init(other)
-    pki.issue(other, ["zone5"])
+    other = _other_ca(tmp_path, "zone5")
     bad = tmp_path / "bad"
     shutil.copytree(pki_dir, bad)
     shutil.copy(other / "zone5.pem", bad / "zone5.pem")
@@ -157,10 +163,7 @@ def test_the_router_holds_links_to_mutual_tls_and_each_identity_to_its_keys(pki_
         # the observer reads (its own step is delivered only inside its own session)
         assert sorted(d for _, d in _drain(seen, 0.1)) == [b"observer step", b"own"]
         # no certificate, or one of another CA: the router refuses the link (a client cannot open)
-        other = tmp_path / "other"
-        pki.init(other)
-        pki.issue(other, ["zone1"])
-        for creds in (None, other):
+        for creds in (None, _other_ca(tmp_path, "zone1")):
             with pytest.raises(InputError, match="cannot open the session"):
                 _session(creds, "zone1", router)
         with pytest.raises(InputError, match="every endpoint is tls"):
@@ -264,9 +267,7 @@ def test_bad_deployment_configuration_is_one_line_naming_file_and_field(pki_dir,
     partial = tmp_path / "partial"
     shutil.copytree(pki_dir, partial)
     (partial / "zone2.pem").unlink()
-    other = tmp_path / "other"
-    pki.init(other)
-    pki.issue(other, ["zone1"])
+    other = _other_ca(tmp_path, "zone1")
     wrong_ca = tmp_path / "wrong"
     shutil.copytree(pki_dir, wrong_ca)
     shutil.copy(other / "zone1.pem", wrong_ca / "zone1.pem")

@@ -16,7 +16,7 @@ from enum import StrEnum
 
 from voltzone.bus.codec import BoundaryBody, DecisionBody, HeartbeatBody, Message, encode
 from voltzone.bus.guard import MessageGuard, sequence_start
-from voltzone.bus.pki import Credentials
+from voltzone.bus.pki import Credentials, crypto_seconds
 from voltzone.bus.transport import Transport, key
 
 
@@ -99,8 +99,7 @@ class AgentLink:
 
     def crypto_s(self) -> float:
         """Time this link spent signing and checking signatures so far (s; 0 without identities)."""
-        keyring = self.guard.keyring
-        return (self.signer.seconds if self.signer else 0.0) + (keyring.seconds if keyring else 0.0)
+        return crypto_seconds(self.signer, self.guard.keyring)
 
     def zones_alive(self) -> set[int]:
         """The zones whose liveliness token is up."""

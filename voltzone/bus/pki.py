@@ -246,6 +246,11 @@ class Keyring:
         return True
 
 
+def crypto_seconds(signer: Signer | None, keyring: Keyring | None) -> float:
+    """CPU time a process's signer and keyring spent so far (s; 0 without identities)."""
+    return (signer.seconds if signer else 0.0) + (keyring.seconds if keyring else 0.0)
+
+
 @dataclass(frozen=True)
 class Credentials:
     """One process's identity in a PKI folder: its key and certificate, the CA's and every peer's."""
@@ -325,4 +330,4 @@ class Credentials:
                 "connect_certificate": cert, "connect_private_key": key}
 
 
-__all__ = ["Credentials", "Keyring", "Signer", "init", "issue", "sender_of"]
+__all__ = ["Credentials", "Keyring", "Signer", "crypto_seconds", "init", "issue", "sender_of"]

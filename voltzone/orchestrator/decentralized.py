@@ -24,7 +24,7 @@ import numpy as np
 from voltzone.agents.zone_agent import ZoneAgent, drive
 from voltzone.bus.codec import DecisionBody, Message, StepBody, StopBody, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
-from voltzone.bus.pki import Credentials
+from voltzone.bus.pki import Credentials, crypto_seconds
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.controllers import Controller, Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
@@ -173,8 +173,7 @@ class DecentralizedController:
 
     def crypto_s(self) -> float:
         """Time this orchestrator spent signing and checking signatures so far (s)."""
-        keyring = self.guard.keyring
-        return (self.signer.seconds if self.signer else 0.0) + (keyring.seconds if keyring else 0.0)
+        return crypto_seconds(self.signer, self.guard.keyring)
 
     def decide(self, inp: StepInput) -> Decision:
         t0 = time.perf_counter()
