@@ -46,6 +46,13 @@ def test_every_zone_decides_and_the_plant_verifies(setup, method: str) -> None:
         assert all(r.extra["rounds"] == 1 for r in records)
     for a in ctrl.agents:
         assert a.rejected == 0 and a.decisions_sent == len(records)
+    for r in records:  # each agent's health as the step ended: alive, just heard, its rounds and stop
+        health = r.extra["zones_health"]
+        assert sorted(health) == [str(z.id) for z in zoning.zones]
+        assert all(h["alive"] and 0.0 <= h["heartbeat_age_s"] < 5.0 for h in health.values())
+        assert max(h["round"] for h in health.values()) == r.extra["rounds"]
+        assert {h["stop"] for h in health.values()} >= {r.extra["stop_reason"]}
+        assert method == "independent" or all(h["phase"] is not None for h in health.values())
     for r in records:  # what the step cost: every round's messages counted, one core per zone
         assert r.extra["bytes_sent"] >= (r.extra["rounds"] - 1) * 100
         assert 0.0 < r.extra["critical_path_s"] <= r.seconds and r.extra["agent_peak_rss_mb"] > 50

@@ -32,6 +32,7 @@ EXAMPLES = {
                  "seconds": 0.3, "degraded": 0, "silent": {}, "settings": "0123456789abcdef", "stop": "converged"},
     "heartbeat": {},
     "stop": {},
+    "record": {"record": '{"step": 3, "max_violation_kv": 0.0}'},
 }
 
 
@@ -189,7 +190,7 @@ def test_zenoh_peers_on_loopback() -> None:
 @pytest.mark.parametrize("kind", sorted(BODIES))
 def test_each_kind_is_one_record_that_round_trips(kind):
     body = BODIES[kind](**EXAMPLES[kind])
-    msg = Message.of("r", 2, 3, 0 if kind not in ("step", "stop") else -1, 9, body)
+    msg = Message.of("r", 2, 3, 0 if kind not in ("step", "stop", "record") else -1, 9, body)
     assert msg.kind == kind
     back = decode(encode(msg))
     assert back.body == body and type(back.body) is BODIES[kind]

@@ -106,39 +106,103 @@ def test_the_page_shows_the_grid_and_a_switchings_reason_without_console_errors(
         _stop(proc)
 
 
-def test_a_step_appended_by_a_running_supervise_appears_within_2_s(tmp_path) -> None:
-    log = tmp_path / "decisions.jsonl"
-    proc, url = _console("--live", str(log))  # before the log exists: the console waits for it
-    driver = _browser()
-    sup = None
+def _agents(driver) -> dict[str, list[str]]:
+    """The agents' panel: zone -> its cells."""
+    return driver.execute_script(  # in one go: the live panel is redrawn twice a second
+        "return Object.fromEntries([...document.querySelectorAll('#agents tbody tr')].map(r => "
+        "[r.id.replace('agent-', ''), [...r.cells].slice(1).map(c => c.textContent)]))")
+
+
+def test_a_step_a_running_supervise_logs_or_publishes_appears_within_2_s(tmp_path) -> None:
+    """Two consoles follow one supervised run with identities: one tails its decision log, one reads its
+    bus as an observer.  Each step shows on both pages within 2 s of being logged; the bus page shows
+    every agent alive and heard from while the run goes, and the run's end."""
+    from voltzone.bus import pki
+
+    pki.init(tmp_path / "pki")
+    pki.issue(tmp_path / "pki", ["orchestrator", "zone0", "zone1", "zone2", "observer"])
+    log, endpoint = tmp_path / "decisions.jsonl", f"tls/127.0.0.1:{free_loopback_port()}"
+    consoles = [_console("--live", str(log)),  # before the log exists: the console waits for it
+                _console("--live", endpoint, "--pki", str(tmp_path / "pki"), "--identity", "observer")]
+    drivers, sup = [], None
     try:
-        driver.get(url)
-        _ready(driver)
+        for _, url in consoles:
+            drivers.append(_browser())
+            drivers[-1].get(url)
+            _ready(drivers[-1])
         sup = subprocess.Popen([*CLI, "supervise", "--steps", "4", "--deadline", "30", "--heartbeat", "0.25",
-                                "--heartbeat-timeout", "2", "--quiet", "--log", str(log)],
+                                "--heartbeat-timeout", "2", "--quiet", "--log", str(log), "--pki",
+                                str(tmp_path / "pki"), "--listen", endpoint],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        lags, rows = [], lambda: len(driver.find_elements(By.CSS_SELECTOR, "#timeline li"))
-        while True:  # every step logged after the page loaded is timed until it shows
+        lags, health = [], []
+        rows = [lambda d=d: len(d.find_elements(By.CSS_SELECTOR, "#timeline li")) for d in drivers]
+        while True:  # every step logged after the pages loaded is timed until it shows on both
             ended = sup.poll() is not None
             logged = log.read_bytes().count(b"\n") - 1 if log.exists() else 0
-            if logged > rows():
+            if logged > min(r() for r in rows):
                 t = time.monotonic()
-                while rows() < logged:
+                while min(r() for r in rows) < logged:
                     assert time.monotonic() - t < 2.0, "a logged step did not appear within 2 s"
                     time.sleep(0.02)
                 lags.append(time.monotonic() - t)
+                health.append(_agents(drivers[1]))
             elif ended:
                 break
             time.sleep(0.02)
         assert sup.wait(timeout=120) == 0, sup.stderr.read()
-        assert rows() == 4 and len(lags) >= 1 and max(lags) < 2.0, lags
-        driver.save_screenshot(str(tmp_path / "console-live.png"))
+        assert [r() for r in rows] == [4, 4] and len(lags) >= 1 and max(lags) < 2.0, lags
+        assert all(sorted(h) == ["0", "1", "2"] for h in health), health
+        assert len(health) >= 2, health
+        for h in health[:-1]:  # heard while the run went (the agents leave after the last step): alive, and
+            # a heartbeat younger than its timeout
+            assert all(cells[0] == "yes" and float(cells[1].split()[0]) < 2.0 for cells in h.values()), h
+        t = time.monotonic()  # the orchestrator's stop, and the agents' liveliness gone
+        while "the run has ended" not in drivers[1].find_element(By.ID, "agents-note").text or any(
+                cells[0] == "yes" for cells in _agents(drivers[1]).values()):
+            assert time.monotonic() - t < 10.0, _agents(drivers[1])
+            time.sleep(0.1)
+        for d, name in zip(drivers, ("log", "bus"), strict=True):
+            d.save_screenshot(str(tmp_path / f"console-live-{name}.png"))
+            assert [e for e in d.get_log("browser") if e["level"] == "SEVERE"] == []
+        print(f"steps shown after logging (s): {[round(x, 3) for x in lags]}")
+    finally:
+        for d in drivers:
+            d.quit()
+        for p in [c for c, _ in consoles] + [sup]:
+            if p is not None:
+                _stop(p)
+
+
+def test_a_zenoh_compare_folder_shows_each_agents_health_at_each_step(tmp_path) -> None:
+    out = tmp_path / "cmp"
+    assert main(["compare", "--transport", "zenoh", "--methods", "exchange,rule", "--steps", "2", "--quiet",
+                 "--out", str(out)]) == 0
+    proc, url = _console("--run", str(out))
+    driver = _browser()
+    try:
+        driver.get(url)
+        _ready(driver)
+        assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
+        select = driver.find_element(By.ID, "run")
+        assert sorted(o.text for o in select.find_elements(By.TAG_NAME, "option")) == ["exchange", "rule"]
+        driver.execute_script("const s = document.getElementById('run'); s.value = 'exchange';"
+                              "s.dispatchEvent(new Event('change'));")
+        agents = _agents(driver)  # the last step: every zone alive, its rounds and why it stopped
+        assert sorted(agents) == ["0", "1", "2"] and all(c[0] == "yes" and c[3].isdigit() for c in agents.values())
+        assert all(c[5] for c in agents.values()), agents
+        driver.find_element(By.ID, "step-1").click()
+        assert driver.find_element(By.ID, "agents-note").text == "at the end of step 1"
+        move = driver.find_elements(By.CSS_SELECTOR, "#moves li.move")[0]
+        move.click()
+        assert "saves" in driver.find_element(By.ID, "reason").text
+        driver.execute_script("const s = document.getElementById('run'); s.value = 'rule';"
+                              "s.dispatchEvent(new Event('change'));")
+        assert _agents(driver) == {} and "no zone agents" in driver.find_element(By.ID, "agents-note").text
+        driver.save_screenshot(str(tmp_path / "console-zenoh-run.png"))
         assert [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
     finally:
         driver.quit()
-        for p in (proc, sup):
-            if p is not None:
-                _stop(p)
+        _stop(proc)
 
 
 def test_bad_console_input_is_one_line_and_exit_code_2(rule_run, tmp_path, capsys) -> None:
@@ -149,7 +213,11 @@ def test_bad_console_input_is_one_line_and_exit_code_2(rule_run, tmp_path, capsy
         for argv, said in ((["--run", str(tmp_path)], "not a voltzone run folder"),
                            (["--live", str(rule_run / "summary.json")], "not a voltzone decision log"),
                            ([], "give exactly one of"),
-                           (["--run", str(rule_run), "--port", str(port)], f"cannot listen on 127.0.0.1:{port}")):
+                           (["--run", str(rule_run), "--port", str(port)], f"cannot listen on 127.0.0.1:{port}"),
+                           (["--live", "tcp/nohost"], "not a Zenoh endpoint"),
+                           (["--live", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --pki"),
+                           (["--live", "tls/127.0.0.1:7447", "--pki", str(tmp_path)], "ca.pem: certificate='ca.pem': missing"),
+                           (["--live", "tcp/127.0.0.1:7447", "--run-id", "a.b"], "letters, digits")):
             assert main(["console", *argv]) == 2, argv
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and said in err[0], err

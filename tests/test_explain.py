@@ -9,6 +9,7 @@ import pytest
 from voltzone.control.formulation import study_objective
 from voltzone.control.plant import plant_flow
 from voltzone.orchestrator.cli import main
+from voltzone.orchestrator.explain import explanation_order
 from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
 from voltzone.orchestrator.simulate import simulate
 
@@ -62,6 +63,12 @@ def test_what_a_move_saved_is_the_objective_of_a_plant_flow_without_it(rule_day)
     move = next(m for m in records[k].explained()["moves"] if m["device"] == "bank" and m["bus"] == bus)
     assert whole(decided) == pytest.approx(records[k].grid_objective, rel=1e-9)  # the same plant as the record's
     assert move["saved"] == pytest.approx(whole(held) - whole(decided), rel=1e-6, abs=1e-9)
+
+
+def test_bank_switchings_are_explained_before_larger_svc_moves() -> None:
+    moved = [("svc", 0, 150.0), ("bank", 1, 100.0), ("svc", 2, 5.0), ("bank", 0, 200.0), ("svc", 1, 60.0)]
+    assert [(k, i) for k, i, _ in explanation_order(moved)] == [("bank", 0), ("bank", 1), ("svc", 0), ("svc", 1),
+                                                                  ("svc", 2)]
 
 
 def test_explain_reads_a_run_a_compare_folder_and_a_decision_log(tmp_path, capsys) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from voltzone.agents.settings import DEFAULT_MAX_ROUNDS
-from voltzone.bus.codec import BoundaryBody, HeartbeatBody, Message, StopBody, encode
+from voltzone.bus.codec import BoundaryBody, HeartbeatBody, Message, RecordBody, StopBody, encode
 from voltzone.bus.guard import MessageGuard
 from voltzone.control.placement import case_device_set
 from voltzone.errors import InputError
@@ -155,7 +155,7 @@ def test_guard_drops_and_counts_what_it_must():
 
     def msg(kind="boundary", run="run1", step=3, sender=1, seq=10):
         body = {"boundary": BoundaryBody(vm={}, va={}, steps={}, phase="newton", residual=0.0, stable=0),
-                "stop": StopBody()}.get(kind, HeartbeatBody())
+                "stop": StopBody(), "record": RecordBody("{}")}.get(kind, HeartbeatBody())
         return encode(Message.of(run, step, 1, sender, seq, body))
 
     assert g.admit(msg(), 3) is not None
@@ -167,7 +167,10 @@ def test_guard_drops_and_counts_what_it_must():
     assert g.admit(b"\x93garbage", 3) is None
     assert g.admit(msg(step=2, seq=14), 3) is None  # stale step: counted apart
     assert g.admit(msg(kind="heartbeat", step=2, seq=15), 3) is not None  # heartbeats are never stale
-    assert dict(g.rejected) == {"replay": 2, "run": 1, "sender": 2, "schema": 1} and g.stale == 1
+    assert g.admit(msg(kind="record", sender=1, seq=16), 3) is None  # only the orchestrator's records
+    assert g.admit(msg(kind="record", sender=-1, seq=17), 3, on_key="voltzone/run1/step") is None  # its key
+    assert g.admit(msg(kind="record", sender=-1, seq=18), 3, on_key="voltzone/run1/record") is not None
+    assert dict(g.rejected) == {"replay": 2, "run": 1, "sender": 3, "schema": 1, "key": 1} and g.stale == 1
 
 
 @pytest.mark.parametrize("spec, field", [("kill:9@2", "zone"), ("kill:1@0", "step"), ("drop:2", "rate"),

@@ -13,12 +13,29 @@ import msgpack
 import pytest
 
 from voltzone.bus import pki
-from voltzone.bus.codec import BoundaryBody, Message, StopBody, encode
+from voltzone.bus.codec import (
+    BoundaryBody,
+    DecisionBody,
+    HeartbeatBody,
+    Message,
+    RecordBody,
+    StepBody,
+    StopBody,
+    encode,
+)
 from voltzone.bus.guard import MessageGuard
 from voltzone.bus.pki import Credentials
 from voltzone.bus.router import RouterConfig, serve
-from voltzone.bus.transport import ZenohSettings, ZenohTransport, free_loopback_port, key
+from voltzone.bus.transport import (
+    InProcessHub,
+    InProcessTransport,
+    ZenohSettings,
+    ZenohTransport,
+    free_loopback_port,
+    key,
+)
 from voltzone.errors import InputError
+from voltzone.orchestrator.observer import BusObserver
 
 NAMES = ["orchestrator", "zone0", "zone1", "zone2", "router", "observer"]
 
@@ -159,9 +176,11 @@ def test_the_router_holds_links_to_mutual_tls_and_each_identity_to_its_keys(pki_
         zone1.publish(key("r1", "zone", 2, "boundary"), b"as zone 2")
         zone1.publish(key("r1", "step"), b"a step")
         observer.publish(key("r1", "step"), b"observer step")
+        zone1.publish(key("r1", "record"), b"a zone's record")
+        orch.publish(key("r1", "record"), b"step record")
         assert [d for _, d in _drain(sub)] == [b"own"]
         # the observer reads (its own step is delivered only inside its own session)
-        assert sorted(d for _, d in _drain(seen, 0.1)) == [b"observer step", b"own"]
+        assert sorted(d for _, d in _drain(seen, 0.1)) == [b"observer step", b"own", b"step record"]
         # no certificate, or one of another CA: the router refuses the link (a client cannot open)
         for creds in (None, _other_ca(tmp_path, "zone1")):
             with pytest.raises(InputError, match="cannot open the session"):
@@ -323,3 +342,53 @@ def test_two_sites_each_with_its_router_run_the_day_through_both(pki_dir) -> Non
             r.join(10)
     assert [r.extra["fallback_zones"] for r in records] == [[], []]
     assert all(r.extra["rejected"] == 0 for r in records)
+
+
+def _decision(stop: str = "converged") -> DecisionBody:
+    return DecisionBody(bank_steps={3: 1}, svc_mvar={}, svc_setpoint_pu={}, p_free_mw={}, vm={3: 1.0},
+                        status="optimal", objective=1.0, rounds=4, mismatch=0.0, seconds=0.1, degraded=0, silent={},
+                        settings="0" * 16, stop=stop, phase="polish")
+
+
+def test_an_observer_hears_each_zones_health_and_only_signed_records(pki_dir) -> None:
+    """On the in-process bus: the run followed is the first one a signed record names; a record
+    signed with another zone's key, or of another run, changes nothing."""
+    hub = InProcessHub()
+    orch, zone0, zone1, watcher = (InProcessTransport(hub) for _ in range(4))
+    sign = {n: Credentials.load(pki_dir, n).signer() for n in ("orchestrator", "zone0", "zone1")}
+    obs = BusObserver(watcher, {0, 1, 2}, keyring=Credentials.load(pki_dir, "observer").keyring())
+    try:
+        zone0.declare_alive("zone0", "r1")
+        zone1.publish(key("r1", "zone", 0, "boundary"), encode(_boundary(0, 5), sign["zone1"]))  # forged
+        obs.poll()
+        assert obs.run is None
+        zone0.publish(key("r1", "zone", 0, "heartbeat"), encode(Message.of("r1", 0, 1, 0, 6, HeartbeatBody()),
+                                                                 sign["zone0"]))
+        zone0.publish(key("r1", "zone", 0, "boundary"), encode(_boundary(0, 7), sign["zone0"]))
+        obs.poll()
+        h = obs.health()
+        assert h["run"] == "r1" and h["zones"]["0"]["alive"] and h["zones"]["0"]["phase"] == "relax"
+        assert h["zones"]["0"]["round"] == 1 and h["zones"]["1"] == {
+            "alive": False, "heartbeat_age_s": None, "step": None, "round": 0, "phase": None, "stop": None}
+        zone0.publish(key("r1", "zone", 0, "decision"), encode(Message.of("r1", 0, 4, 0, 8, _decision()),
+                                                                sign["zone0"]))
+        zone1.publish(key("r1", "zone", 0, "decision"), encode(Message.of("r1", 0, 9, 0, 99, _decision("deadline")),
+                                                                sign["zone1"]))  # forged
+        zone0.publish(key("r2", "zone", 0, "decision"), encode(Message.of("r2", 0, 9, 0, 100, _decision("deadline")),
+                                                                sign["zone0"]))  # another run
+        orch.publish(key("r1", "step"), encode(Message.of("r1", 0, 0, -1, 1, StepBody(
+            p_mw=[], q_mvar=[], prev_steps=[], prev_svc_mvar=[], boundary_vm={}, boundary_va={}, deadline_s=1.0,
+            out_branches=[], solver_time_limit_s={}, settings="{}")), sign["orchestrator"]))
+        orch.publish(key("r1", "record"), encode(Message.of("r1", 0, 0, -1, 2, RecordBody('{"step": 0}')),
+                                                  sign["orchestrator"]))
+        zone1.publish(key("r1", "record"), encode(Message.of("r1", 0, 0, -1, 3, RecordBody('{"step": 1}')),
+                                                   sign["zone1"]))  # forged
+        obs.poll()
+        h = obs.health()
+        assert h["step"] == 0 and obs.records == [{"step": 0}]
+        assert (h["zones"]["0"]["stop"], h["zones"]["0"]["round"], h["zones"]["0"]["phase"]) == ("converged", 4,
+                                                                                                  "polish")
+        assert h["rejected"] == {"signature": 2, "run": 1}
+        assert 0.0 <= h["zones"]["0"]["heartbeat_age_s"] < 1.0
+    finally:
+        obs.close()

@@ -515,7 +515,7 @@ class ZoneRounds:
             bank_steps=steps, svc_mvar=svc, svc_setpoint_pu=setp, p_free_mw=pfree, vm=vm, status=status,
             objective=obj, rounds=rounds, mismatch=mismatch if np.isfinite(mismatch) else 1e9,
             seconds=seconds, degraded=int(late or bool(self.st.silent)),
-            silent={z: 1 for z in sorted(self.st.silent)}, settings=digest, stop=str(stop))
+            silent={z: 1 for z in sorted(self.st.silent)}, settings=digest, stop=str(stop), phase=str(self.st.phase))
         return body
 
 

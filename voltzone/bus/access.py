@@ -5,7 +5,7 @@ the link was opened with (mutual TLS, :mod:`voltzone.bus.pki`); anything not all
 
 * ``zoneN`` publishes on ``voltzone/*/zone/N/**`` and its own liveliness token only, and receives
   the steps, the boundary messages and heartbeats (not the other zones' decisions);
-* ``orchestrator`` publishes the steps and receives everything the zones send;
+* ``orchestrator`` publishes the steps and the step records, and receives everything the zones send;
 * ``observer...`` receives everything and publishes nothing;
 * ``router...`` (the routers of other sites) pass everything.
 
@@ -43,7 +43,7 @@ def _zone_rules(name: str, z: int) -> list[dict]:
 
 def _orchestrator_rules(name: str) -> list[dict]:
     zones = "voltzone/*/zone/**"
-    return [_rule(f"{name}-publish", "ingress", ["put"], ["voltzone/*/step"]),
+    return [_rule(f"{name}-publish", "ingress", ["put"], ["voltzone/*/step", "voltzone/*/record"]),
             _rule(f"{name}-token", "ingress", ["liveliness_token"], [f"voltzone/*/alive/{name}"]),
             _rule(f"{name}-subscribe", "ingress", ["declare_subscriber"], [zones]),
             _rule(f"{name}-watch", "ingress", _LIVE, [ALIVE]),

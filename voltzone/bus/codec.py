@@ -5,7 +5,8 @@ Every message carries ``v`` (format version), ``kind``, ``run`` (run id), ``step
 application sequence number) and a ``payload`` map whose fields depend on the kind.
 
 The payload of each kind is one frozen record (:data:`BODIES`: :class:`StepBody`,
-:class:`BoundaryBody`, :class:`DecisionBody`, :class:`HeartbeatBody`, :class:`StopBody`); senders
+:class:`BoundaryBody`, :class:`DecisionBody`, :class:`HeartbeatBody`, :class:`StopBody`,
+:class:`RecordBody`); senders
 build the record (:meth:`Message.of`), the codec checks a received payload against the record's
 fields and their types, and receivers read :attr:`Message.body`.
 
@@ -30,7 +31,7 @@ import msgpack
 VERSION = 2
 SIGNATURE_BYTES = 64
 """an Ed25519 signature"""
-KINDS = ("step", "boundary", "decision", "heartbeat", "stop")
+KINDS = ("step", "boundary", "decision", "heartbeat", "stop", "record")
 REJECTED: Counter[str] = Counter()
 """reason -> count of rejected messages in this process"""
 
@@ -119,6 +120,8 @@ class DecisionBody:
     """messages the zone's guard rejected so far (schema, signature, run, sender, key, replay)"""
     crypto_s: float | None = None
     """CPU time the zone spent signing its records and checking others' in the step (s)"""
+    phase: str | None = None
+    """the :class:`~voltzone.agents.zone_agent.Phase` of the zone's last round"""
 
 
 @dataclass(frozen=True)
@@ -131,8 +134,18 @@ class StopBody:
     """The orchestrator ends the run: every agent leaves."""
 
 
+@dataclass(frozen=True)
+class RecordBody:
+    """The orchestrator's step record, as the plant verified it: for observers (``voltzone console
+    --live ENDPOINT``); the zones do not subscribe to it."""
+
+    record: str
+    """the step record as JSON text (the decision log's ``record``)"""
+
+
 BODIES: dict[str, type] = {"step": StepBody, "boundary": BoundaryBody, "decision": DecisionBody,
-                           "heartbeat": HeartbeatBody, "stop": StopBody}
+                           "heartbeat": HeartbeatBody, "stop": StopBody,
+                           "record": RecordBody}
 """the one record of each message kind: the codec validates a payload against its fields"""
 
 _WIRE = {"list": list, "dict": dict, "float": (int, float), "int": int, "str": str}

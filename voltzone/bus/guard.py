@@ -7,7 +7,7 @@ A message is dropped, and its reason counted, when it
 * is not signed by its sender, where the run has identities (``signature``),
 * belongs to another run (``run``),
 * comes from a sender that is not part of this run or is the wrong sender for its kind
-  (``sender``: only the orchestrator, id -1, sends ``step`` and ``stop``; only zones send the rest),
+  (``sender``: only the orchestrator, id -1, sends ``step``, ``stop`` and ``record``; only zones send the rest),
   or arrived on a key that is not its sender's (``key``: zone Z publishes on ``zone/Z/...`` only),
 * repeats or precedes a sequence number already seen from that sender for that kind of message
   (``replay``; each kind travels on its own key, ordered within it but not across keys); senders
@@ -33,7 +33,7 @@ from voltzone.bus.codec import DecodeError, Message, SignatureError, open_record
 from voltzone.bus.transport import key
 
 ORCHESTRATOR = -1
-_FROM_ORCHESTRATOR = ("step", "stop")
+_FROM_ORCHESTRATOR = ("step", "stop", "record")
 
 
 def sequence_start() -> int:
@@ -44,6 +44,8 @@ def sequence_start() -> int:
 
 def key_of(msg: Message) -> str:
     """The key its sender publishes ``msg`` on."""
+    if msg.kind == "record":
+        return key(msg.run, "record")
     return key(msg.run, "step") if msg.kind in _FROM_ORCHESTRATOR else key(msg.run, "zone", msg.sender, msg.kind)
 
 

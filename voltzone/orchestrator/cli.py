@@ -372,10 +372,14 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def cmd_console(args: argparse.Namespace) -> int:
-    from voltzone.orchestrator.console import check_port, open_source, serve
+    from voltzone.agents.process import RUN_ID
+    from voltzone.orchestrator.console import BusOptions, check_port, open_source, serve
 
-    source = open_source(args.run, args.study, args.live, args.case)
+    if args.run_id is not None and not RUN_ID.match(args.run_id):
+        raise InputError("--run-id", "run", args.run_id, "letters, digits, '-' and '_' only")
     check_port(args.host, args.port)
+    bus = BusOptions(zones=args.zones, pki=args.pki, identity=args.identity, run_id=args.run_id)
+    source = open_source(args.run, args.study, args.live, args.case, bus)
     return serve(source, args.host, args.port, args.zones)
 
 
@@ -697,9 +701,15 @@ def _run_parsers(sub) -> None:
              cmd_console)
     p.add_argument("--run", help="a run or compare folder, or a decision log: replay it")
     p.add_argument("--study", help="a Monte Carlo study folder: browse its cases")
-    p.add_argument("--live", help="the decision log of a running voltzone supervise: follow it")
+    p.add_argument("--live", help="follow a running voltzone supervise: its decision log (LOG), or its bus "
+                   "(a Zenoh ENDPOINT such as tls/HOST:7447: the step records and the agents' health as they are "
+                   "heard)")
     p.add_argument("--case", help="the grid (default: the run's own, else south_norway16)")
     p.add_argument("--zones", type=_zones_arg, default="3", help="zones to colour: a number or a zones.json")
+    _add_pki(p, "with --live ENDPOINT the console reads the bus as --identity")
+    p.add_argument("--identity", default="observer", help="with --live ENDPOINT and --pki: the console's identity, "
+                   "a read-only observer... one (default: observer)")
+    p.add_argument("--run-id", help="with --live ENDPOINT: the run to follow (default: the first one heard)")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on")
     p.add_argument("--port", type=int, default=8750, help="port to serve on")
 

@@ -7,12 +7,18 @@ is fetched at run time.  The page asks for:
 * ``/api/grid``: buses (a geographic layout where the case has one, a computed one elsewhere),
   branches, zones and bands;
 * ``/api/steps``: the step records of the source, with their explanations;
-* ``/api/events``: server-sent events, one per step appended to a live decision log;
+* ``/api/health``: the agents' health heard on the bus (``--live ENDPOINT``; null otherwise: the
+  step records hold it, per step);
+* ``/api/events``: server-sent events, one per step appended to a live run, and with the bus the
+  agents' health (event ``health``) twice a second;
 * ``/steps.csv``: the step table.
 
 Sources: ``--run DIR`` (a run or compare folder, or a decision log: a finished run replayed),
 ``--study DIR`` (a Monte Carlo study: one run per model and case), ``--live LOG`` (the decision log
-of a running ``voltzone supervise``, followed as it grows; one that does not exist yet is waited for).
+of a running ``voltzone supervise``, followed as it grows; one that does not exist yet is waited for)
+or ``--live ENDPOINT`` (the bus of a running ``voltzone supervise``, joined with a read-only
+``observer`` identity: its step records and the agents' health as they are heard,
+:mod:`voltzone.orchestrator.observer`).
 """
 
 from __future__ import annotations
@@ -21,51 +27,87 @@ import asyncio
 import csv
 import io
 import json
+import re
 import socket
+import time
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import networkx as nx
 import numpy as np
 
+from voltzone.bus.transport import ENDPOINT
 from voltzone.errors import InputError
+
+if TYPE_CHECKING:
+    from voltzone.orchestrator.observer import BusObserver
 
 ASSETS = {"console.js": "text/javascript", "console.css": "text/css"}
 POLL_S = 0.2
-"""how often a live decision log is looked at (s)"""
+"""how often a live decision log (or the bus observer's records) is looked at (s)"""
+HOST_PORT = re.compile(r"^(tcp|tls|udp|quic)/(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}$")
+"""an endpoint the console can join"""
+HEALTH_S = 0.5
+"""how often the agents' health heard on the bus is pushed to the page (s)"""
 
 
 @dataclass
 class Source:
-    """Where the console's steps come from: named runs, and for a live log the file followed."""
+    """Where the console's steps come from: named runs; for a live log the file followed, for the bus
+    its observer."""
 
     runs: dict[str, list[dict]]
     case: str
     live: Path | None = None
+    observer: BusObserver | None = None
+
+    @property
+    def live_name(self) -> str | None:
+        """The run that grows, if any."""
+        if self.observer is not None:
+            return next(iter(self.runs))
+        return self.live.name if self.live is not None else None
 
     def refresh(self) -> list[dict]:
-        """A live log's steps, read again (a replayed run's are fixed)."""
-        if self.live is None or not self.live.exists():
+        """The growing run's steps, read again (a replayed run's are fixed)."""
+        if self.observer is not None:
+            with self.observer.lock:
+                records = list(self.observer.records)
+        elif self.live is None or not self.live.exists():
             return self.runs.get(self.live.name, []) if self.live is not None else []
-        from voltzone.orchestrator.decision_log import DecisionLog
+        else:
+            from voltzone.orchestrator.decision_log import DecisionLog
 
-        records = [e["record"] for e in DecisionLog(self.live, repair=False).entries]
-        self.runs[self.live.name] = records
+            records = [e["record"] for e in DecisionLog(self.live, repair=False).entries]
+        self.runs[self.live_name] = records
         return records
 
+    def health(self) -> dict | None:
+        """The agents' health as heard on the bus now (None: the records' own, per step)."""
+        return self.observer.health() if self.observer is not None else None
 
-def open_source(run: str | None, study: str | None, live: str | None, case: str | None) -> Source:
+    def close(self) -> None:
+        if self.observer is not None:
+            self.observer.close()
+            self.observer.transport.close()
+
+
+def open_source(run: str | None, study: str | None, live: str | None, case: str | None,
+                bus: BusOptions | None = None) -> Source:
     """The console's source from exactly one of ``--run``, ``--study``, ``--live``; refused in one line."""
     from voltzone.orchestrator.explain import load_runs
 
     given = [(k, v) for k, v in (("--run", run), ("--study", study), ("--live", live)) if v]
     if len(given) != 1:
         raise InputError("console", "source", ", ".join(k for k, _ in given) or "none",
-                         "give exactly one of --run DIR, --study DIR, --live LOG")
+                         "give exactly one of --run DIR, --study DIR, --live LOG|ENDPOINT")
     option, path = given[0]
     if option == "--study":
         return _study_source(Path(path), case)
+    if option == "--live" and ENDPOINT.match(path):
+        return _bus_source(path, case or "south_norway16", bus or BusOptions())
     if option == "--live":
         p = Path(path)
         from voltzone.orchestrator.decision_log import is_decision_log
@@ -77,6 +119,45 @@ def open_source(run: str | None, study: str | None, live: str | None, case: str 
         return src
     runs = load_runs(path)
     return Source(runs, case or _case_of(Path(path)) or "south_norway16")
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    """How ``--live ENDPOINT`` joins the bus."""
+
+    zones: str = "3"
+    """the run's zones (its agents' ids)"""
+    pki: str | None = None
+    """the deployment's PKI folder: mutual TLS, and only signed records count"""
+    identity: str = "observer"
+    """the console's identity there: an ``observer...`` one, which may read and publish nothing"""
+    run_id: str | None = None
+    """the run to follow (default: the first one heard)"""
+
+
+def _bus_source(endpoint: str, case_name: str, opts: BusOptions) -> Source:
+    """Follow a run on the bus as an observer; a non-observer identity is refused."""
+    from voltzone.bus.pki import Credentials
+    from voltzone.bus.transport import ZenohSettings, ZenohTransport
+    from voltzone.control.placement import controlled_case
+    from voltzone.grid.cases import load_case
+    from voltzone.orchestrator.observer import BusObserver
+    from voltzone.zones.model import zoning_for
+
+    if not HOST_PORT.match(endpoint):
+        raise InputError("--live", "live", endpoint, "not a Zenoh endpoint such as tls/HOST:PORT")
+    if bool(opts.pki) != endpoint.startswith("tls/"):
+        raise InputError("--live", "live", endpoint, "with --pki the endpoint is tls/HOST:PORT" if opts.pki
+                         else "a tls/ endpoint needs --pki DIR (the deployment's identities)")
+    if opts.pki and not opts.identity.startswith("observer"):
+        raise InputError("--identity", "identity", opts.identity,
+                         "the console reads the bus with a read-only identity: observer...")
+    creds = Credentials.load(opts.pki, opts.identity) if opts.pki else None
+    case, devices = controlled_case(load_case(case_name), None)
+    zone_ids = {z.id for z in zoning_for(case, devices, opts.zones).zones}
+    transport = ZenohTransport(ZenohSettings(connect=(endpoint,), tls=creds.tls() if creds else None))
+    observer = BusObserver(transport, zone_ids, opts.run_id, creds.keyring() if creds else None).start()
+    return Source({f"bus {endpoint}": []}, case_name, observer=observer)
 
 
 def _case_of(path: Path) -> str | None:
@@ -183,7 +264,11 @@ def build_app(source: Source, zones: str = "3"):
 
     async def api_steps(request):
         source.refresh()
-        return JSONResponse(finite({"runs": source.runs, "live": source.live is not None}))
+        return JSONResponse(finite({"runs": source.runs, "live": source.live_name is not None,
+                                    "bus": source.observer is not None}))
+
+    async def api_health(request):
+        return JSONResponse(finite(source.health()))
 
     async def events(request):
         """The live log's steps from index ``after`` on (the page has the ones before), as they come."""
@@ -194,11 +279,15 @@ def build_app(source: Source, zones: str = "3"):
 
         async def stream():
             nonlocal sent
+            beat = 0.0
             while not await request.is_disconnected():
-                records = source.refresh() if source.live is not None else []
+                records = source.refresh() if source.live_name is not None else []
                 for rec in records[sent:]:
-                    yield f"data: {json.dumps(finite({'run': source.live.name, 'record': rec}))}\n\n"
+                    yield f"data: {json.dumps(finite({'run': source.live_name, 'record': rec}))}\n\n"
                 sent = max(sent, len(records))
+                if source.observer is not None and time.monotonic() - beat >= HEALTH_S:
+                    beat = time.monotonic()
+                    yield f"event: health\ndata: {json.dumps(finite(source.health()))}\n\n"
                 await asyncio.sleep(POLL_S)
         return StreamingResponse(stream(), media_type="text/event-stream")
 
@@ -207,7 +296,8 @@ def build_app(source: Source, zones: str = "3"):
                         headers={"Content-Disposition": "attachment; filename=steps.csv"})
 
     return Starlette(routes=[Route("/", index), Route("/assets/{name}", asset), Route("/api/grid", api_grid),
-                             Route("/api/steps", api_steps), Route("/api/events", events),
+                             Route("/api/steps", api_steps), Route("/api/health", api_health),
+                             Route("/api/events", events),
                              Route("/steps.csv", download)])
 
 
@@ -226,8 +316,11 @@ def serve(source: Source, host: str, port: int, zones: str = "3") -> int:
     check_port(host, port)
     app = build_app(source, zones)
     print(f"voltzone console on http://{host}:{port}/ ({', '.join(source.runs) or 'waiting for steps'})", flush=True)
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    try:
+        uvicorn.run(app, host=host, port=port, log_level="warning")
+    finally:
+        source.close()
     return 0
 
 
-__all__ = ["Source", "open_source", "grid_view", "build_app", "serve", "steps_csv"]
+__all__ = ["Source", "BusOptions", "open_source", "grid_view", "build_app", "serve", "steps_csv"]

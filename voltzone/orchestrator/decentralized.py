@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from voltzone.agents.zone_agent import ZoneAgent, drive
-from voltzone.bus.codec import DecisionBody, Message, StepBody, StopBody, encode
+from voltzone.bus.codec import DecisionBody, Message, RecordBody, StepBody, StopBody, encode
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.pki import Credentials, crypto_seconds
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
@@ -171,6 +171,20 @@ class DecentralizedController:
             return True
         return now - self.last_seen.get(zone, now) > self.failsafe.heartbeat_timeout_s
 
+    def _health(self, zones: set[int], got: dict[int, Message], seen: dict[int, tuple[int, str | None]]) -> dict:
+        """Each zone as the step ended: liveliness token held, age of its latest message (s), the round
+        and phase it reached, and why it stopped (None: no decision taken in)."""
+        now, alive = time.monotonic(), self.alive.names()
+        out = {}
+        for z in sorted(zones):
+            rnd, phase = seen.get(z, (0, None))
+            d = got[z].body if z in got else None
+            out[str(z)] = {"alive": f"zone{z}" in alive, "heartbeat_age_s": round(now - self.last_seen.get(z, now), 3),
+                           "round": d.rounds if d is not None else rnd,
+                           "phase": d.phase if d is not None and d.phase is not None else phase,
+                           "stop": d.stop if d is not None else None}
+        return out
+
     def crypto_s(self) -> float:
         """Time this orchestrator spent signing and checking signatures so far (s)."""
         return crypto_seconds(self.signer, self.guard.keyring)
@@ -194,6 +208,8 @@ class DecentralizedController:
         boundary_msgs = 0
         zones = {z.id for z in self.zoning.zones}
         lost: set[int] = set()
+        seen: dict[int, tuple[int, str | None]] = {}
+        """zone -> (round, phase) of its latest message taken in"""
         start = time.monotonic()
         deadline = start + self.failsafe.step_deadline_s
         for z in zones:  # a step starts with a fresh heartbeat allowance
@@ -212,6 +228,7 @@ class DecentralizedController:
             now = time.monotonic()
             for m in take(self.sub_hb) + take(self.sub_bnd, boundary):
                 self.last_seen[m.sender] = now
+                seen[m.sender] = (m.round, m.body.phase if m.kind == "boundary" else seen.get(m.sender, (0, None))[1])
             for m in take(self.sub_dec, lambda m: m.sender not in got):  # repeats of a held one: unchecked
                 self.last_seen[m.sender] = now
                 if self._valid_decision(m):
@@ -234,6 +251,7 @@ class DecentralizedController:
                 self.transport.wait(0.005)
         decision = self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0,
                                   vm if measured is not None else None)
+        decision.extra["zones_health"] = self._health(zones, got, seen)
         if self.signer is not None:
             decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
         if self.last_resort is not None and decision.extra["unconverged"]:
@@ -438,6 +456,14 @@ class DecentralizedController:
                 print(f"waiting for the zone agents: {len(names) - len(missing)} of {len(names)} up "
                       "(each builds its zone model first)", file=sys.stderr, flush=True)
                 said = now
+
+    def publish_record(self, step: int, record: dict) -> None:
+        """The plant-verified step record, signed, on the run's ``record`` key: for observers (the
+        console); the zones do not subscribe to it."""
+        self.seq += 1
+        text = json.dumps(record, separators=(",", ":"))
+        self.transport.publish(key(self.run, "record"), encode(Message.of(self.run, step, 0, ORCHESTRATOR, self.seq,
+                                                                         RecordBody(text)), self.signer))
 
     def close(self) -> None:
         """Tell the agents to stop (in-process ones are stopped here), then release the subscriptions."""

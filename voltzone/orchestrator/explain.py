@@ -16,8 +16,9 @@ voltage it held before the step); an output that changes at the same set point i
 regulation.  An SVC of fixed output counts as moved where its output did.
 
 The counterfactuals are plant flows, whatever controller decided, so a rule controller's moves
-are explained as an optimiser's are.  The largest moves of a step are explained first, at most
-:data:`MAX_MOVES` of them; ``explained_moves`` says how many of how many.
+are explained as an optimiser's are.  A step's bank switchings are explained first (largest first),
+then its largest SVC moves, at most :data:`MAX_MOVES` in all; ``explained_moves`` says how many of
+how many.
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ def _entry(kind: str, bus: int, was: float, now: float, base: _Plant, held: _Pla
 
 def explain_step(net: Network, devices: DeviceSet, weights: Weights, inp: StepInput, decision: Decision,
                  start: np.ndarray | None, svc_mvar_plant: np.ndarray) -> dict:
-    """The explanations of one verified step: ``moves`` (one entry per device moved, largest first)
+    """The explanations of one verified step: ``moves`` (one entry per device moved: bank switchings,
+    then SVC moves, each largest first)
     and ``explained_moves`` ([explained, moved])."""
     ex = Explainer(net, devices, weights, inp, decision, start)
     steps, svc = decision.bank_steps, np.asarray(svc_mvar_plant, dtype=float)
@@ -139,9 +141,8 @@ def explain_step(net: Network, devices: DeviceSet, weights: Weights, inp: StepIn
     moved = [("bank", i, abs(float(steps[i] - inp.prev_steps[i])) * devices.banks[i].step_mvar)
              for i in range(len(steps)) if steps[i] != inp.prev_steps[i]]
     moved += [("svc", j, abs(float(svc[j] - inp.prev_svc_mvar[j]))) for j in range(len(svc)) if ex.svc_moved(j, svc)]
-    moved.sort(key=lambda m: -m[2])
     out = []
-    for kind, i, _ in moved[:MAX_MOVES]:
+    for kind, i, _ in explanation_order(moved)[:MAX_MOVES]:
         if kind == "bank":
             trial = steps.copy()
             alts = []
@@ -158,6 +159,13 @@ def explain_step(net: Network, devices: DeviceSet, weights: Weights, inp: StepIn
                 entry["setpoint_pu"] = [round(float(ex.prev_setpoints[i]), 5), round(float(ex.setpoints[i]), 5)]
             out.append(entry)
     return {"moves": out, "explained_moves": [len(out), len(moved)]}
+
+
+def explanation_order(moved: list[tuple[str, int, float]]) -> list[tuple[str, int, float]]:
+    """Moves (kind, index, size in MVAr) in the order they are explained: every bank switching first,
+    then the SVC moves, each largest first (on a large grid the SVCs' many small moves would
+    otherwise fill :data:`MAX_MOVES` before a switching an operator asks about)."""
+    return sorted(moved, key=lambda m: (m[0] != "bank", -m[2]))
 
 
 def describe(record: dict) -> list[str]:

@@ -3,7 +3,8 @@ append-only decision log, and fault injection (docs/failsafe.md).
 
 Per step: apply the faults due at this step, publish the step, collect every zone's decision
 until the deadline (zones that are dead, hung or silent are taken over by the rule controller),
-verify the decision in the plant, append it to the decision log, then restart dead agents (they
+verify the decision in the plant, append it to the decision log and publish its record on the bus
+(for observers: ``voltzone console --live ENDPOINT``), then restart dead agents (they
 rejoin at the next step from the step message, which carries the logged state) and resume hung
 ones.  A restarted orchestrator reads the log and resumes after the last complete step.
 """
@@ -228,10 +229,12 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
                 rec.extra.update(wall_seconds=wall, faults=[f.text for f in faults if f.at(k)],
                                  rejected=ctrl.rejected)
                 state = PlantState.after(decision, rec, devices)
+                written = rec.to_json()
                 log.append({"step": k, "bank_steps": [int(x) for x in state.steps],
                             "svc_mvar": [float(x) for x in state.svc_mvar],
                             "svc_setpoint_pu": None if state.setpoints is None else [float(x) for x in state.setpoints],
-                            "outages": list(ctrl.outages), "record": rec.to_json()})
+                            "outages": list(ctrl.outages), "record": written})
+                ctrl.publish_record(k, written)
                 if cfg.progress:
                     print(f"step {k + 1}/{n}: {rec.status}, {wall:.1f} s, fallback zones "
                           f"{decision.extra['fallback_zones']}, max violation {rec.max_violation_kv:.3f} kV",

@@ -2,7 +2,7 @@
 // The console's page: draws the grid, the steps of the chosen run and, on a click, why a device moved.
 const ZONE_COLOURS = ["#8e44ad", "#e67e22", "#16a085", "#c0392b", "#2c3e50", "#d35400", "#27ae60", "#7f8c8d"];
 const NS = "http://www.w3.org/2000/svg";
-const state = { grid: null, runs: {}, run: null, step: 0 };
+const state = { grid: null, runs: {}, run: null, step: 0, health: null };
 
 function el(tag, attrs, parent) {
   const e = document.createElementNS(NS, tag);
@@ -81,7 +81,7 @@ function showStep() {
   const moves = document.getElementById("moves");
   moves.innerHTML = "";
   document.getElementById("reason").textContent = "Click a switching.";
-  if (!r) { document.getElementById("step-title").textContent = "Step"; return; }
+  if (!r) { document.getElementById("step-title").textContent = "Step"; showHealth(); return; }
   document.getElementById("step-title").textContent = "Step " + (state.step + 1);
   const kv = r.max_violation_kv === null ? "unbounded (the plant collapsed)" : r.max_violation_kv.toFixed(3) + " kV";
   document.getElementById("step-summary").textContent = r.status + ", " + r.switches + " switchings, largest violation " +
@@ -105,6 +105,53 @@ function showStep() {
     if (c) c.classList.add("moved");
   });
   if (!ex.moves.length) moves.innerHTML = "<li>nothing switched</li>";
+  const [shown, moved] = ex.explained_moves || [0, 0];
+  if (moved > shown) {
+    const li = document.createElement("li");
+    li.textContent = "(" + (moved - shown) + " more moves not explained: bank switchings first, then the largest SVC moves)";
+    moves.appendChild(li);
+  }
+  showHealth();
+}
+
+function cell(tr, text) {
+  const td = document.createElement("td");
+  td.textContent = text === null || text === undefined ? "\u2013" : String(text);
+  tr.appendChild(td);
+}
+
+// The agents' health: as heard on the bus now (live), else as the chosen step's record holds it.
+function showHealth() {
+  const body = document.querySelector("#agents tbody");
+  const note = document.getElementById("agents-note");
+  body.innerHTML = "";
+  const r = records()[state.step];
+  const live = state.health;
+  const zones = live ? live.zones : (r && r.extra && r.extra.zones_health) || null;
+  if (!zones) {
+    note.textContent = r ? "one controller decided this run: no zone agents" : "no step yet";
+    return;
+  }
+  const decidedBy = (!live && r && r.extra && r.extra.decided_by) || {};
+  for (const [z, h] of Object.entries(zones)) {
+    const tr = document.createElement("tr");
+    tr.id = "agent-" + z;
+    if (!h.alive) tr.classList.add("down");
+    const span = document.createElement("td");
+    span.textContent = z;
+    span.style.color = ZONE_COLOURS[Number(z) % ZONE_COLOURS.length];
+    tr.appendChild(span);
+    cell(tr, h.alive ? "yes" : "no");
+    cell(tr, h.heartbeat_age_s === null ? null : h.heartbeat_age_s.toFixed(1) + " s ago");
+    cell(tr, live ? (h.step === null ? null : h.step + 1) : state.step + 1);
+    cell(tr, h.round);
+    cell(tr, h.phase);
+    cell(tr, h.stop ? h.stop + (decidedBy[z] && decidedBy[z] !== "agent" ? " (" + decidedBy[z] + ")" : "") :
+      (decidedBy[z] ? "decided by " + decidedBy[z] : null));
+    body.appendChild(tr);
+  }
+  note.textContent = live ? "heard on the bus" + (live.run ? " (run " + live.run + ")" : "") +
+    (live.ended ? ", the run has ended" : "") : "at the end of step " + (state.step + 1);
 }
 
 function chooseRun(name) {
@@ -127,8 +174,10 @@ async function start() {
   }
   select.onchange = () => chooseRun(select.value);
   chooseRun(Object.keys(state.runs)[0]);
+  if (doc.bus) state.health = await (await fetch("/api/health")).json();
+  showHealth();
   if (doc.live) {
-    document.getElementById("live").textContent = "live";
+    document.getElementById("live").textContent = doc.bus ? "live (bus)" : "live";
     const liveRun = Object.keys(state.runs)[0];
     const events = new EventSource("/api/events?after=" + (state.runs[liveRun] || []).length);
     events.onmessage = (e) => {
@@ -136,6 +185,7 @@ async function start() {
       (state.runs[msg.run] = state.runs[msg.run] || []).push(msg.record);
       if (msg.run === state.run) { state.step = records().length - 1; showTimeline(); showStep(); }
     };
+    events.addEventListener("health", (e) => { state.health = JSON.parse(e.data); showHealth(); });
   }
   document.body.dataset.ready = "yes";
 }
