@@ -216,7 +216,7 @@ def test_bad_console_input_is_one_line_and_exit_code_2(rule_run, tmp_path, capsy
                            (["--run", str(rule_run), "--port", str(port)], f"cannot listen on 127.0.0.1:{port}"),
                            (["--live", "tcp/nohost"], "not a Zenoh endpoint"),
                            (["--live", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --pki"),
-                           (["--live", "tls/127.0.0.1:7447", "--pki", str(tmp_path)], "ca.pem: certificate='ca.pem': missing"),
+                           (["--live", "tls/127.0.0.1:7447", "--pki", str(tmp_path)], "certificate='ca.pem': missing"),
                            (["--live", "tcp/127.0.0.1:7447", "--run-id", "a.b"], "letters, digits")):
             assert main(["console", *argv]) == 2, argv
             err = capsys.readouterr().err.strip().splitlines()
