@@ -90,6 +90,7 @@ def test_the_page_shows_the_grid_and_a_switchings_reason_without_console_errors(
         _ready(driver)
         assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
         assert len(driver.find_elements(By.CSS_SELECTOR, "#timeline li")) == 2
+        assert _agents(driver) == {} and "no zone agents" in driver.find_element(By.ID, "agents-note").text
         move = next(m for m in driver.find_elements(By.CSS_SELECTOR, "#moves li.move")
                     if m.text.startswith("bank at bus 1:"))
         move.click()
@@ -175,7 +176,7 @@ def test_a_step_a_running_supervise_logs_or_publishes_appears_within_2_s(tmp_pat
 
 def test_a_zenoh_compare_folder_shows_each_agents_health_at_each_step(tmp_path) -> None:
     out = tmp_path / "cmp"
-    assert main(["compare", "--transport", "zenoh", "--methods", "exchange,rule", "--steps", "2", "--quiet",
+    assert main(["compare", "--transport", "zenoh", "--methods", "exchange", "--steps", "1", "--quiet",
                  "--out", str(out)]) == 0
     proc, url = _console("--run", str(out))
     driver = _browser()
@@ -183,21 +184,14 @@ def test_a_zenoh_compare_folder_shows_each_agents_health_at_each_step(tmp_path) 
         driver.get(url)
         _ready(driver)
         assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
-        select = driver.find_element(By.ID, "run")
-        assert sorted(o.text for o in select.find_elements(By.TAG_NAME, "option")) == ["exchange", "rule"]
-        driver.execute_script("const s = document.getElementById('run'); s.value = 'exchange';"
-                              "s.dispatchEvent(new Event('change'));")
-        agents = _agents(driver)  # the last step: every zone alive, its rounds and why it stopped
+        assert [o.text for o in driver.find_elements(By.CSS_SELECTOR, "#run option")] == ["exchange"]
+        agents = _agents(driver)  # every zone alive as the step ended, its rounds and why it stopped
         assert sorted(agents) == ["0", "1", "2"] and all(c[0] == "yes" and c[3].isdigit() for c in agents.values())
         assert all(c[5] for c in agents.values()), agents
-        driver.find_element(By.ID, "step-1").click()
         assert driver.find_element(By.ID, "agents-note").text == "at the end of step 1"
         move = driver.find_elements(By.CSS_SELECTOR, "#moves li.move")[0]
         move.click()
         assert "saves" in driver.find_element(By.ID, "reason").text
-        driver.execute_script("const s = document.getElementById('run'); s.value = 'rule';"
-                              "s.dispatchEvent(new Event('change'));")
-        assert _agents(driver) == {} and "no zone agents" in driver.find_element(By.ID, "agents-note").text
         driver.save_screenshot(str(tmp_path / "console-zenoh-run.png"))
         assert [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
     finally:

@@ -37,7 +37,9 @@ from voltzone.control.plant import verify
 from voltzone.errors import InputError, PowerFlowError
 from voltzone.grid.network import Network, band_excess
 
-MAX_MOVES = 12
+MAX_MOVES = 64
+"""moves explained per step at most: every move of a grid with up to this many devices (each costs
+one to three plant flows)"""
 SVC_MOVE_MVAR = 1.0
 """an SVC output change below this is no move"""
 SETPOINT_MOVE_PU = 1e-4
@@ -196,7 +198,7 @@ def describe(record: dict) -> list[str]:
                                                                  f"would have cost {-more:.3f} less"))
     done, total = ex["explained_moves"]
     if done < total:
-        lines.append(f"  ({done} largest of {total} moves explained)")
+        lines.append(f"  ({done} of {total} moves explained: the bank switchings first, then the largest SVC moves)")
     return lines
 
 

@@ -108,7 +108,7 @@ function showStep() {
   const [shown, moved] = ex.explained_moves || [0, 0];
   if (moved > shown) {
     const li = document.createElement("li");
-    li.textContent = "(" + (moved - shown) + " more moves not explained: bank switchings first, then the largest SVC moves)";
+    li.textContent = "(" + (moved - shown) + " more moves not explained: the bank switchings come first, then the largest SVC moves)";
     moves.appendChild(li);
   }
   showHealth();
