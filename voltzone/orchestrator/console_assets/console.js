@@ -90,6 +90,10 @@ function showStep() {
     const c = document.getElementById("bus-" + b.id);
     c.setAttribute("fill", colour(r.plant_v_kv[String(b.id)], b));
   }
+  if (Object.keys(r.plant_v_kv).length !== state.grid.buses.length) {
+    document.getElementById("step-summary").textContent += " \u2014 this run's buses are not the grid drawn: give " +
+      "the console its --case";
+  }
   const ex = r.explanations || { moves: [] };
   ex.moves.forEach((m, i) => {
     const li = document.createElement("li");
