@@ -1,13 +1,14 @@
 """Decentralized ``exchange`` with 3 agent processes over Zenoh against centralized, on the same steps.
 
 Run: .venv/bin/python bench/decentralized.py [--case south_norway16] [--profile heavy] [--steps 12] [--start 0]
-     [--zones 3] [--max-share 0.6] [--own-trajectory] [--no-walls]
+     [--zones 3] [--max-share 0.6] [--own-trajectory] [--no-walls] [--sweep all|one] [--passes N]
 Prints per-step wall time, rounds and messages, the objective (whole, at the plant) of both and
 their ratio, and the steps where exchange is within 1 % of centralized.  By default both decide
 every step from the same state (centralized's trajectory, ``side_by_side``); ``--own-trajectory``
 runs each closed loop on its own decisions (``voltzone compare``).  ``--no-walls``: the agents'
 Newton model without the zones' band walls (``coordination.newton_walls``; a cold step then starts
-with ADMM), the coordination before them.
+with ADMM), the coordination before them.  ``--sweep one --passes 4``: after the first integer pass
+one zone re-decides a pass, in turn (``AgentSettings.integer_sweep``).
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ def main() -> None:
     ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh")
     ap.add_argument("--own-trajectory", action="store_true")
     ap.add_argument("--no-walls", action="store_true", help="the Newton model without the zones' band walls")
+    ap.add_argument("--sweep", choices=("all", "one"), default=AgentSettings.integer_sweep,
+                    help="who re-decides in the integer passes after the first (AgentSettings.integer_sweep; "
+                         "same-state runs only)")
+    ap.add_argument("--passes", type=int, default=AgentSettings.integer_passes, help="integer passes in all")
     ap.add_argument("--max-share", type=float, default=0.6,
                     help="largest zone as a share of the buses (the partitioner's cap)")
     args = ap.parse_args()
@@ -50,7 +55,8 @@ def main() -> None:
         zoning = zoning_of(prep, args.zones, args.max_share)
         print(f"{args.case}, {args.profile}, steps {args.start + 1}-{args.start + len(prep.injections)}: zones of "
               f"{'/'.join(str(len(z.buses)) for z in zoning.zones)} buses")
-        agent = AgentSettings(coordination=Coordination(newton_walls=not args.no_walls))
+        agent = AgentSettings(coordination=Coordination(newton_walls=not args.no_walls), integer_sweep=args.sweep,
+                              integer_passes=args.passes)
         with controller_for("exchange", prep, zoning, args.transport, cfg, DEFAULT_MAX_ROUNDS, agent=agent) as ctrl:
             c, e = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
                                 [ctrl], prep.injections, progress=False)

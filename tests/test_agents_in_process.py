@@ -430,3 +430,22 @@ def test_with_a_line_out_the_last_resort_decides_on_the_tripped_grid() -> None:
     for r, c in zip(rescued, reference, strict=True):
         assert r.stop_reason == "last-resort" and {str(b): s for b, s in r.bank_steps.items()} == c["bank_steps"]
         assert r.grid_objective == pytest.approx(c["grid_objective"], rel=1e-6)
+
+
+def test_one_zone_a_pass_in_turn_does_not_overcorrect_a_cold_step() -> None:
+    """The Monte Carlo study's scenario 0 (seed 1), its first step, in 3 zones: re-deciding one zone a
+    pass, in turn, exchange ends within 1.5 % of the centralized objective of that state (1.1583,
+    BONMIN, stored here), where every zone re-deciding at once adds capacitors in each zone that the
+    SVCs then absorb."""
+    from dataclasses import replace
+
+    from voltzone.orchestrator.compare import zoning_of
+    from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
+
+    prep, rules = prepare_model(StudyConfig(cases=1, steps=12, seed=1, models=("exchange",), out="unused"),
+                                "exchange")
+    prep = replace(prep, injections=[prep.case.injections_of(row) for row in scenario(rules, 12, 1, 0)[:1]])
+    with decentralized(prep, zoning_of(prep, 3), integer_sweep="one", integer_passes=4) as ctrl:
+        (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert record.plant_ok and record.stop_reason == "converged"
+    assert record.grid_objective <= 1.1583 * 1.015, record.grid_objective

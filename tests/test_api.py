@@ -32,7 +32,8 @@ def test_import_voltzone_loads_no_solver_library():
 
 
 def test_settings_round_trip_through_json_and_digest_every_field():
-    s = voltzone.Settings(agent=voltzone.AgentSettings(max_rounds=50, candidates=("held",)), stability_limit=None)
+    s = voltzone.Settings(agent=voltzone.AgentSettings(max_rounds=50, candidates=("held",), integer_sweep="one"),
+                          stability_limit=None)
     back = Settings.from_json(json.loads(json.dumps(s.to_json())))
     assert back == s and back.digest() == s.digest()
     assert Settings().digest() != s.digest()
@@ -42,6 +43,7 @@ def test_settings_round_trip_through_json_and_digest_every_field():
     ({"agent": {"max_rounds": 0}}, "agent.max_rounds"),
     ({"agent": {"coordination": {"rho0": -1.0}}}, "agent.coordination.rho0"),
     ({"agent": {"method": "gossip"}}, "agent.method"),
+    ({"agent": {"integer_sweep": "two"}}, "agent.integer_sweep"),
     ({"agent": {"heartbeat_s": 5.0, "heartbeat_timeout_s": 2.0}}, "agent.heartbeat_timeout_s"),
     ({"weights": {"w_v": "x"}}, "weights.w_v"),
     ({"solver": {"feas_tol": 0}}, "solver.feas_tol"),

@@ -43,6 +43,8 @@ class CandidateSearch:
     """every zone's steps of each fixed candidate (None: a zone's message was missing)"""
     evaluated: list[Config | None] = field(default_factory=list)
     """every zone's steps of each agreed candidate"""
+    unchanged: int = 0
+    """integer passes in a row that repeated steps agreed before"""
     relaxed_value: float = float("-inf")
     """summed value of the agreed relaxed problem (Newton rounds only)"""
 

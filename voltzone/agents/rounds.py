@@ -118,7 +118,12 @@ class ZoneRounds:
         the gap on the summed values (:meth:`_next_candidate`), a cold step's descents on the zone's
         own relaxation."""
         passes = self.settings.cold_passes if self.st.admm_step else self.settings.warm_passes
-        self.st.decision = self.zm.integer(self.st.inp, limit, self.st.frozen, passes == "local", self.st.admm_step)
+        turn = self._turn()
+        if turn is not None and turn != self.zone.id:  # one zone re-decides a pass: the others hold theirs
+            self.st.decision = self.zm.fixed(self.st.inp, self.st.frozen, limit)
+        else:
+            self.st.decision = self.zm.integer(self.st.inp, limit, self.st.frozen, passes == "local",
+                                               self.st.admm_step)
         self.st.my_envelope = None
         if self._merged_integer_round() and self.st.decision is not None:
             # the pass's first Newton round: the agreed targets, the steps just decided
@@ -126,6 +131,22 @@ class ZoneRounds:
             self.st.newton.targets = dict(self.st.newton.base[0])
             self._newton_solve(limit)
             self.st.frozen = frozen
+
+    def _turn(self) -> int | None:
+        """The zone that re-decides its steps this integer pass (``integer_sweep`` ``one``: after the
+        first pass, where every zone decides, one zone a pass in turn); None: every zone."""
+        if self.settings.integer_sweep != "one":
+            return None
+        p = self.settings.integer_passes - self.st.search.integer_left
+        return None if p <= 1 else self.zone_ids[(p - 2) % len(self.zone_ids)]
+
+    def _settled_passes(self) -> None:
+        """A pass repeated steps agreed before: the passes end (with ``integer_sweep`` ``one``, once
+        every zone in turn had nothing to change)."""
+        search = self.st.search
+        search.unchanged += 1
+        if self.settings.integer_sweep != "one" or search.unchanged >= len(self.zone_ids):
+            search.integer_left = 0
 
     def _message(self) -> BoundaryBody | None:
         """After a round's solve: this zone's steps and copies of the shared buses for the others (or,
@@ -352,7 +373,7 @@ class ZoneRounds:
         if self.st.phase == Phase.NEWTON and search.passes and search.agreed_before(self._configuration(got)):
             # every zone decided steps agreed already (this round's messages carry them): the passes
             # have settled, with no Newton round to find it out
-            self.st.search.integer_left = 0
+            self._settled_passes()
             return self._next_candidate(got, states, mismatch)
         self.start_newton(states, start)
         if merged:  # this round was also the pass's first Newton round: on with its envelopes
@@ -395,7 +416,10 @@ class ZoneRounds:
             # these steps (every zone's) were agreed already: a repeated integer pass means the
             # passes have settled, a repeated fixed candidate adds nothing
             if self.st.search.kind == Candidate.PASS:
-                self.st.search.integer_left = 0
+                if repeated:
+                    self._settled_passes()
+                else:
+                    self.st.search.integer_left = 0
             if self._next_candidate(got, states, mismatch):
                 return True
         elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
@@ -417,6 +441,7 @@ class ZoneRounds:
                 self.st.search.relaxed_value = min(value, expected) if np.isfinite(expected) else value
             else:
                 self.st.search.agreed(self.st.newton.base[2], self.st.decision, mismatch, self._configuration(got))
+                self.st.search.unchanged = 0
             if self._next_candidate(got, states, mismatch):
                 return True
         return False

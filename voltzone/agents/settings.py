@@ -16,6 +16,7 @@ COORDINATIONS = ("independent", "exchange")
 COUPLINGS = ("curvature", "penalty")
 POLISHES = ("newton", "admm")
 PASSES = ("local", "minlp")
+SWEEPS = ("all", "one")
 CANDIDATES = ("held", "rounded")
 DEFAULT_MAX_ROUNDS = 600
 
@@ -41,6 +42,10 @@ class AgentSettings:
     """times the zones decide their steps: after the first pass agrees, each zone decides again
     against its neighbours' curvature at that agreed point (their steps now whole); of all agreed
     candidates the one with the lowest summed objective is kept (``newton`` polish only)"""
+    integer_sweep: str = "all"
+    """who re-decides in the integer passes after the first: ``all`` zones at once (against their
+    neighbours' curvature at the agreed point), or ``one`` zone a pass, in turn, the others holding
+    their steps (a block Gauss-Seidel sweep: no two zones correct the same voltage at once)"""
     warm_passes: str = "local"
     """how the integer passes of a warm step decide: ``local`` (steepest descent over one-step moves of
     single banks, :func:`~voltzone.control.descent.local_search`, pass 1 from the relaxed steps
@@ -113,7 +118,8 @@ class AgentSettings:
     def check(self, source: str = "settings") -> None:
         """Refuse what cannot run, naming the field (InputError); ``max_rounds`` as ``--max-rounds``."""
         for name, known in (("method", COORDINATIONS), ("relax", POLISHES), ("polish", POLISHES),
-                            ("warm_passes", PASSES), ("cold_passes", PASSES), ("integer_coupling", COUPLINGS)):
+                            ("warm_passes", PASSES), ("cold_passes", PASSES), ("integer_coupling", COUPLINGS),
+                            ("integer_sweep", SWEEPS)):
             if getattr(self, name) not in known:
                 raise InputError(source, name, getattr(self, name), f"known: {', '.join(known)}")
         if not isinstance(self.candidates, tuple) or set(self.candidates) - set(CANDIDATES):

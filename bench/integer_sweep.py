@@ -1,0 +1,72 @@
+"""Who re-decides in exchange's integer passes: every zone at once, or one zone a pass in turn.
+
+Run: .venv/bin/python bench/integer_sweep.py [--problems south_norway16:heavy:3:12,mc0,mc1,...]
+A problem is ``CASE:PROFILE:ZONES:STEPS`` (the profile's first steps) or ``mcI`` (scenario I of the
+Monte Carlo study, seed 1, 12 steps, south_norway16 in 3 zones).  Every variant decides every step
+from the same state as centralized (``side_by_side``, in process), in one run; per problem and
+variant it prints the steps within 1 % of centralized, the largest gap, the summed objective's gap
+and the rounds of the cold step and the median warm step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+from dataclasses import replace
+
+from record import recorded
+
+from voltzone.agents.settings import DEFAULT_MAX_ROUNDS, AgentSettings
+from voltzone.orchestrator.compare import controller_for, zoning_of
+from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
+from voltzone.orchestrator.simulate import side_by_side
+from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
+
+VARIANTS = {"all, 3 passes": {}, "one, 4 passes": {"integer_sweep": "one", "integer_passes": 4},
+            "one, 7 passes": {"integer_sweep": "one", "integer_passes": 7}}
+
+
+def problem(spec: str):
+    """(prepared steps, run config, zones) of a problem spec."""
+    if spec.startswith("mc"):
+        cfg = StudyConfig(cases=100, steps=12, seed=1, models=("exchange",), out="unused")
+        prep, rules = prepare_model(cfg, "exchange")
+        rows = scenario(rules, 12, 1, int(spec[2:]))
+        return replace(prep, injections=[prep.case.injections_of(r) for r in rows]), RunConfig(profile=None), 3
+    case, profile, zones, steps = spec.split(":")
+    cfg = RunConfig(case=case, profile=profile, progress=False)
+    prep = prepare(cfg)
+    return replace(prep, injections=prep.injections[:int(steps)]), cfg, int(zones)
+
+
+def compare_variants(spec: str) -> None:
+    prep, run, k = problem(spec)
+    zoning = zoning_of(prep, k)
+    with contextlib.ExitStack() as stack:
+        ctrls = [stack.enter_context(controller_for("exchange", prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS,
+                                                    agent=AgentSettings(**kw))) for kw in VARIANTS.values()]
+        cen, *exchanges = side_by_side(prep.case.network, prep.devices, prep.weights,
+                                       make_controller("centralized", prep), ctrls, prep.injections, progress=False)
+    total = sum(r.grid_objective for r in cen)
+    for name, exc in zip(VARIANTS, exchanges, strict=True):
+        gaps = [100 * (e.grid_objective - c.grid_objective) / c.grid_objective for e, c in zip(exc, cen, strict=True)]
+        rounds = [e.extra["rounds"] for e in exc]
+        warm = statistics.median(rounds[1:]) if len(rounds) > 1 else float("nan")
+        print(f"{spec:24s} {name:14s} {sum(g <= 1.0 for g in gaps):2d}/{len(gaps):<2d} {max(gaps):7.2f} "
+              f"{100 * (sum(e.grid_objective for e in exc) / total - 1):7.2f} {rounds[0]:5d} {warm:6.1f}", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--problems", default="south_norway16:heavy:3:12,mc0,mc1,mc2,mc3,mc4,case118:day:3:6,"
+                    "case57:day:4:4")
+    args = ap.parse_args()
+    print(f"{'problem':24s} {'sweep':14s} {'<=1%':5s} {'max %':>7s} {'sum %':>7s} {'cold':>5s} {'warm':>6s}")
+    for spec in args.problems.split(","):
+        compare_variants(spec)
+
+
+if __name__ == "__main__":
+    with recorded("integer_sweep"):
+        main()
