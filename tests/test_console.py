@@ -65,6 +65,13 @@ def _ready(driver, timeout_s: float = 30) -> float:
     return time.monotonic() - t
 
 
+def _open(driver, url: str) -> int:
+    """Load the page and wait until it is ready; the buses it draws."""
+    driver.get(url)
+    _ready(driver)
+    return len(driver.find_elements(By.CSS_SELECTOR, "circle.bus"))
+
+
 def _stop(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.terminate()
@@ -86,9 +93,7 @@ def test_the_page_shows_the_grid_and_a_switchings_reason_without_console_errors(
     proc, url = _console("--run", str(rule_run))
     driver = _browser()
     try:
-        driver.get(url)
-        _ready(driver)
-        assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
+        assert _open(driver, url) == 16
         assert len(driver.find_elements(By.CSS_SELECTOR, "#timeline li")) == 2
         assert _agents(driver) == {} and "no zone agents" in driver.find_element(By.ID, "agents-note").text
         move = next(m for m in driver.find_elements(By.CSS_SELECTOR, "#moves li.move")
@@ -181,9 +186,7 @@ def test_a_zenoh_compare_folder_shows_each_agents_health_at_each_step(tmp_path) 
     proc, url = _console("--run", str(out))
     driver = _browser()
     try:
-        driver.get(url)
-        _ready(driver)
-        assert len(driver.find_elements(By.CSS_SELECTOR, "circle.bus")) == 16
+        assert _open(driver, url) == 16
         assert [o.text for o in driver.find_elements(By.CSS_SELECTOR, "#run option")] == ["exchange"]
         agents = _agents(driver)  # every zone alive as the step ended, its rounds and why it stopped
         assert sorted(agents) == ["0", "1", "2"] and all(c[0] == "yes" and c[3].isdigit() for c in agents.values())
