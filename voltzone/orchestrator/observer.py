@@ -87,14 +87,15 @@ class BusObserver:
         self.alive = self.transport.watch_alive(run)
 
     def poll(self) -> None:
-        """Take in what arrived since the last poll."""
+        """Take in what arrived since the last poll (under :attr:`lock`: :meth:`health` reads the
+        guard's counts and the views from another thread)."""
         while not self.sub.queue.empty():
             on_key, data = self.sub.queue.get_nowait()
-            if self.guard is None and not self._first(data):
-                continue
-            msg = self.guard.admit(data, None, on_key, self._wanted)
-            if msg is not None:
-                with self.lock:
+            with self.lock:
+                if self.guard is None and not self._first(data):
+                    continue
+                msg = self.guard.admit(data, None, on_key, self._wanted)
+                if msg is not None:
                     self._take(msg, time.monotonic())
 
     def _first(self, data: bytes) -> bool:
