@@ -6,9 +6,8 @@ application sequence number) and a ``payload`` map whose fields depend on the ki
 
 The payload of each kind is one frozen record (:data:`BODIES`: :class:`StepBody`,
 :class:`BoundaryBody`, :class:`DecisionBody`, :class:`HeartbeatBody`, :class:`StopBody`,
-:class:`RecordBody`); senders
-build the record (:meth:`Message.of`), the codec checks a received payload against the record's
-fields and their types, and receivers read :attr:`Message.body`.
+:class:`RecordBody`); senders build the record (:meth:`Message.of`), the codec checks a received
+payload against the record's fields and their types, and receivers read :attr:`Message.body`.
 
 On the wire a record is its msgpack bytes followed by their CRC-32, so a corrupted message is
 rejected before it is unpacked.  In a deployment with identities (:mod:`voltzone.bus.pki`) the
@@ -144,8 +143,7 @@ class RecordBody:
 
 
 BODIES: dict[str, type] = {"step": StepBody, "boundary": BoundaryBody, "decision": DecisionBody,
-                           "heartbeat": HeartbeatBody, "stop": StopBody,
-                           "record": RecordBody}
+                           "heartbeat": HeartbeatBody, "stop": StopBody, "record": RecordBody}
 """the one record of each message kind: the codec validates a payload against its fields"""
 
 _WIRE = {"list": list, "dict": dict, "float": (int, float), "int": int, "str": str}

@@ -33,7 +33,8 @@ from voltzone.bus.codec import DecodeError, Message, SignatureError, open_record
 from voltzone.bus.transport import key
 
 ORCHESTRATOR = -1
-_FROM_ORCHESTRATOR = ("step", "stop", "record")
+_ORCHESTRATOR_KEYS = {"step": "step", "stop": "step", "record": "record"}
+"""the kinds only the orchestrator sends, and the key each travels on"""
 
 
 def sequence_start() -> int:
@@ -44,9 +45,9 @@ def sequence_start() -> int:
 
 def key_of(msg: Message) -> str:
     """The key its sender publishes ``msg`` on."""
-    if msg.kind == "record":
-        return key(msg.run, "record")
-    return key(msg.run, "step") if msg.kind in _FROM_ORCHESTRATOR else key(msg.run, "zone", msg.sender, msg.kind)
+    if msg.kind in _ORCHESTRATOR_KEYS:
+        return key(msg.run, _ORCHESTRATOR_KEYS[msg.kind])
+    return key(msg.run, "zone", msg.sender, msg.kind)
 
 
 class MessageGuard:
@@ -98,7 +99,7 @@ class MessageGuard:
         """Why the header refuses ``msg`` ('' if it does not): run, sender, key."""
         if msg.run != self.run:
             return "run"
-        if (msg.kind in _FROM_ORCHESTRATOR) != (msg.sender == ORCHESTRATOR) or (
+        if (msg.kind in _ORCHESTRATOR_KEYS) != (msg.sender == ORCHESTRATOR) or (
                 msg.sender != ORCHESTRATOR and msg.sender not in self.zones):
             return "sender"
         if on_key is not None and on_key != key_of(msg):
