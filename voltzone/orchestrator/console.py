@@ -62,6 +62,8 @@ class Source:
     case: str
     live: Path | None = None
     observer: BusObserver | None = None
+    grid: dict | None = None
+    """what the page draws (:func:`grid_view`), where opening the source needed it already"""
 
     @property
     def live_name(self) -> str | None:
@@ -139,10 +141,7 @@ def _bus_source(endpoint: str, case_name: str, opts: BusOptions) -> Source:
     """Follow a run on the bus as an observer; a non-observer identity is refused."""
     from voltzone.bus.pki import Credentials
     from voltzone.bus.transport import ZenohSettings, ZenohTransport
-    from voltzone.control.placement import controlled_case
-    from voltzone.grid.cases import load_case
     from voltzone.orchestrator.observer import BusObserver
-    from voltzone.zones.model import zoning_for
 
     if not HOST_PORT.match(endpoint):
         raise InputError("--live", "live", endpoint, "not a Zenoh endpoint such as tls/HOST:PORT")
@@ -153,11 +152,11 @@ def _bus_source(endpoint: str, case_name: str, opts: BusOptions) -> Source:
         raise InputError("--identity", "identity", opts.identity,
                          "the console reads the bus with a read-only identity: observer...")
     creds = Credentials.load(opts.pki, opts.identity) if opts.pki else None
-    case, devices = controlled_case(load_case(case_name), None)
-    zone_ids = {z.id for z in zoning_for(case, devices, opts.zones).zones}
+    grid = grid_view(case_name, opts.zones, strict=True)
+    zone_ids = {b["zone"] for b in grid["buses"]} - {-1}
     transport = ZenohTransport(ZenohSettings(connect=(endpoint,), tls=creds.tls() if creds else None))
     observer = BusObserver(transport, zone_ids, opts.run_id, creds.keyring() if creds else None).start()
-    return Source({f"bus {endpoint}": []}, case_name, observer=observer)
+    return Source({f"bus {endpoint}": []}, case_name, observer=observer, grid=grid)
 
 
 def _case_of(path: Path) -> str | None:
@@ -180,8 +179,10 @@ def _study_source(path: Path, case: str | None) -> Source:
     return Source(runs, case or cfg.case)
 
 
-def grid_view(case_name: str, zones: str = "3") -> dict:
-    """What the page draws: buses with positions (0..1), their zone and band, and the branches."""
+def grid_view(case_name: str, zones: str = "3", strict: bool = False) -> dict:
+    """What the page draws: buses with positions (0..1), their zone and band, and the branches.  A
+    zoning that cannot be made leaves every bus in zone -1, or with ``strict`` is refused (the
+    zones of a run followed on the bus are its agents')."""
     from voltzone.control.placement import controlled_case
     from voltzone.grid.cases import load_case
     from voltzone.zones.model import zoning_for
@@ -192,6 +193,8 @@ def grid_view(case_name: str, zones: str = "3") -> dict:
         zoning = zoning_for(case, devices, zones)
         zone_of = {b: z.id for z in zoning.zones for b in z.buses}
     except InputError:
+        if strict:
+            raise
         zone_of = {}
     xy = _layout(case, net)
     return {"case": case.name, "buses": [
@@ -248,7 +251,7 @@ def build_app(source: Source, zones: str = "3"):
     from starlette.routing import Route
 
     assets = files("voltzone.orchestrator").joinpath("console_assets")
-    grid = grid_view(source.case, zones)
+    grid = source.grid if source.grid is not None else grid_view(source.case, zones)
 
     async def index(request):
         return HTMLResponse(assets.joinpath("index.html").read_text(encoding="utf-8"))
@@ -311,9 +314,10 @@ def check_port(host: str, port: int) -> None:
 
 
 def serve(source: Source, host: str, port: int, zones: str = "3") -> int:
+    """Serve ``source`` until interrupted; the port was checked (:func:`check_port`) before the
+    source was opened, so that a busy port is refused before the bus is joined."""
     import uvicorn
 
-    check_port(host, port)
     app = build_app(source, zones)
     print(f"voltzone console on http://{host}:{port}/ ({', '.join(source.runs) or 'waiting for steps'})", flush=True)
     try:

@@ -122,6 +122,7 @@ function cell(tr, text) {
   const td = document.createElement("td");
   td.textContent = text === null || text === undefined ? "\u2013" : String(text);
   tr.appendChild(td);
+  return td;
 }
 
 // The agents' health: as heard on the bus now (live), else as the chosen step's record holds it.
@@ -141,10 +142,7 @@ function showHealth() {
     const tr = document.createElement("tr");
     tr.id = "agent-" + z;
     if (!h.alive) tr.classList.add("down");
-    const span = document.createElement("td");
-    span.textContent = z;
-    span.style.color = ZONE_COLOURS[Number(z) % ZONE_COLOURS.length];
-    tr.appendChild(span);
+    cell(tr, z).style.color = ZONE_COLOURS[Number(z) % ZONE_COLOURS.length];
     cell(tr, h.alive ? "yes" : "no");
     cell(tr, h.heartbeat_age_s === null ? null : h.heartbeat_age_s.toFixed(1) + " s ago");
     cell(tr, live ? (h.step === null ? null : h.step + 1) : state.step + 1);
@@ -177,9 +175,8 @@ async function start() {
     select.appendChild(o);
   }
   select.onchange = () => chooseRun(select.value);
-  chooseRun(Object.keys(state.runs)[0]);
   if (doc.bus) state.health = await (await fetch("/api/health")).json();
-  showHealth();
+  chooseRun(Object.keys(state.runs)[0]);
   if (doc.live) {
     document.getElementById("live").textContent = doc.bus ? "live (bus)" : "live";
     const liveRun = Object.keys(state.runs)[0];
