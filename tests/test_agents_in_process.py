@@ -449,3 +449,21 @@ def test_one_zone_a_pass_in_turn_does_not_overcorrect_a_cold_step() -> None:
         (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert record.plant_ok and record.stop_reason == "converged"
     assert record.grid_objective <= 1.1583 * 1.015, record.grid_objective
+
+
+def test_revert_candidates_take_back_a_cold_steps_needless_switching() -> None:
+    """The same state: the passes alone switch banks that the centralized steps leave, and end 6.8 %
+    above its objective (1.1583, stored); agreeing the cheapest steps with one switched bank back,
+    bank by bank, exchange ends within 3 %."""
+    from dataclasses import replace
+
+    from voltzone.orchestrator.compare import zoning_of
+    from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
+
+    prep, rules = prepare_model(StudyConfig(cases=1, steps=12, seed=1, models=("exchange",), out="unused"),
+                                "exchange")
+    prep = replace(prep, injections=[prep.case.injections_of(row) for row in scenario(rules, 12, 1, 0)[:1]])
+    with decentralized(prep, zoning_of(prep, 3), revert_candidates=8) as ctrl:
+        (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert record.plant_ok and record.stop_reason == "converged"
+    assert record.grid_objective <= 1.1583 * 1.03, record.grid_objective

@@ -396,3 +396,29 @@ def test_the_candidate_search_skips_what_was_agreed_and_keeps_the_cheapest() -> 
     assert search.within_gap(opts)
     search.end()
     assert search.integer_left == 0 and search.next_fixed() is None
+
+
+def test_revert_candidates_put_back_one_switched_bank_at_a_time() -> None:
+    """From the cheapest agreed configuration, one candidate per bank it switched (in bus order), the
+    others as they are; never twice from the same configuration, never more than allowed, none once
+    the search ends."""
+    from voltzone.agents.candidates import Candidate, CandidateSearch
+
+    prev = {3: 1, 4: 0, 7: 0}
+    dear, cheap = ((0, ((3, 1), (4, 1))), (1, ((7, 0),))), ((0, ((3, 2), (4, 1))), (1, ((7, -1),)))
+    search = CandidateSearch(integer_left=0, reverts_left=5)
+    assert search.reverts(prev) == []  # nothing agreed yet
+    search.agreed(2.0, "dear", 1e-5, dear)
+    search.agreed(1.0, "cheap", 1e-5, cheap)
+    assert search.reverts(prev) == [((0, ((3, 1), (4, 1))), (1, ((7, -1),))),
+                                    ((0, ((3, 2), (4, 0))), (1, ((7, -1),))),
+                                    ((0, ((3, 2), (4, 1))), (1, ((7, 0),)))]
+    assert search.reverts_left == 2 and search.reverts(prev) == []  # that configuration is done
+    search.agreed(0.5, "cheaper", 1e-5, ((0, ((3, 2), (4, 0))), (1, ((7, -1),))))
+    assert len(search.reverts(prev)) == 2 and search.reverts_left == 0  # capped: 3 and 7 of 3 switched
+    search.fixed, search.configs = [np.array([2, 1])], [dear]
+    assert search.next_fixed(Candidate.REVERT) is None  # agreed already: no round
+    search.agreed(0.4, "best", 1e-5, ((0, ((3, 1), (4, 1))), (1, ((7, 0),))))
+    search.reverts_left = 3
+    search.end()
+    assert search.reverts(prev) == []

@@ -23,6 +23,8 @@ class Candidate(StrEnum):
     """the steps an integer pass decided"""
     FIXED = "fixed"
     """a fixed candidate: every zone's previous steps held, or the relaxed steps rounded"""
+    REVERT = "revert"
+    """the cheapest agreed steps with one switched bank back at its previous steps"""
 
 
 Config = tuple
@@ -47,6 +49,10 @@ class CandidateSearch:
     """integer passes in a row that repeated steps agreed before"""
     relaxed_value: float = float("-inf")
     """summed value of the agreed relaxed problem (Newton rounds only)"""
+    reverts_left: int = 0
+    """revert candidates still allowed this step"""
+    reverted: set = field(default_factory=set)
+    """the configurations whose reverts were generated already"""
 
     def cheapest(self) -> float:
         """The lowest summed objective of the candidates agreed so far (inf: none)."""
@@ -67,6 +73,27 @@ class CandidateSearch:
         self.passes.append((value, decision, spread))
         self.evaluated.append(config)
 
+    def best_config(self) -> Config | None:
+        """Every zone's steps of the cheapest agreed candidate (None: none, or unknown)."""
+        if not self.passes:
+            return None
+        return self.evaluated[min(range(len(self.passes)), key=lambda i: self.passes[i][0])]
+
+    def reverts(self, prev: dict[int, int]) -> list[Config]:
+        """The revert candidates of the cheapest agreed configuration not reverted before: for each bank
+        it switched (against ``prev``, bus -> previous steps), the same with that bank back, in bus
+        order, at most :attr:`reverts_left`; none once it was reverted or is unknown."""
+        config = self.best_config()
+        if config is None or config in self.reverted or self.reverts_left <= 0:
+            return []
+        self.reverted.add(config)
+        switched = sorted({b for _, steps in config for b, n in steps if n != prev[b]})
+        out = []
+        for bus in switched[: self.reverts_left]:
+            out.append(tuple((z, tuple((b, prev[b] if b == bus else n) for b, n in steps)) for z, steps in config))
+        self.reverts_left -= len(out)
+        return out
+
     def best(self) -> tuple[object, float] | None:
         """(decision, spread) of the cheapest agreed candidate, None if none was agreed."""
         if not self.passes:
@@ -76,14 +103,15 @@ class CandidateSearch:
 
     def end(self) -> None:
         """Nothing more to try (the gap test held, or the passes repeat)."""
-        self.integer_left, self.fixed, self.configs = 0, [], []
+        self.integer_left, self.fixed, self.configs, self.reverts_left = 0, [], [], 0
 
-    def next_fixed(self) -> np.ndarray | None:
-        """This zone's steps of the next fixed candidate not agreed already (None: none is left)."""
+    def next_fixed(self, kind: Candidate = Candidate.FIXED) -> np.ndarray | None:
+        """This zone's steps of the next fixed candidate not agreed already (None: none is left);
+        ``kind``: what they are (fixed, or reverts)."""
         while self.fixed:
             steps, config = self.fixed.pop(0), self.configs.pop(0)
             if not self.agreed_before(config):
-                self.kind = Candidate.FIXED
+                self.kind = kind
                 return steps
         return None
 

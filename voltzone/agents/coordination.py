@@ -452,6 +452,8 @@ class NewtonRounds:
     """rejected rounds since the last accepted one"""
     expected: float = float("-inf")
     """the summed value the model expects at its minimum (-inf: not trusted)"""
+    optimistic: float = float("-inf")
+    """the model's minimum wherever it lies (-inf: not every zone's value is in it)"""
 
     @classmethod
     def start(cls, c: Coordination, targets: Targets, lam: tuple[dict, dict]) -> NewtonRounds:
@@ -499,7 +501,8 @@ class NewtonRounds:
         # agreed one is not agreed further
         full = model.step(low, float("inf"))
         near = max((max(abs(dv), abs(da)) for dv, da in full.values()), default=0.0) <= self.radius
-        self.expected = total - model.decrease(full) if complete and near else float("-inf")
+        self.optimistic = total - model.decrease(full) if complete else float("-inf")
+        self.expected = self.optimistic if near else float("-inf")
         self.base = (dict(self.targets), model, total if complete else float("inf"))
         self.targets = {b: (v + step[b][0], a + step[b][1]) for b, (v, a) in self.targets.items()}
         biggest = max((max(abs(dv), abs(da)) for dv, da in step.values()), default=0.0)

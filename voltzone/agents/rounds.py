@@ -80,7 +80,8 @@ class ZoneRounds:
         st = StepState(
             inp=inp, t0=t0, deadline=deadline, time_limit=time_limit,
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in zm.shared_of.items()},
-            phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(agent.integer_passes))
+            phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(
+                agent.integer_passes, reverts_left=agent.revert_candidates))
         cold = zm.begin(inp, vm, va)
         if exchange:
             st.cons = zm.consensus(vm, va)
@@ -408,10 +409,13 @@ class ZoneRounds:
         # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
         # an integer pass of a step that started with ADMM: the next pass starts from its agreed
         # point (a cold step's pass 2, rightly expected at 2.448 against 2.185, led to pass 3 at 2.144)
+        # (a revert, one bank away from an agreed candidate, by the model's minimum wherever it lies:
+        # from that candidate's point the first trust radii cannot reach it)
+        kind = self.st.search.kind
+        expected = self.st.newton.optimistic if kind == Candidate.REVERT else self.st.newton.expected
         hopeless = (self.st.frozen is not None and self.st.search.passes and not settled
-                    and (self.st.search.kind == Candidate.FIXED or not self.st.admm_step)
-                    and self.st.newton.expected > (cheapest := self.st.search.cheapest())
-                    + s.candidate_margin * abs(cheapest))
+                    and (kind != Candidate.PASS or not self.st.admm_step)
+                    and expected > (cheapest := self.st.search.cheapest()) + s.candidate_margin * abs(cheapest))
         if repeated or over or hopeless:
             # these steps (every zone's) were agreed already: a repeated integer pass means the
             # passes have settled, a repeated fixed candidate adds nothing
@@ -480,8 +484,10 @@ class ZoneRounds:
             self.st.cons.lam_va.update(self.st.newton.lam[1])
             self.st.phase, self.st.phase_round, self.st.search.kind = Phase.INTEGER, 0, Candidate.PASS
             return False
-        steps = search.next_fixed()  # those agreed already (every zone's steps) take no round
-        if steps is not None:
+        steps = search.next_fixed(search.kind if search.kind == Candidate.REVERT else Candidate.FIXED)
+        if steps is None and self._queue_reverts():
+            steps = search.next_fixed(Candidate.REVERT)
+        if steps is not None:  # those agreed already (every zone's steps) take no round
             self.st.frozen = steps
             self.st.phase, self.st.phase_round = Phase.NEWTON, 0
             self.start_newton(states)
@@ -490,6 +496,23 @@ class ZoneRounds:
         if best is not None:
             self.st.decision, mismatch = best
         self._publish_decision(rounds=self.round, mismatch=mismatch)
+        return True
+
+    def _queue_reverts(self) -> bool:
+        """Queue the revert candidates of the cheapest agreed configuration (every zone computes the same
+        ones from the same configurations); True if any was queued.  Moves that a zone's own descent
+        took against its model of the neighbours are so checked against their agreed values."""
+        search = self.st.search
+        pos = self.devices.bank_position
+        prev = {b: int(self.st.inp.prev_steps[p]) for b, p in pos.items()}
+        configs = search.reverts(prev)
+        if not configs:
+            return False
+        banks = [b.bus for b in self.zm.banks]
+        for config in configs:
+            mine = dict(dict(config)[self.zone.id])
+            search.fixed.append(np.array([mine[b] for b in banks], dtype=int))
+            search.configs.append(config)
         return True
 
     def _settle(self) -> None:

@@ -65,6 +65,11 @@ class AgentSettings:
     """more step candidates agreed and compared after the integer passes: ``held`` (every zone keeps
     its previous steps) and ``rounded`` (the relaxed steps rounded), as the centralized controller's
     upper bounds (``newton`` polish only)"""
+    revert_candidates: int = 0
+    """most revert candidates a step agrees after the others: the cheapest agreed steps with one bank
+    that they switched back at its previous steps, for each such bank in turn, and again from a
+    cheaper one (a descent over reverts): a move one zone took against its second-order model of the
+    neighbours is so checked against their agreed values (0: none)"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     alpha: float = 1.6
@@ -125,7 +130,7 @@ class AgentSettings:
         if not isinstance(self.candidates, tuple) or set(self.candidates) - set(CANDIDATES):
             raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
         _whole(self, source, ("max_rounds", "relax_rounds", "integer_rounds", "integer_passes", "candidate_rounds"), 1)
-        _whole(self, source, ("decision_repeats", "overlap"), 0)
+        _whole(self, source, ("decision_repeats", "overlap", "revert_candidates"), 0)
         _positive(self, source, ("newton_decrease_tol", "relaxed_decrease_tol"), zero=True)  # 0: that test is off
         _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
                                  "resend_s", "heartbeat_timeout_s", "candidate_margin", "alpha"))
