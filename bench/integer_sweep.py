@@ -1,6 +1,8 @@
-"""Who re-decides in exchange's integer passes: every zone at once, or one zone a pass in turn.
+"""Exchange's search over bank steps, variant against variant: who re-decides in the integer passes
+(every zone at once, or one zone a pass in turn), and the revert candidates.
 
 Run: .venv/bin/python bench/integer_sweep.py [--problems south_norway16:heavy:3:12,mc0,mc1,...]
+[--variants all3,revert8]
 A problem is ``CASE:PROFILE:ZONES:STEPS`` (the profile's first steps) or ``mcI`` (scenario I of the
 Monte Carlo study, seed 1, 12 steps, south_norway16 in 3 zones).  Every variant decides every step
 from the same state as centralized (``side_by_side``, in process), in one run; per problem and
@@ -23,8 +25,10 @@ from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
 from voltzone.orchestrator.simulate import side_by_side
 from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
 
-VARIANTS = {"all, 3 passes": {}, "one, 4 passes": {"integer_sweep": "one", "integer_passes": 4},
-            "one, 7 passes": {"integer_sweep": "one", "integer_passes": 7}}
+VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
+            "one7": {"integer_sweep": "one", "integer_passes": 7}, "revert8": {"revert_candidates": 8}}
+"""name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts)"""
+DEFAULT_VARIANTS = "all3,one4,one7"
 
 
 def problem(spec: str):
@@ -40,16 +44,16 @@ def problem(spec: str):
     return replace(prep, injections=prep.injections[:int(steps)]), cfg, int(zones)
 
 
-def compare_variants(spec: str) -> None:
+def compare_variants(spec: str, names: list[str]) -> None:
     prep, run, k = problem(spec)
     zoning = zoning_of(prep, k)
     with contextlib.ExitStack() as stack:
         ctrls = [stack.enter_context(controller_for("exchange", prep, zoning, "inprocess", run, DEFAULT_MAX_ROUNDS,
-                                                    agent=AgentSettings(**kw))) for kw in VARIANTS.values()]
+                                                    agent=AgentSettings(**VARIANTS[n]))) for n in names]
         cen, *exchanges = side_by_side(prep.case.network, prep.devices, prep.weights,
                                        make_controller("centralized", prep), ctrls, prep.injections, progress=False)
     total = sum(r.grid_objective for r in cen)
-    for name, exc in zip(VARIANTS, exchanges, strict=True):
+    for name, exc in zip(names, exchanges, strict=True):
         gaps = [100 * (e.grid_objective - c.grid_objective) / c.grid_objective for e, c in zip(exc, cen, strict=True)]
         rounds = [e.extra["rounds"] for e in exc]
         warm = statistics.median(rounds[1:]) if len(rounds) > 1 else float("nan")
@@ -61,10 +65,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--problems", default="south_norway16:heavy:3:12,mc0,mc1,mc2,mc3,mc4,case118:day:3:6,"
                     "case57:day:4:4")
+    ap.add_argument("--variants", default=DEFAULT_VARIANTS, help=f"of: {', '.join(VARIANTS)}")
     args = ap.parse_args()
-    print(f"{'problem':24s} {'sweep':14s} {'<=1%':5s} {'max %':>7s} {'sum %':>7s} {'cold':>5s} {'warm':>6s}")
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        ap.error(f"--variants: unknown {', '.join(unknown)} (known: {', '.join(VARIANTS)})")
+    print(f"{'problem':24s} {'variant':14s} {'<=1%':5s} {'max %':>7s} {'sum %':>7s} {'cold':>5s} {'warm':>6s}")
     for spec in args.problems.split(","):
-        compare_variants(spec)
+        compare_variants(spec, names)
 
 
 if __name__ == "__main__":
