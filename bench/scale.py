@@ -141,7 +141,8 @@ def figure(rows: list[dict], path: Path) -> None:
     ax.set_ylabel("median s per step")
     ax.set_title("Time per step against grid size")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    if ax.lines:  # nothing ran (every grid skipped): no legend to draw
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
