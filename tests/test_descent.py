@@ -136,3 +136,32 @@ def test_a_small_grid_gets_the_descents_floor_of_work() -> None:
     _, without = execute(cfg, floorless)
     assert with_floor["plant_failures"] == without["plant_failures"] == 0
     assert with_floor["grid_objective"] < without["grid_objective"] - 0.5
+
+
+def test_a_failed_warm_first_start_is_not_tried_again(monkeypatch) -> None:
+    """Once the warm re-solve of the rounded steps fell back to Ipopt's default start, later steps take
+    that start at once (a failed warm start costs about a relaxation), and decide the same steps."""
+    import voltzone.control.descent as D
+    from voltzone.control.backends import session
+
+    ctrl, inp = _hand(SolverOptions(absolute_gap=1e-9, relative_gap=0.0, descent_effort=100.0))
+    reference = ctrl.decide(inp)
+    assert ctrl.warm_first_start  # the hand case's warm start holds
+    real, calls = D.solve, []
+
+    def failing_warm(m, options, limit, *args, **kw):
+        r = real(m, options, limit, *args, **kw)
+        if kw.get("fixed_steps") is not None:
+            calls.append(kw.get("warm"))
+            if kw.get("warm") and len(calls) == 1:  # as if that warm start had failed
+                session(m)[0].warm_fallbacks += 1
+        return r
+
+    monkeypatch.setattr(D, "solve", failing_warm)
+    ctrl.decide(inp)
+    assert calls[0] is True and not ctrl.warm_first_start
+    calls.clear()
+    again = ctrl.decide(inp)
+    assert calls[0] is False  # the first start of the next step: Ipopt's default start
+    assert again.bank_steps.tolist() == reference.bank_steps.tolist()
+    assert again.objective == pytest.approx(reference.objective, rel=1e-4)  # Ipopt tolerance: 1e-11 here

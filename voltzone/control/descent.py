@@ -194,6 +194,10 @@ class DescentController(OptimalController):
         t = time.perf_counter()
         prepare_solvers(self.model, options, warm=True)
         self.build_seconds += time.perf_counter() - t
+        self.warm_first_start = True
+        """the re-solve of the rounded steps starts from the relaxation's multipliers too; once such a
+        start has failed (and was repeated from Ipopt's default start), later steps take the default
+        start at once, from the relaxation's point: a failed warm start costs about a relaxation"""
 
     @property
     def nlp_limit_s(self) -> float:
@@ -250,7 +254,10 @@ class DescentController(OptimalController):
                 sess.multipliers = best[3]
             # the first start is solved whole (the decision needs it), the other within the budget
             cap = None if best is None else budget.iterations
-            r = solve(m, opts, limit, fixed_steps=steps, warm=True, iterations=cap)
+            warm, failed = best is not None or self.warm_first_start, sess.warm_fallbacks
+            r = solve(m, opts, limit, fixed_steps=steps, warm=warm, iterations=cap)
+            if best is None and sess.warm_fallbacks > failed:
+                self.warm_first_start = False
             budget.charge(r)
             if r.has_solution and (best is None or r.objective < best[0].objective):
                 best = (r, steps, F.ModelSnapshot(m), sess.multipliers)
