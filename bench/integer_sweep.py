@@ -1,5 +1,6 @@
 """Exchange's search over bank steps, variant against variant: who re-decides in the integer passes
-(every zone at once, or one zone a pass in turn), and the revert candidates.
+(every zone at once, or one zone a pass in turn), the revert candidates, and the Newton model
+without the walls of the free-P generators' limits.
 
 Run: .venv/bin/python bench/integer_sweep.py [--problems south_norway16:heavy:3:12,mc0,mc1,...]
 [--variants all3,revert8]
@@ -19,6 +20,7 @@ from dataclasses import replace
 
 from record import recorded
 
+from voltzone.agents.coordination import Coordination
 from voltzone.agents.settings import DEFAULT_MAX_ROUNDS, AgentSettings
 from voltzone.orchestrator.compare import controller_for, zoning_of
 from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
@@ -26,8 +28,10 @@ from voltzone.orchestrator.simulate import side_by_side
 from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
 
 VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
-            "one7": {"integer_sweep": "one", "integer_passes": 7}, "revert8": {"revert_candidates": 8}}
-"""name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts)"""
+            "one7": {"integer_sweep": "one", "integer_passes": 7}, "revert8": {"revert_candidates": 8},
+            "nolimits": {"coordination": Coordination(limit_walls=False)}}
+"""name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
+the walls of the free-P generators' limits)"""
 DEFAULT_VARIANTS = "all3,one4,one7"
 
 

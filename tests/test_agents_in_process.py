@@ -137,8 +137,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
     boundary copies within 1e-4 and no plant violation above 0.1 kV, and the objective is within
-    1 % of centralized on at least 11 of the 12 steps, the cold first step within 2 %.  See
-    docs/decentralized.md.
+    1 % of centralized on every step, the cold first step included (without the walls of the
+    free-P generator's least output, the cold step ended at 1.08 %).  See docs/decentralized.md.
     """
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side
@@ -154,7 +154,7 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
         assert re.max_violation_kv <= 0.1, (re.step, re.max_violation_kv)
         gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
     print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
-    assert sum(g <= 1.0 for g in gaps) >= 11 and gaps[0] <= 2.0, gaps
+    assert all(g <= 1.0 for g in gaps), gaps
 
 
 def test_a_close_deadline_keeps_the_solvers_few(setup) -> None:

@@ -58,6 +58,8 @@ class Coordination:
     newton_walls: bool = True
     """each zone sends the :class:`Walls` of its envelope (the band limits within reach) and the Newton
     model holds them; off: the second-order model alone"""
+    limit_walls: bool = True
+    """the walls also hold the output limits of the zones' free-P generators (with ``newton_walls``)"""
 
     def check(self, source: str = "settings") -> None:
         """Refuse constants that cannot work, naming the field (InputError)."""
@@ -78,8 +80,9 @@ class Coordination:
         if not 0 < low <= start <= high:
             raise InputError(source, "coordination.newton_damping", self.newton_damping,
                              "needs 0 < smallest <= start <= largest")
-        if not isinstance(self.newton_walls, bool):
-            raise InputError(source, "coordination.newton_walls", self.newton_walls, "must be true or false")
+        for name in ("newton_walls", "limit_walls"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(source, f"coordination.{name}", getattr(self, name), "must be true or false")
         lo, hi = self.backtrack
         if not 0 < lo <= hi < 1:
             raise InputError(source, "coordination.backtrack", self.backtrack, "needs 0 < low <= high < 1")

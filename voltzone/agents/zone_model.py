@@ -149,7 +149,9 @@ class ZoneModel:
         load_consensus(m, ConsensusState(self.shared, z_vm, z_va, lam_vm, lam_va, rho=rho))
         held = [] if frozen is None else [(m.n[k], float(frozen[k])) for k in m.K]
         own = list(m.OWN) if c.newton_walls else []
-        watched = [m.vm[i] for i in own] + [m.eps[i] for i in own]
+        limited = [m.pfree[i] for i in m.FREEP if m.pfree[i].lb is not None or m.pfree[i].ub is not None] \
+            if own and c.limit_walls else []
+        watched = [m.vm[i] for i in own] + [m.eps[i] for i in own] + limited
         env = envelope(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m), rho, watched)
         if env is None:
             return None, None
@@ -157,23 +159,35 @@ class ZoneModel:
         lam_v = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
         # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
         out = ZoneEnvelope(env.hessian, rho * (z - env.copies) - lam_v, env.result.objective,
-                           self._walls(env, own) if own else None)
+                           self._walls(env, own, limited) if own else None)
         return out, self.controller.decision_from_model(inp, env.result)
 
-    def _walls(self, env: Envelope, own: list[int]) -> Walls:
+    def _walls(self, env: Envelope, own: list[int], limited: list) -> Walls:
         """The band limits of the buses inside their band (slack 0: not in the envelope's active set)
         that a step within the largest trust radius could reach.  A wall's weight is what holding
         the voltage past it costs the zone: the band's weight w_v in series with a spring of the
-        zone's own compliance c at the bus (its devices push back), 1 / (2c + 1 / w_v)."""
+        zone's own compliance c at the bus (its devices push back), 1 / (2c + 1 / w_v).  Also the
+        bounds of the ``limited`` variables off them (a free-P generator's least output, pu): past
+        one the variable gives no more, and what it gave costs the zone's other means 1 / (2c)."""
         m, k = self.model, len(own)
-        v, eps = env.watched[:k], env.watched[k:]
+        v, eps = env.watched[:k], env.watched[k:2 * k]
         sens, comp = env.watched_sensitivity[:k], env.watched_compliance[:k]
         inside = (eps <= ACTIVE_TOL) & (comp > 0.0)  # as the envelope's active set: its slack held at 0
         vmin, vmax = self.net.vmin_pu[own], self.net.vmax_pu[own]
         band = 1.0 / (2.0 * comp[inside] + 1.0 / float(pyo.value(m.w_v)))
-        margins = np.concatenate([(v - vmax)[inside], (vmin - v)[inside]])
-        rows = np.vstack([sens[inside], -sens[inside]])
-        weights = np.concatenate([band, band])
+        margins = [(v - vmax)[inside], (vmin - v)[inside]]
+        rows = [sens[inside], -sens[inside]]
+        weights = [band, band]
+        x, sx, cx = env.watched[2 * k:], env.watched_sensitivity[2 * k:], env.watched_compliance[2 * k:]
+        for j, var in enumerate(limited):
+            if not cx[j] > 0.0:
+                continue
+            for bound, sign in ((var.lb, -1.0), (var.ub, 1.0)):
+                if bound is not None and sign * (bound - x[j]) > ACTIVE_TOL:  # off that bound
+                    margins.append(np.array([sign * (x[j] - bound)]))
+                    rows.append(sign * sx[j:j + 1])
+                    weights.append(np.array([1.0 / (2.0 * cx[j])]))
+        margins, rows, weights = np.concatenate(margins), np.vstack(rows), np.concatenate(weights)
         return Walls.near(margins, rows, weights, self.settings.agent.coordination.newton_max_radius)
 
     def integer(self, inp: StepInput, limit: float, start: np.ndarray | None, descend: bool,
