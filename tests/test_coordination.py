@@ -416,8 +416,8 @@ def test_revert_candidates_put_back_one_switched_bank_at_a_time() -> None:
     assert search.reverts_left == 2 and search.reverts(prev) == []  # that configuration is done
     search.agreed(0.5, "cheaper", 1e-5, ((0, ((3, 2), (4, 0))), (1, ((7, -1),))))
     assert len(search.reverts(prev)) == 2 and search.reverts_left == 0  # capped: 3 and 7 of 3 switched
-    search.fixed, search.configs = [np.array([2, 1])], [dear]
-    assert search.next_fixed(Candidate.REVERT) is None  # agreed already: no round
+    search.fixed, search.configs, search.queued = [np.array([2, 1])], [dear], Candidate.REVERT
+    assert search.next_fixed() is None  # agreed already: no round
     search.agreed(0.4, "best", 1e-5, ((0, ((3, 1), (4, 1))), (1, ((7, 0),))))
     search.reverts_left = 3
     search.end()

@@ -43,6 +43,8 @@ class CandidateSearch:
     """this zone's steps of each fixed candidate still to try"""
     configs: list[Config | None] = field(default_factory=list)
     """every zone's steps of each fixed candidate (None: a zone's message was missing)"""
+    queued: Candidate = Candidate.FIXED
+    """what the candidates in :attr:`fixed` are: the fixed ones, or (once queued) reverts"""
     evaluated: list[Config | None] = field(default_factory=list)
     """every zone's steps of each agreed candidate"""
     unchanged: int = 0
@@ -73,11 +75,14 @@ class CandidateSearch:
         self.passes.append((value, decision, spread))
         self.evaluated.append(config)
 
+    def _cheapest(self) -> int | None:
+        """The index of the cheapest agreed candidate (None: none was agreed)."""
+        return min(range(len(self.passes)), key=lambda i: self.passes[i][0]) if self.passes else None
+
     def best_config(self) -> Config | None:
         """Every zone's steps of the cheapest agreed candidate (None: none, or unknown)."""
-        if not self.passes:
-            return None
-        return self.evaluated[min(range(len(self.passes)), key=lambda i: self.passes[i][0])]
+        i = self._cheapest()
+        return None if i is None else self.evaluated[i]
 
     def reverts(self, prev: dict[int, int]) -> list[Config]:
         """The revert candidates of the cheapest agreed configuration not reverted before: for each bank
@@ -96,22 +101,22 @@ class CandidateSearch:
 
     def best(self) -> tuple[object, float] | None:
         """(decision, spread) of the cheapest agreed candidate, None if none was agreed."""
-        if not self.passes:
+        i = self._cheapest()
+        if i is None:
             return None
-        _, decision, spread = min(self.passes, key=lambda p: p[0])
+        _, decision, spread = self.passes[i]
         return decision, spread
 
     def end(self) -> None:
         """Nothing more to try (the gap test held, or the passes repeat)."""
         self.integer_left, self.fixed, self.configs, self.reverts_left = 0, [], [], 0
 
-    def next_fixed(self, kind: Candidate = Candidate.FIXED) -> np.ndarray | None:
-        """This zone's steps of the next fixed candidate not agreed already (None: none is left);
-        ``kind``: what they are (fixed, or reverts)."""
+    def next_fixed(self) -> np.ndarray | None:
+        """This zone's steps of the next queued candidate not agreed already (None: none is left)."""
         while self.fixed:
             steps, config = self.fixed.pop(0), self.configs.pop(0)
             if not self.agreed_before(config):
-                self.kind = kind
+                self.kind = self.queued
                 return steps
         return None
 

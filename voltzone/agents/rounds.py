@@ -484,9 +484,9 @@ class ZoneRounds:
             self.st.cons.lam_va.update(self.st.newton.lam[1])
             self.st.phase, self.st.phase_round, self.st.search.kind = Phase.INTEGER, 0, Candidate.PASS
             return False
-        steps = search.next_fixed(search.kind if search.kind == Candidate.REVERT else Candidate.FIXED)
+        steps = search.next_fixed()
         if steps is None and self._queue_reverts():
-            steps = search.next_fixed(Candidate.REVERT)
+            steps = search.next_fixed()
         if steps is not None:  # those agreed already (every zone's steps) take no round
             self.st.frozen = steps
             self.st.phase, self.st.phase_round = Phase.NEWTON, 0
@@ -509,6 +509,7 @@ class ZoneRounds:
         if not configs:
             return False
         banks = [b.bus for b in self.zm.banks]
+        search.queued = Candidate.REVERT
         for config in configs:
             mine = dict(dict(config)[self.zone.id])
             search.fixed.append(np.array([mine[b] for b in banks], dtype=int))
