@@ -471,3 +471,28 @@ def test_revert_candidates_take_back_a_cold_steps_needless_switching() -> None:
         (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert record.plant_ok and record.stop_reason == "converged"
     assert record.grid_objective <= 1.1583 * 1.03, record.grid_objective
+
+
+def test_relaxed_newton_rounds_not_agreed_within_their_budget_go_on_to_the_integer_round(caplog) -> None:
+    """case118 in 4 zones, hour 0 of the day, cold: the relaxed Newton rounds do not agree within their
+    budget (30 rounds); the integer round then starts from their last accepted targets, and exchange
+    ends within 1 % of the centralized objective of that state (0.5150, BONMIN, stored here).  Before
+    the budget the relaxed rounds ran to round 64 and the step ended 1.36 % above."""
+    import logging
+    import re
+    from dataclasses import replace
+
+    from voltzone.orchestrator.compare import zoning_of
+
+    prep = prepare(RunConfig(case="case118", profile="day", progress=False))
+    prep = replace(prep, injections=prep.injections[:1])
+    budget = AgentSettings().relax_newton_rounds
+    with caplog.at_level(logging.DEBUG, logger="voltzone.agents.rounds"):
+        with decentralized(prep, zoning_of(prep, 4)) as ctrl:
+            (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections,
+                                 progress=False)
+    integer = [int(m.group(1)) for m in (re.search(r"round (\d+) integer:", r.getMessage()) for r in caplog.records)
+               if m]
+    assert integer and integer[0] == budget + 1, integer
+    assert record.plant_ok and record.stop_reason == "converged"
+    assert record.grid_objective <= 0.5150 * 1.01, record.grid_objective

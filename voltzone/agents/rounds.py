@@ -416,6 +416,11 @@ class ZoneRounds:
         hopeless = (self.st.frozen is not None and self.st.search.passes and not settled
                     and (kind != Candidate.PASS or not self.st.admm_step)
                     and expected > (cheapest := self.st.search.cheapest()) + s.candidate_margin * abs(cheapest))
+        # the relaxed Newton rounds have a budget: a relaxed problem the zones do not agree within it
+        # (a value with kinks the trust region keeps stepping back from) goes on to the integer
+        # round from its last accepted targets, with no bound for the passes
+        relaxed_over = (self.st.frozen is None and not settled
+                        and self.st.phase_round >= min(s.relax_newton_rounds, s.relax_limit))
         if repeated or over or hopeless:
             # these steps (every zone's) were agreed already: a repeated integer pass means the
             # passes have settled, a repeated fixed candidate adds nothing
@@ -424,6 +429,12 @@ class ZoneRounds:
                     self._settled_passes()
                 else:
                     self.st.search.integer_left = 0
+            if self._next_candidate(got, states, mismatch):
+                return True
+        elif relaxed_over:
+            if self.st.newton.base is not None:
+                self.st.newton.targets = dict(self.st.newton.base[0])
+            self.st.search.fixed = self._fixed_candidates(got)
             if self._next_candidate(got, states, mismatch):
                 return True
         elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):

@@ -29,6 +29,9 @@ class AgentSettings:
     max_rounds: int = DEFAULT_MAX_ROUNDS
     relax_rounds: int = 300
     """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
+    relax_newton_rounds: int = 30
+    """most relaxed rounds when they are Newton rounds (``relax="newton"``; at most ``relax_rounds``):
+    the integer round then starts from their last accepted targets"""
     relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
@@ -129,7 +132,8 @@ class AgentSettings:
                 raise InputError(source, name, getattr(self, name), f"known: {', '.join(known)}")
         if not isinstance(self.candidates, tuple) or set(self.candidates) - set(CANDIDATES):
             raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
-        _whole(self, source, ("max_rounds", "relax_rounds", "integer_rounds", "integer_passes", "candidate_rounds"), 1)
+        _whole(self, source, ("max_rounds", "relax_rounds", "relax_newton_rounds", "integer_rounds", "integer_passes",
+                              "candidate_rounds"), 1)
         _whole(self, source, ("decision_repeats", "overlap", "revert_candidates"), 0)
         _positive(self, source, ("newton_decrease_tol", "relaxed_decrease_tol"), zero=True)  # 0: that test is off
         _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
