@@ -159,9 +159,33 @@ def test_a_failed_warm_first_start_is_not_tried_again(monkeypatch) -> None:
 
     monkeypatch.setattr(D, "solve", failing_warm)
     ctrl.decide(inp)
-    assert calls[0] is True and not ctrl.warm_first_start
+    assert calls[0] == "far" and not ctrl.warm_first_start  # warm, from the relaxation's point
     calls.clear()
     again = ctrl.decide(inp)
     assert calls[0] is False  # the first start of the next step: Ipopt's default start
     assert again.bank_steps.tolist() == reference.bank_steps.tolist()
     assert again.objective == pytest.approx(reference.objective, rel=1e-4)  # Ipopt tolerance: 1e-11 here
+
+
+def test_the_rounded_steps_warm_started_from_farther_away_reach_the_default_starts_point() -> None:
+    """case300, hour 17: the re-solve of the rounded relaxed steps warm-started from the relaxation's
+    primal-dual point with a moderate barrier (``warm="far"``) ends at the objective of Ipopt's
+    default start (to its tolerance) in fewer iterations."""
+    from voltzone.control import formulation as F
+    from voltzone.control.backends import solve
+    from voltzone.orchestrator.runs import RunConfig, make_controller, prepare
+    from voltzone.orchestrator.simulate import PlantState
+
+    prep = prepare(RunConfig(case="case300", profile="day", progress=False))
+    ctrl = make_controller("centralized", prep)
+    net, devices, (p, q) = prep.case.network, prep.devices, prep.injections[17]
+    inp = PlantState.initial(devices).step_input(1, net, devices, p, q)
+    m, opts = ctrl.model, ctrl.options
+    F.set_step_data(m, inp.p_mw, inp.q_mvar, ctrl.local_steps(inp.prev_steps), ctrl.weights, first_step=False)
+    runs = {}
+    for warm in (False, "far"):
+        assert solve(m, opts, 60.0, "ipopt").has_solution
+        runs[warm] = solve(m, opts, 60.0, fixed_steps=ctrl.rounded_steps(), warm=warm)
+        assert runs[warm].status == Status.OPTIMAL
+    assert runs["far"].objective == pytest.approx(runs[False].objective, rel=1e-5)  # 1.6e-6 apart here
+    assert runs["far"].iterations < runs[False].iterations, (runs["far"].iterations, runs[False].iterations)

@@ -54,6 +54,16 @@ that changes which limits bind leaves the tiny barrier far from the new active s
 re-solve of rounded steps from the relaxation takes nearly that many warm iterations, so a lower cap
 would throw them away and then pay the cold solve too."""
 
+FAR_WARM_IPOPT = {**WARM_IPOPT, "ipopt.mu_init": 1e-6,
+                  **{k: 1e-6 for k in WARM_IPOPT if "bound_push" in k or "bound_frac" in k}}
+"""Ipopt warm-started from farther away: the re-solve of the rounded steps from the relaxation's
+primal-dual point (each bank moved by up to half a step).  From the tight barrier of
+:data:`WARM_IPOPT` such a start can stall at the cap and is then solved again from the default
+start; a moderate barrier and bound push take fewer iterations than either."""
+
+WARM_PLUGINS = {True: "ipopt-warm", "far": "ipopt-far"}
+"""``warm`` of :meth:`NlSession.ipopt` -> the Ipopt solver it takes"""
+
 IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 @dataclass(frozen=True)
@@ -309,8 +319,8 @@ class NlSession:
         else:
             options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes",
                        "iteration_callback": self.deadline.callback}
-            if plugin == "ipopt-warm":
-                options.update(WARM_IPOPT)
+            if plugin in WARM_PLUGINS.values():
+                options.update(WARM_IPOPT if plugin == "ipopt-warm" else FAR_WARM_IPOPT)
             problem = {"x": self.x, "f": self.f, "g": self.g}
         built = casadi.nlpsol("voltzone", "bonmin" if plugin == "bonmin" else "ipopt", problem, options)
         if cutoff is None:
@@ -319,11 +329,12 @@ class NlSession:
 
 
     def ipopt(self, opts: SolverOptions, time_limit_s: float, lbx: np.ndarray, ubx: np.ndarray,
-              warm: bool = False, iterations: int | None = None) -> tuple[dict, str, object]:
+              warm: bool | str = False, iterations: int | None = None) -> tuple[dict, str, object]:
         """One Ipopt solve from the model's current values: (output, return status, solver).
 
         ``warm``: start from the multipliers of this session's last successful Ipopt solve as well
-        (:data:`WARM_IPOPT`); a warm solve that fails is repeated from Ipopt's default start.
+        (:data:`WARM_IPOPT`; ``"far"``: :data:`FAR_WARM_IPOPT`); a warm solve that fails is repeated
+        from Ipopt's default start.
         ``iterations``: at most that many, the repeat's included.
         """
         x0 = self.start(lbx, ubx)
@@ -331,7 +342,7 @@ class NlSession:
         self.last_iterations = 0
         self.deadline.arm(time_limit_s, iterations)
         if warm and self.multipliers is not None:
-            solver = self.solver("ipopt-warm", opts, time_limit_s)
+            solver = self.solver(WARM_PLUGINS[warm], opts, time_limit_s)
             with _captured_fds():
                 out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.multipliers[0], lam_g0=self.multipliers[1])
@@ -379,15 +390,16 @@ def session(model: pyo.ConcreteModel) -> tuple[NlSession, float]:
     return cache[key], 0.0
 
 
-def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False) -> None:
-    """Build the model's NL session and its Ipopt solver (with ``warm`` also the warm-start one)
+def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = False, far: bool = False) -> None:
+    """Build the model's NL session and its Ipopt solver (with ``warm`` also the warm-start one, with
+    ``far`` the one warm-started from farther away)
     before the first step: building one differentiates the whole model, which costs a first step
     noticeably when left to first use.  Only for the casadi backends; the model's structure must
     be final."""
     if opts.solver not in ("bonmin", "ipopt"):
         return
     sess, _ = session(model)
-    for plugin in ("ipopt", "ipopt-warm") if warm else ("ipopt",):
+    for plugin in ("ipopt", *(WARM_PLUGINS[True],) * warm, *(WARM_PLUGINS["far"],) * far):
         sess.solver(plugin, opts, opts.time_limit_s)
 
 
@@ -415,7 +427,7 @@ def _casadi_solve(
     time_limit_s: float,
     fixed: dict[int, float] | None = None,
     cutoff: float | None = None,
-    warm: bool = False,
+    warm: bool | str = False,
     iterations: int | None = None,
 ) -> SolveResult:
     """Solve through the cached NL session.  ``fixed``: NL position -> value (integer steps held);
@@ -534,7 +546,7 @@ def solve(
     *,
     fixed_steps: np.ndarray | None = None,
     cutoff: float | None = None,
-    warm: bool = False,
+    warm: bool | str = False,
     iterations: int | None = None,
 ) -> SolveResult:
     """Solve ``model``; on success its variables hold the solution.
@@ -542,7 +554,8 @@ def solve(
     ``fixed_steps`` holds the bank steps (``model.n``) at the given integers: a continuous
     re-solve.  ``cutoff`` (BONMIN) prunes every node whose objective cannot go below it.
     ``solver="ipopt"`` solves the continuous relaxation.  ``warm`` (Ipopt): start from the
-    primal-dual point of the model's last Ipopt solve, for a sequence of nearby problems.
+    primal-dual point of the model's last Ipopt solve, for a sequence of nearby problems
+    (``"far"``: from farther away, :data:`FAR_WARM_IPOPT`).
     ``iterations`` (Ipopt): stop after that many.
     """
     name = solver or opts.solver

@@ -192,12 +192,13 @@ class DescentController(OptimalController):
                          prepare=False)
         # the cold and the warm Ipopt solver, costly to build on a large grid, are built once, here
         t = time.perf_counter()
-        prepare_solvers(self.model, options, warm=True)
+        prepare_solvers(self.model, options, warm=True, far=True)
         self.build_seconds += time.perf_counter() - t
         self.warm_first_start = True
-        """the re-solve of the rounded steps starts from the relaxation's multipliers too; once such a
-        start has failed (and was repeated from Ipopt's default start), later steps take the default
-        start at once, from the relaxation's point: a failed warm start costs about a relaxation"""
+        """the re-solve of the rounded steps starts from the relaxation's multipliers too (a warm start
+        from farther away, :data:`~voltzone.control.backends.FAR_WARM_IPOPT`); once such a start has
+        failed (and was repeated from Ipopt's default start), later steps take the default start at
+        once, from the relaxation's point: a failed warm start costs about a relaxation"""
 
     @property
     def nlp_limit_s(self) -> float:
@@ -254,7 +255,7 @@ class DescentController(OptimalController):
                 sess.multipliers = best[3]
             # the first start is solved whole (the decision needs it), the other within the budget
             cap = None if best is None else budget.iterations
-            warm, failed = best is not None or self.warm_first_start, sess.warm_fallbacks
+            warm, failed = True if best is not None else "far" if self.warm_first_start else False, sess.warm_fallbacks
             r = solve(m, opts, limit, fixed_steps=steps, warm=warm, iterations=cap)
             if best is None and sess.warm_fallbacks > failed:
                 self.warm_first_start = False
