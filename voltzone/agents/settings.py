@@ -28,7 +28,8 @@ class AgentSettings:
     tol_va_rad: float = 1e-4
     max_rounds: int = DEFAULT_MAX_ROUNDS
     relax_rounds: int = 300
-    """most rounds of the relaxed phase (bank steps continuous) before the integer round"""
+    """most rounds of the relaxed phase (bank steps continuous) before the integer round; relaxed Newton
+    rounds stop at ``relax_newton_rounds`` already"""
     relax_newton_rounds: int = 30
     """most relaxed rounds when they are Newton rounds (``relax="newton"``; at most ``relax_rounds``):
     the integer round then starts from their last accepted targets"""
