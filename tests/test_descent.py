@@ -189,3 +189,24 @@ def test_the_rounded_steps_warm_started_from_farther_away_reach_the_default_star
         assert runs[warm].status == Status.OPTIMAL
     assert runs["far"].objective == pytest.approx(runs[False].objective, rel=1e-5)  # 1.6e-6 apart here
     assert runs["far"].iterations < runs[False].iterations, (runs["far"].iterations, runs[False].iterations)
+
+
+def test_no_move_is_started_with_fewer_iterations_left_than_a_move_has_needed() -> None:
+    """The descent's budget: once a move has been solved in 12 Ipopt iterations, 10 left start no
+    further move (it would only be cut short, as a descent on case1354pegase did at each step);
+    unsolved moves do not count, and without any solved move the iterations left decide alone."""
+    from voltzone.control.backends import SolveResult
+    from voltzone.control.descent import Budget
+
+    def result(status: Status, iterations: int) -> SolveResult:
+        return SolveResult(status, 1.0, None, 0.1, 0.0, None, "ipopt", iterations=iterations)
+
+    budget = Budget(iterations=40)
+    budget.take(result(Status.ERROR, 6))  # cut short: says nothing of what a move needs
+    assert budget.least is None and not budget.spent()
+    budget.take(result(Status.OPTIMAL, 12))
+    assert budget.iterations == 22 and budget.least == 12 and not budget.spent()
+    budget.take(result(Status.OPTIMAL, 12))
+    assert budget.iterations == 10 and budget.spent() and budget.cut
+    assert not Budget(iterations=10).spent()  # no move solved yet: one may start
+    assert Budget(iterations=10, least=12).spent()  # what earlier steps' moves needed counts

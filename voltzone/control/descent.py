@@ -38,19 +38,26 @@ class Budget:
     iterations: int | None = None
     deadline: float | None = None
     cut: bool = False
+    least: int | None = None
+    """the fewest Ipopt iterations a move has needed (None: none solved yet): with fewer left, a move
+    would only be cut short, so none is started"""
 
     def spent(self) -> bool:
-        """True once nothing is left (and the descent is then cut)."""
-        out = ((self.moves is not None and self.moves <= 0) or (self.iterations is not None and self.iterations <= 0)
+        """True once nothing is left, or too little for a move (and the descent is then cut)."""
+        left = self.iterations
+        out = ((self.moves is not None and self.moves <= 0) or (left is not None and left <= 0)
+               or (left is not None and self.least is not None and left < self.least)
                or (self.deadline is not None and time.perf_counter() >= self.deadline))
         self.cut = self.cut or out
         return out
 
     def take(self, r: SolveResult | None = None) -> None:
-        """Count one move, and the iterations of its solve ``r``."""
+        """Count one move, and the iterations of its solve ``r`` (and, solved, what a move needs)."""
         if self.moves is not None:
             self.moves -= 1
         self.charge(r)
+        if r is not None and r.status == Status.OPTIMAL and r.iterations:
+            self.least = r.iterations if self.least is None else min(self.least, r.iterations)
 
     def charge(self, r: SolveResult | None) -> None:
         """Count the iterations of the solve ``r`` (not a move: a start of the descent)."""
@@ -199,6 +206,8 @@ class DescentController(OptimalController):
         from farther away, :data:`~voltzone.control.backends.FAR_WARM_IPOPT`); once such a start has
         failed (and was repeated from Ipopt's default start), later steps take the default start at
         once, from the relaxation's point: a failed warm start costs about a relaxation"""
+        self.move_iterations: int | None = None
+        """the fewest Ipopt iterations a descent move has needed in any step so far (:attr:`Budget.least`)"""
 
     @property
     def nlp_limit_s(self) -> float:
@@ -222,8 +231,9 @@ class DescentController(OptimalController):
                                   relaxed.seconds)
         effort = None if relaxed.iterations is None else math.ceil(
             max(opts.descent_effort * relaxed.iterations, opts.descent_floor / self.net.n_bus))
-        budget = Budget(moves=opts.descent_moves, iterations=effort, deadline=deadline)
+        budget = Budget(moves=opts.descent_moves, iterations=effort, deadline=deadline, least=self.move_iterations)
         found = self._descend(inp, bound, limit, budget)
+        self.move_iterations = budget.least
         if found is None:
             return hold_decision(inp, Status.INFEASIBLE, "no start of the descent has a solution: previous steps held")
         res, how = found, "descent"
