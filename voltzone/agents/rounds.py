@@ -431,12 +431,6 @@ class ZoneRounds:
                     self.st.search.integer_left = 0
             if self._next_candidate(got, states, mismatch):
                 return True
-        elif relaxed_over:
-            if self.st.newton.base is not None:
-                self.st.newton.targets = dict(self.st.newton.base[0])
-            self.st.search.fixed = self._fixed_candidates(got)
-            if self._next_candidate(got, states, mismatch):
-                return True
         elif settled and not (pv <= s.tol_vm_pu and pa <= s.tol_va_rad):
             # the targets are optimal, the copies still apart: a multiplier update (method of
             # multipliers) moves each zone's linear term to the gradient it reported, then Newton
@@ -447,13 +441,13 @@ class ZoneRounds:
                 lam_vm[b] += self.coord.newton_rho * (v - z[b][0])
                 lam_va[b] += self.coord.newton_rho * (a - z[b][1])
             self.st.newton.restart()
-        elif settled:
-            if self.st.frozen is None:  # the relaxed problem agreed: its summed value bounds the steps'
+        elif settled or relaxed_over:
+            if self.st.frozen is None:  # the relaxed phase ends; the passes start from its accepted targets
                 self.st.search.fixed = self._fixed_candidates(got)
-                # the bound of the passes: the model's expected minimum, where it has one
-                value = self.st.newton.base[2]
-                expected = self.st.newton.expected
-                self.st.search.relaxed_value = min(value, expected) if np.isfinite(expected) else value
+                if settled:  # agreed: its summed value bounds the steps', the model's expected minimum where it has one
+                    value = self.st.newton.base[2]
+                    expected = self.st.newton.expected
+                    self.st.search.relaxed_value = min(value, expected) if np.isfinite(expected) else value
             else:
                 self.st.search.agreed(self.st.newton.base[2], self.st.decision, mismatch, self._configuration(got))
                 self.st.search.unchanged = 0

@@ -63,6 +63,8 @@ start; a moderate barrier and bound push take fewer iterations than either."""
 
 WARM_PLUGINS = {True: "ipopt-warm", "far": "ipopt-far"}
 """``warm`` of :meth:`NlSession.ipopt` -> the Ipopt solver it takes"""
+WARM_OPTIONS = {WARM_PLUGINS[True]: WARM_IPOPT, WARM_PLUGINS["far"]: FAR_WARM_IPOPT}
+"""each warm-start solver's Ipopt options on top of the cold one's"""
 
 IPOPT_DONE = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -319,8 +321,7 @@ class NlSession:
         else:
             options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes",
                        "iteration_callback": self.deadline.callback}
-            if plugin in WARM_PLUGINS.values():
-                options.update(WARM_IPOPT if plugin == "ipopt-warm" else FAR_WARM_IPOPT)
+            options.update(WARM_OPTIONS.get(plugin, {}))
             problem = {"x": self.x, "f": self.f, "g": self.g}
         built = casadi.nlpsol("voltzone", "bonmin" if plugin == "bonmin" else "ipopt", problem, options)
         if cutoff is None:
@@ -399,7 +400,8 @@ def prepare_solvers(model: pyo.ConcreteModel, opts: SolverOptions, warm: bool = 
     if opts.solver not in ("bonmin", "ipopt"):
         return
     sess, _ = session(model)
-    for plugin in ("ipopt", *(WARM_PLUGINS[True],) * warm, *(WARM_PLUGINS["far"],) * far):
+    wanted = {"ipopt": True, WARM_PLUGINS[True]: warm, WARM_PLUGINS["far"]: far}
+    for plugin in (p for p, build in wanted.items() if build):
         sess.solver(plugin, opts, opts.time_limit_s)
 
 
