@@ -202,6 +202,44 @@ def test_combined_curvature_adds_the_neighbours_on_the_shared_copies() -> None:
     assert w.min() == pytest.approx(c.curvature_floor) and w.max() == pytest.approx(c.rho_max)
 
 
+@pytest.mark.parametrize("rank", [24, 3])
+def test_the_penalty_held_as_directions_is_the_full_matrix_up_to_its_rank(heavy, monkeypatch, rank) -> None:
+    """Above FULL_CURVATURE_MAX shared copies the integer round's penalty matrix is held as a floor
+    and CURVATURE_RANK directions, none of them differentiated (solver parameters).  With at least as
+    many directions as the matrix has eigenvalues above its least, the zone solves to the full
+    matrix's point and objective; with fewer (3), the weaker directions are held at the next
+    eigenvalue, which the penalty's value at that point shows."""
+    import voltzone.agents.coordination as C
+    from voltzone.control.backends import session
+
+    prep, zoning = heavy
+    full, state = _zone_model(prep, zoning, 0)
+    monkeypatch.setattr(C, "FULL_CURVATURE_MAX", 0)
+    monkeypatch.setattr(C, "CURVATURE_RANK", rank)
+    low, _ = _zone_model(prep, zoning, 0)
+    n = 2 * len(state.shared)
+    assert 0 < n - 1 <= 24  # 24 directions hold every eigenvalue above the least
+    u, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(n, n)))
+    w = np.geomspace(30.0, 3e4, n)
+    q = (u * w) @ u.T
+    for m in (full, low):
+        load_consensus(m, state)
+        C.load_curvature(m, q)
+        assert solve(m, prep.options, 60.0, "ipopt").has_solution
+    sess = session(low)[0]
+    assert len(sess.parameters) == 1 + rank + n * rank and not {id(v) for v in sess.parameters} & sess.position.keys()
+    d = np.array([v.value for v in shared_variables(low)]) - np.array([v.value for v in target_variables(low)])
+    held = float(pyo.value(low.q_floor)) * d @ d + sum(
+        float(pyo.value(low.q_w[k])) * float(pyo.value(low.q_r[k])) ** 2 for k in low.QR)
+    assert float(pyo.value(low.q_floor)) == pytest.approx(w[-rank - 1] if rank < n - 1 else w[0])
+    want = (u * np.maximum(w, w[-rank - 1] if rank < n - 1 else w[0])) @ u.T
+    assert 0.5 * held == pytest.approx(0.5 * d @ want @ d, rel=1e-6)
+    if rank >= n - 1:
+        assert pyo.value(low.objective) == pytest.approx(pyo.value(full.objective), rel=1e-6)
+        got = np.array([v.value for v in shared_variables(low)])
+        assert np.allclose(got, [v.value for v in shared_variables(full)], atol=1e-6)
+
+
 def test_newton_step_reaches_the_minimum_of_quadratic_zones() -> None:
     """Two zones share bus 7 with V_A = (V-1)^2 + 2 (th-0.1)^2 and V_B = 3 (V-2)^2 + th^2, from z = 0."""
     from voltzone.agents.coordination import model_decrease, newton_step

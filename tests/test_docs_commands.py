@@ -3,7 +3,8 @@
 The lines of one file run in order in one fresh folder (later examples read what earlier ones
 wrote), in this process through the command line's ``main`` (a line ending in ``&`` as a child
 process in the background, which must end by itself once the lines after it are done).  Long runs
-are capped: at most 2 steps (a study 1 step of 1 case, in this process) and the first fault spec.
+are capped: at most 2 steps (a study 1 step of 1 case, in this process, of two models unless it
+names its own) and the first fault spec.
 The single placeholder, ``path/to/case.m``, stands for a small MATPOWER file of the test data.
 """
 
@@ -68,7 +69,9 @@ def capped(line: str) -> tuple[list[str], bool]:
     if command == "study" and "--report-only" not in argv:
         _set(argv, "--cases", lambda v: "1")
         _set(argv, "--jobs", lambda v: "1")  # no worker processes to start for one case
-        _set(argv, "--steps", lambda v: "1")  # six models a case: one step shows each one runs
+        _set(argv, "--steps", lambda v: "1")
+        if "--models" not in argv:  # the six default models of a case run in test_study.py
+            argv += ["--models", "centralized,rule"]
     if command in STEPPED | {"study", "demo"} and "--quiet" not in argv and command not in ("faults",):
         argv.append("--quiet")
     return argv, background

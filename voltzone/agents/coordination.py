@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import pyomo.environ as pyo
 
-from voltzone.control.formulation import V_BOUNDS_PU, hold
+from voltzone.control.formulation import V_BOUNDS_PU, declare_parameters, hold
 
 
 @dataclass(frozen=True)
@@ -100,14 +100,23 @@ class ConsensusState:
     """primal residuals since rho last changed"""
 
 
+FULL_CURVATURE_MAX = 100
+"""shared copies (V and theta of the shared buses) up to which the penalty matrix is held entry by
+entry; above, as a floor times I plus :data:`CURVATURE_RANK` directions (:func:`add_consensus_terms`)"""
+CURVATURE_RANK = 24
+
+
 def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curvature: bool = False,
                         rho0: float = Coordination.rho0) -> None:
     """Declare the consensus targets, multipliers and penalty (held variables) and the objective term.
 
     The penalty is 1/2 d' Q d over the deviations d = x - z of the shared copies, ordered
     [V of the shared buses, theta of the shared buses].  In the ADMM rounds Q = rho I; with
-    ``curvature`` Q is a full matrix (held variables), so the integer round can put the
-    neighbours' curvature there (:func:`load_curvature`).
+    ``curvature`` Q is a matrix (held as parameters), so the integer round can put the
+    neighbours' curvature there (:func:`load_curvature`): entry by entry up to
+    :data:`FULL_CURVATURE_MAX` copies, above as f I + sum_k w_k (u_k' d)^2, the link r_k = u_k' d a
+    constraint per direction: a full matrix of n copies costs every Hessian n^2 entries, whose
+    symbolic derivatives take minutes to build at a few hundred copies.
     """
     m.SH = pyo.Set(initialize=shared_positions, ordered=True)
     for name in ("z_vm", "z_va", "l_vm", "l_va"):
@@ -115,13 +124,23 @@ def add_consensus_terms(m: pyo.ConcreteModel, shared_positions: list[int], curva
     m.rho = pyo.Var(initialize=rho0, bounds=(rho0, rho0))
     dev = [m.vm[i] - m.z_vm[i] for i in m.SH] + [m.va[i] - m.z_va[i] for i in m.SH]
     linear = sum(m.l_vm[i] * (m.vm[i] - m.z_vm[i]) + m.l_va[i] * (m.va[i] - m.z_va[i]) for i in m.SH)
-    if curvature:
-        n = len(dev)
+    n = len(dev)
+    if curvature and n <= FULL_CURVATURE_MAX:
         m.QP = pyo.Set(initialize=[(a, b) for a in range(n) for b in range(a + 1, n)], dimen=2, ordered=True)
         m.q_diag = pyo.Var(range(n), initialize=rho0, bounds=(rho0, rho0))
         m.q_off = pyo.Var(m.QP, initialize=0.0, bounds=(0.0, 0.0))
         quad = sum(0.5 * m.q_diag[a] * dev[a] ** 2 for a in range(n)) + sum(
             m.q_off[a, b] * dev[a] * dev[b] for a, b in m.QP)
+        declare_parameters(m, "q_diag", "q_off")
+    elif curvature:
+        m.QR = pyo.RangeSet(0, CURVATURE_RANK - 1)
+        m.q_floor = pyo.Var(initialize=rho0, bounds=(rho0, rho0))
+        m.q_w = pyo.Var(m.QR, initialize=0.0, bounds=(0.0, 0.0))
+        m.q_u = pyo.Var(range(n), m.QR, initialize=0.0, bounds=(0.0, 0.0))
+        m.q_r = pyo.Var(m.QR, initialize=0.0)
+        m.q_link = pyo.Constraint(m.QR, rule=lambda m, k: m.q_r[k] == sum(m.q_u[a, k] * dev[a] for a in range(n)))
+        quad = 0.5 * m.q_floor * sum(d**2 for d in dev) + sum(0.5 * m.q_w[k] * m.q_r[k] ** 2 for k in m.QR)
+        declare_parameters(m, "q_floor", "q_w", "q_u")
     else:
         quad = sum(0.5 * m.rho * d**2 for d in dev)
     m.coordination.set_value(linear + quad)
@@ -159,11 +178,30 @@ def load_consensus(m: pyo.ConcreteModel, state: ConsensusState) -> None:
         for ab in m.QP:
             hold(m.q_off[ab], 0.0)
         _Q_LOADED[m] = state.rho
+    elif hasattr(m, "q_floor") and _Q_LOADED.get(m) != state.rho:
+        hold(m.q_floor, state.rho)
+        for k in m.QR:
+            hold(m.q_w[k], 0.0)
+        _Q_LOADED[m] = state.rho
 
 
 def load_curvature(m: pyo.ConcreteModel, q: np.ndarray) -> None:
-    """Put the matrix ``q`` (symmetric, in the order of :func:`add_consensus_terms`) in the penalty."""
+    """Put the matrix ``q`` (symmetric, in the order of :func:`add_consensus_terms`) in the penalty:
+    in the directions form, its largest :data:`CURVATURE_RANK` eigenvalues above the next one,
+    which is the floor (exact where q has no more distinct eigenvalues above its least)."""
     _Q_LOADED[m] = None
+    if hasattr(m, "q_floor"):
+        w, u = np.linalg.eigh(0.5 * (q + q.T))
+        r = min(len(m.QR), len(w) - 1)
+        floor = float(w[-r - 1])
+        hold(m.q_floor, floor)
+        for k in m.QR:
+            j = len(w) - 1 - k
+            top = k < r
+            hold(m.q_w[k], float(w[j] - floor) if top else 0.0)
+            for a in range(len(w)):
+                hold(m.q_u[a, k], float(u[a, j]) if top else 0.0)
+        return
     for a in m.q_diag:
         hold(m.q_diag[a], float(q[a, a]))
     for a, b in m.QP:
@@ -185,6 +223,8 @@ def coordination_variables(m: pyo.ConcreteModel) -> list:
     out = [m.rho] + [v[i] for v in (m.z_vm, m.z_va, m.l_vm, m.l_va) for i in m.SH]
     if hasattr(m, "q_diag"):
         out += [m.q_diag[a] for a in m.q_diag] + [m.q_off[ab] for ab in m.QP]
+    if hasattr(m, "q_floor"):
+        out += [m.q_floor, *m.q_w.values(), *m.q_u.values()]
     return out
 
 

@@ -195,6 +195,8 @@ class NlSession:
     def __init__(self, model: pyo.ConcreteModel) -> None:
         import casadi
 
+        from voltzone.control.formulation import parameters
+
         t0 = time.perf_counter()
         fd, path = tempfile.mkstemp(suffix=".nl", prefix="voltzone-")
         os.close(fd)
@@ -204,21 +206,28 @@ class NlSession:
             )
             smap = model.solutions.symbol_map[smap_id]
             n = sum(1 for s in smap.bySymbol if s.startswith("v"))
-            self.variables = [smap.bySymbol[f"v{i}"] for i in range(n)]
+            every = [smap.bySymbol[f"v{i}"] for i in range(n)]
             model.solutions.delete_symbol_map(smap_id)
             builder = casadi.NlpBuilder()
             builder.import_nl(path)
         finally:
             os.unlink(path)
+        data = {id(v) for v in parameters(model)}
+        par = [k for k, v in enumerate(every) if id(v) in data]
+        dec = [k for k, v in enumerate(every) if id(v) not in data]
+        self.variables = [every[k] for k in dec]
+        self.parameters = [every[k] for k in par]
+        """data held as variables that the solvers take as parameters: no derivatives in them"""
         x = casadi.vertcat(*builder.x)
         g = casadi.vertcat(*builder.g) if len(builder.g) else casadi.MX(0, 1)
         fg = casadi.Function("fg", [x], [builder.f, g]).expand()
-        self.x = casadi.SX.sym("x", x.shape[0])
-        self.f, self.g = fg(self.x)
+        self.x = casadi.SX.sym("x", len(dec))
+        self.p = casadi.SX.sym("p", len(par))
+        self.f, self.g = fg(casadi.vertcat(self.x, self.p)[np.argsort(dec + par).tolist()])
         self.lbg = np.asarray(builder.g_lb, dtype=float)
         self.ubg = np.asarray(builder.g_ub, dtype=float)
-        self.discrete = np.asarray(builder.discrete, dtype=bool)
-        self.g_fun = casadi.Function("g", [self.x], [self.g])
+        self.discrete = np.asarray(builder.discrete, dtype=bool)[dec]
+        self.g_fun = casadi.Function("g", [self.x, self.p], [self.g])
         self._f_diag: object | None = None
         self.position = {id(v): k for k, v in enumerate(self.variables)}
         self.solvers: dict[tuple, object] = {}
@@ -229,7 +238,7 @@ class NlSession:
         self.last_iterations = 0
         """Ipopt iterations of the last :meth:`ipopt` call (a failed warm start's included)"""
         self._domain_lb, self._domain_ub = _bound_arrays([v.domain.bounds() for v in self.variables])
-        self.deadline = IpoptDeadline(x.shape[0], len(self.lbg))
+        self.deadline = IpoptDeadline(len(dec), len(self.lbg))
         self.build_seconds = time.perf_counter() - t0
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -247,6 +256,10 @@ class NlSession:
             lb, ub = _bound_arrays([v.bounds for v in self.variables])
         return np.maximum(lb, self._domain_lb), np.minimum(ub, self._domain_ub)
 
+    def parameter_values(self) -> np.ndarray:
+        """The parameters' values now (held: their bounds are their value)."""
+        return np.array([v.value for v in self.parameters], dtype=float)
+
     def start(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
         x0 = np.array([0.0 if v.value is None else v.value for v in self.variables], dtype=float)
         return np.clip(x0, lb, ub)
@@ -256,14 +269,15 @@ class NlSession:
         import casadi
 
         if self._f_diag is None:
-            self._f_diag = casadi.Function("f_diag", [self.x], [casadi.diag(casadi.hessian(self.f, self.x)[0])])
-        return 0.5 * np.asarray(self._f_diag(x)).ravel()[positions]
+            self._f_diag = casadi.Function("f_diag", [self.x, self.p],
+                                           [casadi.diag(casadi.hessian(self.f, self.x)[0])])
+        return 0.5 * np.asarray(self._f_diag(x, self.parameter_values())).ravel()[positions]
 
     def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, integral: bool = True) -> float:
         """Largest constraint, bound or (``integral``) integrality violation of ``x``."""
         if not np.all(np.isfinite(x)):
             return float("inf")
-        g = np.asarray(self.g_fun(x)).ravel()
+        g = np.asarray(self.g_fun(x, self.parameter_values())).ravel()
         worst = 0.0
         if g.size:
             worst = max(float(np.max(self.lbg - g)), float(np.max(g - self.ubg)), 0.0)
@@ -317,12 +331,12 @@ class NlSession:
             options.update(dict(extra))
             if cutoff is not None:
                 options["bonmin.cutoff"] = cutoff
-            problem = {"x": self.x, "f": self.f, "g": self.g}
+            problem = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
         else:
             options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes",
                        "iteration_callback": self.deadline.callback}
             options.update(WARM_OPTIONS.get(plugin, {}))
-            problem = {"x": self.x, "f": self.f, "g": self.g}
+            problem = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
         built = casadi.nlpsol("voltzone", "bonmin" if plugin == "bonmin" else "ipopt", problem, options)
         if cutoff is None:
             self.solvers[key] = built
@@ -338,14 +352,14 @@ class NlSession:
         from Ipopt's default start.
         ``iterations``: at most that many, the repeat's included.
         """
-        x0 = self.start(lbx, ubx)
+        x0, p = self.start(lbx, ubx), self.parameter_values()
         ret = ""
         self.last_iterations = 0
         self.deadline.arm(time_limit_s, iterations)
         if warm and self.multipliers is not None:
             solver = self.solver(WARM_PLUGINS[warm], opts, time_limit_s)
             with _captured_fds():
-                out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
+                out = solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.multipliers[0], lam_g0=self.multipliers[1])
             ret = self.deadline.status(str(solver.stats().get("return_status", "")))
             self.last_iterations += int(solver.stats().get("iter_count", 0))
@@ -353,7 +367,7 @@ class NlSession:
         if ret not in IPOPT_DONE:
             solver = self.solver("ipopt", opts, time_limit_s)
             with _captured_fds():
-                out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+                out = solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
             ret = self.deadline.status(str(solver.stats().get("return_status", "")))
             self.last_iterations += int(solver.stats().get("iter_count", 0))
         if ret in IPOPT_DONE:
@@ -456,7 +470,7 @@ def _casadi_solve(
             out, ret, solver = sess.ipopt(opts, time_limit_s, lbx, ubx, warm=warm, iterations=iterations)
         else:
             with _captured_fds() as log:
-                out = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=sess.lbg, ubg=sess.ubg)
+                out = solver(x0=x0, p=sess.parameter_values(), lbx=lbx, ubx=ubx, lbg=sess.lbg, ubg=sess.ubg)
             ret = str(solver.stats().get("return_status", ""))
     except RuntimeError as exc:
         return SolveResult(Status.ERROR, None, None, time.perf_counter() - t1, prep, None, plugin, str(exc)[:200])

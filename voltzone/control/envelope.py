@@ -37,7 +37,7 @@ def prepare_sensitivity(model: pyo.ConcreteModel) -> None:
 
 class KktParts:
     """The Hessian of the Lagrangian and the constraint Jacobian of a session as casadi functions of
-    (x, multipliers) that return their structural nonzeros, with the (row, column) of each."""
+    (x, parameters, multipliers) that return their structural nonzeros, with the (row, column) of each."""
 
     def __init__(self, sess: NlSession) -> None:
         import casadi
@@ -47,11 +47,12 @@ class KktParts:
         jac = casadi.jacobian(sess.g, sess.x)
         self.h_row, self.h_col = (np.asarray(a, dtype=int) for a in hess.sparsity().get_triplet())
         self.j_row, self.j_col = (np.asarray(a, dtype=int) for a in jac.sparsity().get_triplet())
-        self.fun = casadi.Function("kkt_nz", [sess.x, lam],
+        self.fun = casadi.Function("kkt_nz", [sess.x, sess.p, lam],
                                    [casadi.vertcat(*hess.nonzeros()), casadi.vertcat(*jac.nonzeros())])
 
-    def values(self, x: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h, j = self.fun(x, lam)
+    def values(self, x: np.ndarray, p: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nonzeros at the point ``x``, the parameters ``p`` and the constraint multipliers ``lam``."""
+        h, j = self.fun(x, p, lam)
         return np.asarray(h).ravel(), np.asarray(j).ravel()
 
 
@@ -173,7 +174,7 @@ def envelope(
     if not hasattr(sess, "kkt"):
         sess.kkt = KktParts(sess)
     parts = sess.kkt
-    h_val, j_val = parts.values(x, lam_g)
+    h_val, j_val = parts.values(x, sess.parameter_values(), lam_g)
     # the active set from the primal slacks: Ipopt's barrier leaves multipliers of ~1e-7 on
     # constraints far from their bounds, so their size would mark inactive rows as active
     g = np.asarray(out["g"]).ravel()

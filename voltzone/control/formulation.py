@@ -488,6 +488,22 @@ class ModelSnapshot:
             v.set_value(x, skip_validation=True)
 
 
+_PARAMETERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""model -> the names of its variable components that the solvers take as parameters"""
+
+
+def declare_parameters(m: pyo.ConcreteModel, *names: str) -> None:
+    """Mark held variable components of ``m`` as data: the NL session passes them to the solvers as
+    parameters, so nothing is differentiated in them (a penalty matrix held entry by entry would
+    otherwise put a variable per entry into every Hessian).  Never read by a solve's result."""
+    _PARAMETERS.setdefault(m, set()).update(names)
+
+
+def parameters(m: pyo.ConcreteModel) -> list[pyo.Var]:
+    """The variables :func:`declare_parameters` marked, entry by entry."""
+    return [v for name in sorted(_PARAMETERS.get(m, ())) for v in getattr(m, name).values()]
+
+
 def hold(var: pyo.Var, value: float) -> None:
     """Hold a step-data variable at ``value`` through equal bounds (it stays in the NL structure)."""
     var.setlb(value)
