@@ -4,8 +4,11 @@
 the sequence numbers, and a heartbeat thread that runs beside the solver: it beats every
 ``heartbeat_s`` (so a long solve does not look like a dead agent), repeats the zone's last
 decision a few times until the next step (one lost decision does not cost the zone its step), and
-while the zone waits for a round repeats its boundary message every ``resend_s`` (a lost one costs
-a round that long, not a heartbeat).  The agent's coordination never touches the transport.
+while the zone waits for a round repeats its boundary message, ``resend_s`` after sending it and
+then at twice the last gap, up to the heartbeat period (a lost one costs a round that long, not a
+heartbeat; a neighbour solving for a minute is not sent a thousand copies to queue).  Over a
+transport that loses nothing (in process, no fault injected) nothing is repeated.  The agent's
+coordination never touches the transport.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ class AgentLink:
         """``header``: the (step, round) a heartbeat or a repeated decision carries, read when it is sent;
         ``credentials``: the zone's identity (records signed, and only signed ones taken in)."""
         self.transport, self.run, self.zone, self.clock, self.header = transport, run, zone, clock, header
+        self.repeats = cut is not None or not getattr(transport, "lossless", False)
+        """boundary messages are repeated while the zone waits (the transport can lose them)"""
         self.cut = cut or (lambda: False)
         """a network cut (fault injection): while it returns True nothing is sent and everything received is lost"""
         self.seq = sequence_start()
@@ -49,6 +54,8 @@ class AgentLink:
         self._repeats_left = 0
         self._boundary: tuple[tuple[int, int], BoundaryBody] | None = None
         self._sent_at = 0.0
+        self._gap = 0.0
+        """seconds from the boundary message's last copy to its next"""
         self._stopping = threading.Event()
         self._beater: threading.Thread | None = None
         self.timing: tuple[float, float] | None = None
@@ -121,6 +128,7 @@ class AgentLink:
         with self._lock:
             self._boundary = ((step, rnd), body)
             self._sent_at = self.clock()
+            self._gap = self.timing[1] if self.timing is not None else 0.0
             self.mode = Mode.WAIT
         return size
 
@@ -145,7 +153,10 @@ class AgentLink:
                 if again is not None:
                     self.send(again, *self.header())
             with self._lock:
-                boundary = self._boundary if self.mode == Mode.WAIT and now - self._sent_at >= tick else None
+                boundary = None
+                if self.repeats and self.mode == Mode.WAIT and now - self._sent_at >= self._gap:
+                    boundary, self._sent_at = self._boundary, now
+                    self._gap = min(2.0 * self._gap, max(self.timing))
             if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
                 self.send(boundary[1], *boundary[0])
 

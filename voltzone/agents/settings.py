@@ -111,7 +111,8 @@ class AgentSettings:
     heartbeat_s: float = 0.5
     """period of the application heartbeat (s)"""
     resend_s: float = 0.05
-    """while waiting for the other zones' messages of a round, the zone's own is repeated this often (s)"""
+    """while waiting for the other zones' messages of a round, the zone's own is repeated this long after
+    it was sent, then at twice the last gap up to ``heartbeat_s`` (s)"""
     heartbeat_timeout_s: float = 10.0
     """a zone not heard from for this long is silent for the rest of the step (s)"""
     decision_repeats: int = 3

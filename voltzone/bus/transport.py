@@ -151,6 +151,9 @@ def _wait(arrived: threading.Event, timeout_s: float) -> None:
 
 
 class InProcessTransport:
+    lossless = True
+    """every message published reaches every subscription (nothing to repeat)"""
+
     def __init__(self, hub: InProcessHub) -> None:
         self.hub = hub
         self.my_tokens: set[str] = set()
