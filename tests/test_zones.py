@@ -89,6 +89,24 @@ def test_zones_respect_constraints_and_beat_random(name: str, k: int) -> None:
     assert zoning.coupling_index < rnd
 
 
+@pytest.mark.parametrize("k", [4, 8])
+def test_metis_zones_respect_constraints_and_beat_random_and_are_the_large_grid_default(k: int, monkeypatch) -> None:
+    """METIS's k-way cut, repaired to the constraints, beats random zones of its sizes; from
+    METIS_FROM_BUSES buses on it is the default (the threshold lowered to case300's size)."""
+    from voltzone.zones import partition as P
+
+    case = load_case("case300")
+    net, devs = case.network, case_device_set(case)
+    pf = run_pf(net, *case.injections(None, 0))
+    zoning = make_zones(net, devs, k, method="metis", pf=pf)
+    _check(net, devs, zoning, k)
+    assert zoning.coupling_index < _random_ci(net, sensitivity(net, pf), [len(z.buses) for z in zoning.zones])
+    assert make_zones(net, devs, k, pf=pf).method == "greedy"
+    monkeypatch.setattr(P, "METIS_FROM_BUSES", net.n_bus)
+    default = make_zones(net, devs, k, pf=pf)
+    assert default.method == "metis" and [z.buses for z in default.zones] == [z.buses for z in zoning.zones]
+
+
 def test_neighbour_control_by_hand() -> None:
     """Three PQ buses, zones {0, 1} and {2}, devices at buses 1 and 2: bus 0 answers its own device
     (bus 1) with 0.2 and the neighbour's (bus 2) with 0.5, bus 1 with 1.0 and 0.1, so zone 0's ratio

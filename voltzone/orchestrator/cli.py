@@ -28,6 +28,7 @@ from voltzone.orchestrator import tables as T
 from voltzone.orchestrator.runs import CONTROLLERS, METHODS, RunConfig, execute, fill_run, prepare, write_run
 from voltzone.orchestrator.tables import bus_ranges, format_table, kpi_rows
 from voltzone.outputs import REPLACE_HELP, atomic_dir, atomic_file, claim_dir, claim_file, first_line
+from voltzone.zones.partition import METIS_FROM_BUSES
 
 BUS_CSV_HEADER = ["bus", "name", "vm_pu", "v_kv", "va_deg", "p_mw", "q_mvar"]
 
@@ -645,7 +646,8 @@ def _grid_parsers(sub) -> None:
     p = _sub(sub, "zones", "partition a grid into weakly coupled voltage-control zones", cmd_zones)
     p.add_argument("--case", default="south_norway16", help="case name or .m/.json file")
     p.add_argument("--k", type=_k_arg, default=3, help="number of zones, or 'auto' (Louvain chooses)")
-    p.add_argument("--method", default="greedy", help="greedy, spectral or louvain")
+    p.add_argument("--method", help="greedy, spectral, louvain or metis (default: greedy; metis from "
+                   f"{METIS_FROM_BUSES} buses on)")
     p.add_argument("--max-share", type=float, default=0.6, help="largest zone as a share of the buses")
     p.add_argument("--seed", type=int, default=0, help="seed of the randomised methods")
     p.add_argument("--devices", help="device set of the case or a device file")

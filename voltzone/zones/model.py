@@ -20,7 +20,7 @@ from voltzone.grid.powerflow import PowerFlowResult
 from voltzone.grid.sensitivity import Coupling, sensitivity
 from voltzone.outputs import atomic_file
 from voltzone.zones.coupling import POOR_CUT, coupling_index, neighbour_control
-from voltzone.zones.partition import partition
+from voltzone.zones.partition import default_method, partition
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ def make_zones(
     net: Network,
     devices: DeviceSet,
     k: int | str,
-    method: str = "greedy",
+    method: str | None = None,
     max_share: float = 0.6,
     seed: int = 0,
     pf: PowerFlowResult | None = None,
@@ -132,6 +132,7 @@ def make_zones(
     else the Jacobian's at ``pf`` (flat start where None)."""
     if k == "auto":
         method = "louvain"  # the number of zones is Louvain's choice
+    method = method or default_method(net.n_bus)
     coupling = coupling or sensitivity(net, pf)
     device_buses = set(devices.bank_buses) | set(devices.svc_buses)
     w = coupling.similarity(net)

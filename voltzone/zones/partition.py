@@ -15,6 +15,11 @@ Weights are the dV/dQ similarity W of :mod:`voltzone.grid.sensitivity` between
   Laplacian of W, repaired to the constraints.
 * ``louvain``: networkx's Louvain communities of the branch graph weighted by W
   (seeded), for ``k="auto"``: modularity chooses the number of zones.
+* ``metis``: METIS's k-way partition (pymetis) of the branch graph, its edges
+  weighted by W: zones of about n/k buses with a low cut, repaired to the
+  constraints.  The default from :data:`METIS_FROM_BUSES` buses on, where the
+  greedy merge's size cap leaves one zone of ``max_share`` of the grid and many
+  of a few buses.
 
 Every method ends with a boundary refinement (single-bus moves in the spirit of
 Kernighan-Lin / Fiduccia-Mattheyses) that lowers the cross-zone weight while
@@ -32,7 +37,9 @@ import numpy as np
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 
-PARTITIONERS = ("greedy", "spectral", "louvain")
+PARTITIONERS = ("greedy", "spectral", "louvain", "metis")
+METIS_FROM_BUSES = 1000
+"""from this many buses on, ``partition``'s default method is ``metis``"""
 MIN_BUSES = 2
 """fewest buses of a zone by default: a zone of one bus has its only voltage on its boundary, and
 ``exchange`` agrees it by coordination alone"""
@@ -270,11 +277,35 @@ def _spectral(p: _Problem, k: int, seed: int) -> list[set[int]]:
     return [set(np.flatnonzero(labels == c).tolist()) for c in range(k) if np.any(labels == c)]
 
 
+def _metis(p: _Problem, k: int, seed: int) -> list[set[int]]:
+    import pymetis
+
+    # METIS takes integer weights: W's three decades below its largest on a branch mapped onto 1..1000
+    # (on a linear scale most branches of a large grid weigh 1, and the cut follows the sizes alone)
+    xadj, adjncy, weights = [0], [], []
+    top = max((float(p.w[a, b]) for a, b in p.g.edges), default=1.0) or 1.0
+    for v in range(p.n):
+        for u in p.g[v]:
+            adjncy.append(int(u))
+            share = max(float(p.w[v, u]) / top, 1e-3)
+            weights.append(max(1, round(1000.0 * (1.0 + np.log10(share) / 3.0))))
+        xadj.append(len(adjncy))
+    _, labels = pymetis.part_graph(k, pymetis.CSRAdjacency(xadj, adjncy), eweights=weights,
+                                   options=pymetis.Options(seed=seed, contig=1))
+    labels = np.asarray(labels)
+    return [set(np.flatnonzero(labels == c).tolist()) for c in range(k) if np.any(labels == c)]
+
+
 def _louvain(p: _Problem, seed: int) -> list[set[int]]:
     g = nx.Graph()
     g.add_nodes_from(p.g.nodes)
     g.add_weighted_edges_from((a, b, float(p.w[a, b])) for a, b in p.g.edges)
     return [set(c) for c in nx.community.louvain_communities(g, weight="weight", seed=seed)]
+
+
+def default_method(n_bus: int) -> str:
+    """The partitioner a grid of ``n_bus`` buses gets unless one is asked for."""
+    return "metis" if n_bus >= METIS_FROM_BUSES else "greedy"
 
 
 def _check_request(net: Network, device_buses: set[int], k: int | str, method: str, max_share: float,
@@ -309,14 +340,16 @@ def partition(
     w: np.ndarray,
     device_buses: set[int],
     k: int | str,
-    method: str = "greedy",
+    method: str | None = None,
     max_share: float = 0.6,
     seed: int = 0,
     restarts: int = 8,
     min_buses: int = MIN_BUSES,
 ) -> list[set[int]]:
     """Zones as sets of bus positions.  ``k``: an integer >= 1, or ``"auto"`` (Louvain's choice); every
-    zone holds a device and at least ``min_buses`` buses."""
+    zone holds a device and at least ``min_buses`` buses.  ``method``: None for the default (``greedy``,
+    ``metis`` from :data:`METIS_FROM_BUSES` buses on)."""
+    method = method or default_method(net.n_bus)
     mask = _check_request(net, device_buses, k, method, max_share, min_buses)
     p = _Problem(branch_graph(net), w, mask, max_share, min_buses)
     if k == 1:
@@ -326,6 +359,8 @@ def partition(
         zones = _enforce_cap(p, zones)
     elif method == "spectral":
         zones = _enforce_cap(p, _repair(p, _spectral(p, int(k), seed), int(k)))
+    elif method == "metis":
+        zones = _enforce_cap(p, _repair(p, _metis(p, int(k), seed), int(k)))
     else:
         zones = _greedy(p, int(k))
     best = _refine(p, zones)
