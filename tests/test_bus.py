@@ -199,3 +199,31 @@ def test_each_kind_is_one_record_that_round_trips(kind):
         short = {k: v for k, v in EXAMPLES[kind].items() if k != f.name}
         with pytest.raises(DecodeError, match=f"missing {f.name}"):
             decode(encode(Message(kind, "r", 2, 3, 0, 9, short)))
+
+
+@pytest.mark.parametrize("lossy", [True, False])
+def test_a_waiting_zone_repeats_its_boundary_message_at_growing_gaps_and_never_in_process(lossy) -> None:
+    """resend_s 0.02 s, heartbeat 0.16 s, 1 s of waiting: copies after 0.02, 0.06, 0.14, 0.30, 0.46, ...
+    (the gap doubling up to the heartbeat), about 8 where a copy every 20 ms made 50; over the
+    in-process transport, which loses nothing, none."""
+    from voltzone.agents.link import AgentLink
+    from voltzone.bus.codec import BoundaryBody
+    from voltzone.bus.transport import key
+
+    hub = InProcessHub()
+    sink = InProcessTransport(hub).subscribe(key("r", "zone", 0, "boundary"))
+    sender = InProcessTransport(hub)
+    transport = FaultyTransport(sender, FaultSpec()) if lossy else sender  # no fault: only not known lossless
+    link = AgentLink(transport, "r", 0, [0, 1], time.monotonic, lambda: (0, 1))
+    link.start(0.16, 0.02)
+    try:
+        link.offer_boundary(0, 1, BoundaryBody(**EXAMPLES["boundary"]))
+        time.sleep(1.0)
+        link.solving()
+    finally:
+        link.stop()
+    copies = sink.queue.qsize() - 1
+    if lossy:
+        assert 5 <= copies <= 10, copies
+    else:
+        assert copies == 0
