@@ -163,3 +163,32 @@ def test_one_ipopt_solver_serves_every_time_limit():
     assert full.status == Status.OPTIMAL and full.iterations > 4
     sess, _ = session(m)
     assert [k for k in sess.solvers if k[0].startswith("ipopt")] == [("ipopt",)]
+
+
+def test_a_large_grids_first_step_starts_from_the_plant_flow(monkeypatch) -> None:
+    """From PLANT_START_FROM_BUSES buses on (lowered to case14's size) a whole-grid model's first step
+    starts at the plant's flow: every real-power balance holds there, where the model's own start
+    (flat angles, idle generators) misses it by far; the step solves to the same decision.  On
+    case9241pegase the relaxation from its own start had not converged after 478 s."""
+    import pyomo.environ as pyo
+
+    from voltzone.control import controllers as C
+    from voltzone.control.controllers import StepInput
+    from voltzone.orchestrator.runs import make_controller
+
+    prep = prepare(RunConfig(case="case14", profile="day", steps=1, controller="relax-round", progress=False))
+    p, q = prep.injections[0]
+    inp = StepInput(0, p, q, prep.devices.initial_steps(), np.zeros(len(prep.devices.svcs)))
+
+    def start_and_decide():
+        ctrl = make_controller("relax-round", prep)
+        ctrl.load_step(inp)
+        balance = max(abs(pyo.value(c.body) - pyo.value(c.upper)) for c in ctrl.model.p_balance.values())
+        return balance, ctrl.decide(inp)
+
+    own, by_own = start_and_decide()
+    monkeypatch.setattr(C, "PLANT_START_FROM_BUSES", 14)
+    plant, by_plant = start_and_decide()
+    assert plant < 1e-8 < 0.01 < own
+    assert by_plant.status == by_own.status and by_plant.objective == pytest.approx(by_own.objective, rel=1e-6)
+    assert list(by_plant.bank_steps) == list(by_own.bank_steps)

@@ -103,6 +103,11 @@ def hold_decision(inp: StepInput, status: Status, message: str, result: SolveRes
     )
 
 
+PLANT_START_FROM_BUSES = 1000
+"""from this many buses on, a whole-grid model's first step starts from the plant's flow
+(:meth:`OptimalController.load_step`); below, from the model's own start, as the golden results"""
+
+
 class OptimalController:
     """MINLP voltage control over ``scope`` (default: the whole grid).
 
@@ -130,6 +135,26 @@ class OptimalController:
         if prepare:
             prepare_solvers(self.model, options)
         self.build_seconds = time.perf_counter() - t
+        self.started = scope is not None or net.n_bus < PLANT_START_FROM_BUSES
+        """the model's point is a start (a solved step, or a small grid's or a zone's own start)"""
+
+    def load_step(self, inp: StepInput) -> None:
+        """The step's data into the model; the first step of a large grid also starts from the plant's
+        flow of the step with the devices as they are (flat angles and idle generators, the model's
+        own start, are thousands of pu from a power flow there, and Ipopt does not find its way back)."""
+        F.set_step_data(self.model, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
+                        first_step=inp.step == 0)
+        if self.started:
+            return
+        self.started = True
+        from voltzone.control.plant import plant_flow
+
+        try:
+            pf = plant_flow(self.net, inp.p_mw, inp.q_mvar, self.devices, inp.prev_steps, inp.prev_svc_mvar, None,
+                            inp.prev_svc_setpoint_pu).pf
+        except PowerFlowError:
+            return  # the model's own start
+        F.start_at(self.model, pf.vm_pu, pf.va_rad, pf.p_mw / self.net.base_mva, pf.q_mvar / self.net.base_mva)
 
     def _upper_bound(self, inp: StepInput) -> Bounding:
         """Best of: previous steps held, relaxation rounded (each with the continuous part re-solved);
@@ -172,8 +197,7 @@ class OptimalController:
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
-                        first_step=inp.step == 0)
+        self.load_step(inp)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         ub, incumbent, ub_seconds, relaxed, hard = Bounding(None, None, 0.0, None, False)
         if opts.solver == "bonmin" and self.model.device_set.banks:
@@ -277,8 +301,7 @@ class RelaxRoundController(OptimalController):
 
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
-                        first_step=inp.step == 0)
+        self.load_step(inp)
         limit = opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s
         relaxed = solve(m, opts, limit, "ipopt")
         if not relaxed.has_solution:

@@ -217,8 +217,7 @@ class DescentController(OptimalController):
     def decide(self, inp: StepInput) -> Decision:
         m, opts = self.model, self.options
         t0 = time.perf_counter()
-        F.set_step_data(m, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
-                        first_step=inp.step == 0)
+        self.load_step(inp)
         deadline = t0 + (opts.first_step_time_limit_s if inp.step == 0 else opts.time_limit_s)
         limit = self.nlp_limit_s
         relaxed = solve(m, opts, limit, "ipopt")  # a cold start: after a step's moves the duals mislead

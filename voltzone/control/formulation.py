@@ -504,6 +504,19 @@ def parameters(m: pyo.ConcreteModel) -> list[pyo.Var]:
     return [v for name in sorted(_PARAMETERS.get(m, ())) for v in getattr(m, name).values()]
 
 
+def start_at(m: pyo.ConcreteModel, vm: np.ndarray, va: np.ndarray, p_pu: np.ndarray, q_pu: np.ndarray) -> None:
+    """Put the model's voltages (pu, rad) and generator outputs at a power flow's point: ``p_pu`` and
+    ``q_pu`` are its net injections per bus position (pu); the free generators' share is what the
+    step's schedule leaves (call after :func:`set_step_data`; the devices' Q is left to the solver)."""
+    for i in m.BUS:
+        m.vm[i].set_value(float(vm[i]), skip_validation=True)
+        m.va[i].set_value(float(va[i]), skip_validation=True)
+    for i in m.FREEP:
+        m.pfree[i].set_value(float(p_pu[i] - m.p_sched[i].value), skip_validation=True)
+    for i in m.FREEQ:
+        m.qgen[i].set_value(float(q_pu[i] - m.q_sched[i].value), skip_validation=True)
+
+
 def hold(var: pyo.Var, value: float) -> None:
     """Hold a step-data variable at ``value`` through equal bounds (it stays in the NL structure)."""
     var.setlb(value)
