@@ -331,12 +331,11 @@ class NlSession:
             options.update(dict(extra))
             if cutoff is not None:
                 options["bonmin.cutoff"] = cutoff
-            problem = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
         else:
             options = {**common, "ipopt.print_level": 0, "ipopt.sb": "yes",
                        "iteration_callback": self.deadline.callback}
             options.update(WARM_OPTIONS.get(plugin, {}))
-            problem = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
+        problem = {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
         built = casadi.nlpsol("voltzone", "bonmin" if plugin == "bonmin" else "ipopt", problem, options)
         if cutoff is None:
             self.solvers[key] = built

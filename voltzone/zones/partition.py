@@ -263,6 +263,11 @@ def _refine(p: _Problem, zones: list[set[int]], rounds: int = 30) -> list[set[in
     return zones
 
 
+def _labelled(labels: np.ndarray, k: int) -> list[set[int]]:
+    """The non-empty zones of a label per bus position (0..k-1)."""
+    return [set(np.flatnonzero(labels == c).tolist()) for c in range(k) if np.any(labels == c)]
+
+
 def _spectral(p: _Problem, k: int, seed: int) -> list[set[int]]:
     from scipy.cluster.vq import kmeans2
 
@@ -274,7 +279,7 @@ def _spectral(p: _Problem, k: int, seed: int) -> list[set[int]]:
     emb = vecs[:, -k:]
     emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
     _, labels = kmeans2(emb, k, seed=seed, minit="++")
-    return [set(np.flatnonzero(labels == c).tolist()) for c in range(k) if np.any(labels == c)]
+    return _labelled(labels, k)
 
 
 def _metis(p: _Problem, k: int, seed: int) -> list[set[int]]:
@@ -292,8 +297,7 @@ def _metis(p: _Problem, k: int, seed: int) -> list[set[int]]:
         xadj.append(len(adjncy))
     _, labels = pymetis.part_graph(k, pymetis.CSRAdjacency(xadj, adjncy), eweights=weights,
                                    options=pymetis.Options(seed=seed, contig=1))
-    labels = np.asarray(labels)
-    return [set(np.flatnonzero(labels == c).tolist()) for c in range(k) if np.any(labels == c)]
+    return _labelled(np.asarray(labels), k)
 
 
 def _louvain(p: _Problem, seed: int) -> list[set[int]]:
