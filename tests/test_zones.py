@@ -122,6 +122,35 @@ def test_neighbour_control_by_hand() -> None:
     assert none[1] is None
 
 
+def test_the_coupling_held_as_factors_is_the_matrix(monkeypatch) -> None:
+    """Above ``DENSE_MAX_BUSES`` S is held as its LU factors and solved a block of columns at a time.
+    On case300 (its 4 zones, blocks of 64 columns so the last one is partial) every figure read from
+    it is the dense inverse's: the placement's diagonal and column sums, the similarity, the coupling
+    index and each zone's neighbour-control ratio, and so the same zones."""
+    import voltzone.grid.sensitivity as S
+
+    case = load_case("case300")
+    net = case.network
+    devs = case_device_set(case)
+    pf = run_pf(net, *case.injections(None, 0))
+    dense, dense_bpp = sensitivity(net, pf), sensitivity(net, None, "bpp")
+    monkeypatch.setattr(S, "DENSE_MAX_BUSES", 0)
+    monkeypatch.setattr(S, "BLOCK", 64)
+    held, held_bpp = sensitivity(net, pf), sensitivity(net, None, "bpp")
+    assert held.s is None and held_bpp.s is None and len(held.index) % 64
+    for a, b in ((dense_bpp, held_bpp), (dense, held)):
+        assert np.allclose(b.diagonal(), np.diag(a.s), rtol=1e-10, atol=0)
+        assert np.allclose(b.column_sums(), a.s.sum(axis=0), rtol=1e-10, atol=1e-14)
+        assert np.allclose(b.similarity(net), a.similarity(net), rtol=1e-10, atol=1e-12)
+    zoning = make_zones(net, devs, 4, pf=pf, coupling=dense)
+    again = make_zones(net, devs, 4, pf=pf, coupling=held)
+    assert [z.buses for z in again.zones] == [z.buses for z in zoning.zones]
+    assert again.coupling_index == pytest.approx(zoning.coupling_index, rel=1e-10)
+    ratios = [(z.neighbour_control, y.neighbour_control) for z, y in zip(zoning.zones, again.zones, strict=True)]
+    assert all(a is b is None or a == pytest.approx(b, rel=1e-10) for a, b in ratios), ratios
+    assert any(a is not None for a, _ in ratios)
+
+
 def test_poor_cuts_are_recorded_and_warned(tmp_path: Path, capsys) -> None:
     """case300 in 4 zones holds zones that neighbours' devices move more than twice as much as their
     own (warned, recorded in zones.json); south_norway16's 3 zones hold none."""

@@ -61,7 +61,7 @@ def default_devices(net: Network) -> DeviceSet:
         banks[sh.bus] = Bank(bus=sh.bus, step_mvar=abs(sh.b_mvar) / 2, min_steps=lo, max_steps=hi,
                              initial_steps=2 if sh.b_mvar > 0 else -2, replaces_shunt=True)
     cp = sensitivity(net, method="bpp")
-    diag = np.diag(cp.s)
+    diag = cp.diagonal()
     pq = [k for k, i in enumerate(cp.index) if net.bus_types[i] == BusType.PQ]
     order = sorted(pq, key=lambda k: (-diag[k], int(cp.index[k])))
     wanted = max(1, net.n_bus // 10)
@@ -77,7 +77,7 @@ def default_devices(net: Network) -> DeviceSet:
         added += 1
     ordered = tuple(banks[b] for b in sorted(banks))
     has_gen = {g.bus for g in net.generators}
-    influence = cp.s.sum(axis=0)
+    influence = cp.column_sums()
     svc_order = sorted((k for k in pq if int(net.bus_ids[cp.index[k]]) not in banks
                         and int(net.bus_ids[cp.index[k]]) not in has_gen),
                        key=lambda k: (-influence[k], int(cp.index[k])))
