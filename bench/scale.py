@@ -3,10 +3,13 @@ processes over Zenoh) from 14 to 2869 buses, in one run so the ratios compare li
 
 Run: .venv/bin/python bench/scale.py [--cases case14,case30,case57,case118,case300,case1354pegase,
      case2869pegase] [--large] [--k 2,4,8] [--steps 3] [--start 17] [--max-share S] [--max-rounds 60]
-     [--methods centralized,relax-round,exchange] [--out out/bench-scale]
-``--large`` adds case9241pegase.  Each grid runs ``--steps`` hours of its generated day (from hour
-``--start``, the evening peak by default) with the defaults a user gets (device placement, free-Q
-generators, the soft stability block).  Prints one row per grid and method: cold-step seconds,
+     [--methods centralized,relax-round,exchange] [--transport zenoh] [--out out/bench-scale]
+``--large`` adds case9241pegase.  ``--transport inprocess`` runs the agents as threads of this
+process (one copy of the case for all of them, where one process per zone does not fit the
+memory; the peak memory is then that of the whole process, centralized's model included).  Each
+grid runs ``--steps`` hours of its generated day (from hour ``--start``, the evening peak by
+default) with the defaults a user gets (device placement, free-Q generators, the soft stability
+block).  Prints one row per grid and method: cold-step seconds,
 median warm-step seconds, the same for the continuous relaxation inside the step (where the method
 solves one), objective at the plant, its gap to centralized's and the largest gap to the step's
 bound (the relaxation's objective), violations above 0.1 kV (bus-steps), switchings, median rounds;
@@ -58,19 +61,19 @@ ends at the cap; case118 needs 2-3 a warm step and 13-20 the cold one"""
 
 def measure(case: str, ks: list[int], steps: int, start: int, first_limit: float | None = None,
             methods: tuple[str, ...] = ("centralized", "relax-round", "exchange"), max_share: float | None = None,
-            max_rounds: int = MAX_ROUNDS, path: str = "auto") -> list[dict]:
+            max_rounds: int = MAX_ROUNDS, path: str = "auto", transport: str = "zenoh") -> list[dict]:
     cfg = RunConfig(case=case, profile="heavy", progress=False, first_step_time_limit_s=first_limit, path=path)
     prep = prepare(cfg)
     prep = replace(prep, injections=prep.injections[start:start + steps])
     rows: list[dict] = []
     runs = [(m, None) for m in methods if m != "exchange"] + [("exchange", k) for k in ks if "exchange" in methods]
     for method, k in runs:
-        _row(case, prep, cfg, method, k, max_share, max_rounds, rows)
+        _row(case, prep, cfg, method, k, max_share, max_rounds, rows, transport)
     return rows
 
 
 def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share: float | None, max_rounds: int,
-         rows: list[dict]) -> dict | None:
+         rows: list[dict], transport: str = "zenoh") -> dict | None:
     """Run one method on the prepared steps; the row (also appended to ``rows``, whose centralized row
     gives the gap)."""
     net = prep.case.network
@@ -78,7 +81,7 @@ def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share:
     t0 = time.perf_counter()
     try:
         zoning = _zoning(prep, k, max_share) if k else None
-        records = run_method(method, prep, zoning, "zenoh", cfg, max_rounds)
+        records = run_method(method, prep, zoning, transport, cfg, max_rounds)
     except (VoltzoneError, RuntimeError) as exc:
         rows.append({"case": case, "buses": net.n_bus, "method": method, "k": k, "error": str(exc)})
         print(f"{case} {method} k={k}: {exc}", file=sys.stderr)
@@ -108,7 +111,7 @@ def _row(case: str, prep, cfg: RunConfig, method: str, k: int | None, max_share:
         "bytes_per_round_median": statistics.median(per_round) if per_round else None,
         "critical_first_s": critical[0] if critical else None,
         "critical_warm_median_s": statistics.median(critical[1:]) if len(critical) > 1 else None,
-        "agent_peak_rss_mb": max(memory) if memory else None,
+        "agent_peak_rss_mb": max(memory) if memory else None, "transport": transport if k else None,
     })
     r = rows[-1]
     print(f"{case:>15} {net.n_bus:5d} {method:>11} {('k=' + str(k)) if k else '':>5} "
@@ -163,6 +166,8 @@ def main() -> None:
                     help="largest zone as a share of the buses (as voltzone zones --max-share; "
                          f"default min(0.6, {BALANCE}/k))")
     ap.add_argument("--max-rounds", type=int, default=MAX_ROUNDS, help="the agents' round cap (default %(default)s)")
+    ap.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh",
+                    help="exchange's agents as processes over Zenoh (default) or as threads of this process")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",") if x]
     out = Path(args.out)
@@ -176,7 +181,7 @@ def main() -> None:
     for case in cases:
         try:
             rows += measure(case, ks, args.steps, args.start, args.first_time_limit, methods,
-                            args.max_share, args.max_rounds, args.path)
+                            args.max_share, args.max_rounds, args.path, args.transport)
         except VoltzoneError as exc:  # e.g. the optional pandapower extra is not installed
             print(f"{case}: skipped ({exc})", flush=True)
         (out / "scale.json").write_text(json.dumps(rows, indent=1))
