@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import hashlib
 import io
 import json
 import os
@@ -67,12 +68,18 @@ class _Tee(io.TextIOBase):
             s.flush()
 
 
+NAME_MAX = 120
+"""longest record name (the file's is longer by its suffix); the command is in the record in full"""
+
+
 @contextlib.contextmanager
 def recorded(name: str) -> Iterator[None]:
     """Run the block with its output also captured; on success write ``bench/results/<name>.json`` (the
     arguments, if any, join the name: each variant of a bench keeps its own record)."""
     args = "_".join(a.lstrip("-").replace("/", "-") for a in sys.argv[1:])
     name = f"{name}_{args}" if args else name
+    if len(name) > NAME_MAX:  # a file name has at most 255 bytes: cut, and keep the variants apart by a digest
+        name = f"{name[:NAME_MAX - 9]}_{hashlib.sha1(name.encode()).hexdigest()[:8]}"
     buf = io.StringIO()
     started = dt.datetime.now(dt.UTC)
     with contextlib.redirect_stdout(_Tee(sys.stdout, buf)):
