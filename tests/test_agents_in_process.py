@@ -496,3 +496,28 @@ def test_relaxed_newton_rounds_not_agreed_within_their_budget_go_on_to_the_integ
     assert integer and integer[0] == budget + 1, integer
     assert record.plant_ok and record.stop_reason == "converged"
     assert record.grid_objective <= 0.5150 * 1.01, record.grid_objective
+
+
+def test_a_pass_whose_copies_do_not_meet_is_dropped_for_the_queued_candidates() -> None:
+    """case14 in 2 zones, hour 0 of the day, cold, with every SVC's reactive limits as walls and the
+    relaxed rounds cut short (9 rounds, as their budget ends them on a large grid): the first integer
+    pass freezes steps whose copies meet only at multipliers that grow with every update.  With
+    nothing agreed, that pass had no budget: it ran 369 rounds and agreed at 1259 times
+    centralized's objective, with 3.56 kV of violation.  Now it is dropped after
+    ``candidate_rounds`` while ``held`` and ``rounded`` are queued, and exchange ends within 5 % of
+    centralized's objective of that state (0.0645, BONMIN, stored here), with no violation above
+    0.1 kV."""
+    from dataclasses import replace
+
+    from voltzone.orchestrator.compare import zoning_of
+
+    prep = prepare(RunConfig(case="case14", profile="day", progress=False))
+    prep = replace(prep, injections=prep.injections[:1])
+    agent = AgentSettings(relax_newton_rounds=9, coordination=Coordination(reactive_walls="all"))
+    with decentralized(prep, zoning_of(prep, 2), relax_newton_rounds=agent.relax_newton_rounds,
+                       coordination=agent.coordination) as ctrl:
+        (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert record.plant_ok and record.stop_reason == "converged"
+    assert record.extra["rounds"] <= agent.relax_newton_rounds + 4 * agent.candidate_rounds
+    assert record.max_violation_kv <= 0.1
+    assert record.grid_objective <= 0.0645 * 1.05, record.grid_objective

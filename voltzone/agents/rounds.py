@@ -281,9 +281,14 @@ class ZoneRounds:
             total += env.value
             if env.walls is not None:
                 walls[z] = env.walls
-        tol = self.settings.relaxed_decrease_tol if self.st.frozen is None else self.settings.newton_decrease_tol
-        settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, self.settings.newton_decrease_tol,
-                                         self.settings.newton_tol, walls)
+        relaxed = self.st.frozen is None
+        tol = self.settings.relaxed_decrease_tol if relaxed else self.settings.newton_decrease_tol
+        # no settling at a kink in the relaxed rounds: they have their own budget, and a point where
+        # two cut-back steps still rise need not be an optimum of the relaxed problem (on case14 it
+        # lay above the integer optimum), yet it seeds every pass and bounds them
+        kink = 0.0 if relaxed else self.settings.newton_decrease_tol
+        settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, kink, self.settings.newton_tol,
+                                         walls)
         if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
             n = self.st.newton
             logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "
@@ -402,9 +407,10 @@ class ZoneRounds:
         config = self._configuration(got) if self.st.frozen is not None and self.st.phase_round == 1 else None
         settled = self._newton_round(got, states)
         repeated = config is not None and config in self.st.search.evaluated
-        # a candidate not agreed within its budget is dropped once another one has been agreed
-        # (they are the same rounds in every zone)
-        over = (self.st.frozen is not None and self.st.search.passes and not settled
+        # a candidate not agreed within its budget is dropped once another one has been agreed, or
+        # while one is still queued (they are the same rounds in every zone): steps whose copies only
+        # meet at multipliers that grow round after round must not hold the step to its round cap
+        over = (self.st.frozen is not None and (self.st.search.passes or self.st.search.fixed) and not settled
                 and self.st.phase_round >= s.candidate_rounds)
         # ... and as soon as the model expects it to end clearly above the cheapest agreed one, except
         # an integer pass of a step that started with ADMM: the next pass starts from its agreed

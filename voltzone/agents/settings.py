@@ -61,7 +61,8 @@ class AgentSettings:
     agent, a rebuilt model), whose switching is free on the first step (bench/decentralized.py
     compares the two)"""
     candidate_rounds: int = 30
-    """Newton rounds a candidate may take to agree before it is dropped (once another one agreed)"""
+    """Newton rounds a candidate may take to agree before it is dropped (once another one agreed, or
+    while another one is queued)"""
     candidate_margin: float = 0.01
     """a candidate is dropped once the Newton model expects its summed objective more than this share
     above the cheapest agreed one (the model's expectation after one round is close to the agreed value)"""
