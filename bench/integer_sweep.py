@@ -30,6 +30,9 @@ from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
 VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             "one7": {"integer_sweep": "one", "integer_passes": 7}, "revert8": {"revert_candidates": 8},
             "nolimits": {"coordination": Coordination(limit_walls=False)},
+            "noreactive": {"coordination": Coordination(reactive_walls="none")},
+            "allreactive": {"coordination": Coordination(reactive_walls="all")},
+            "minradius": {"coordination": Coordination(newton_min_radius=1e-3)},
             **{f"relax{n}": {"relax_newton_rounds": n} for n in (20, 30, 45, 300)}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
 the walls of the free-P generators' limits, the default relaxed-round budget)"""

@@ -46,6 +46,7 @@ def test_settings_round_trip_through_json_and_digest_every_field():
     ({"agent": {"integer_sweep": "two"}}, "agent.integer_sweep"),
     ({"agent": {"revert_candidates": -1}}, "agent.revert_candidates"),
     ({"agent": {"coordination": {"limit_walls": 1}}}, "agent.coordination.limit_walls"),
+    ({"agent": {"coordination": {"reactive_walls": "svcs"}}}, "agent.coordination.reactive_walls"),
     ({"agent": {"heartbeat_s": 5.0, "heartbeat_timeout_s": 2.0}}, "agent.heartbeat_timeout_s"),
     ({"weights": {"w_v": "x"}}, "weights.w_v"),
     ({"solver": {"feas_tol": 0}}, "solver.feas_tol"),

@@ -97,7 +97,8 @@ def _zone_model(prep, zoning, zone_id: int):
 def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt) -> None:
     """value_curvature's KKT solution against finite differences of re-solved NLPs, with the KKT
     system solved dense (a small zone's default) and by sparse LU (a large zone's); the same for the
-    watched voltages' sensitivities and compliance (the Newton model's walls)."""
+    watched voltages' and SVC outputs' sensitivities and the voltages' compliance (the Newton
+    model's walls: the band, and the SVCs' reactive limits)."""
     prep, zoning = heavy
     prep = dataclasses.replace(prep, options=dataclasses.replace(
         prep.options, dense_kkt_max=10**9 if kkt == "dense" else 0))
@@ -109,7 +110,9 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
     assert solve(m, prep.options, 60.0, "ipopt").has_solution
     held = [(v, float(v.value)) for v in coordination_variables(m)] + [(m.n[k], float(m.n[k].value)) for k in m.K]
     own = [m.vm[i] for i in m.OWN]
-    full = envelope(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho, watched=own)
+    svcs = [m.qsvc[s] for s in m.S]
+    assert svcs
+    full = envelope(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho, watched=own + svcs)
     h = value_curvature(m, prep.options, 60.0, held, target_variables(m), shared_variables(m), rho)
     assert h is not None and full is not None
     n = len(h)
@@ -123,12 +126,12 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
         for t, v in zip(targets, z, strict=True):
             F.hold(t, float(v))
         assert solve(m, prep.options, 60.0, "ipopt").has_solution
-        return np.array([c.value for c in copies]), np.array([v.value for v in own])
+        return np.array([c.value for c in copies]), np.array([v.value for v in own + svcs])
 
     delta = 1e-4
     s0, v0 = copies_at(base_z)
     ds = np.empty((n, n))
-    dv = np.empty((len(own), n))
+    dv = np.empty((len(own) + len(svcs), n))
     for c in range(n):
         z = base_z.copy()
         z[c] += delta
@@ -139,6 +142,7 @@ def test_zone_curvature_matches_the_solver_response_to_moved_targets(heavy, kkt)
     # the watched voltages of the zone's own buses (the Newton model's walls) move as the re-solves say
     assert np.allclose(full.watched, v0, atol=1e-6)
     assert np.allclose(full.watched_sensitivity, dv, atol=2e-2), np.abs(full.watched_sensitivity - dv).max()
+    assert np.abs(dv[len(own):]).max() > 0.1  # the SVCs answer the targets: their rows are no zeros
     # ... and their compliance is their response to a force: the consensus multiplier of an owned
     # shared bus is a linear force -lambda on its voltage, so dV/dlambda = -compliance
     owned = set(m.OWN)

@@ -27,6 +27,8 @@ import pyomo.environ as pyo
 
 from voltzone.control.formulation import V_BOUNDS_PU, declare_parameters, hold
 
+REACTIVE_WALLS = ("generators", "all", "none")
+
 
 @dataclass(frozen=True)
 class Coordination:
@@ -51,6 +53,8 @@ class Coordination:
     radius, doubled after each accepted step that went the whole radius, cut fourfold after a rejected one"""
     newton_max_radius: float = 0.08
     """largest trust radius of the Newton rounds (pu or rad)"""
+    newton_min_radius: float = 0.01
+    """smallest trust radius a rejected step cuts it to (pu or rad)"""
     newton_damping: tuple[float, float, float] = (1.0, 1e-3, 1e9)
     """Levenberg-Marquardt damping: start, smallest, largest"""
     backtrack: tuple[float, float] = (0.1, 0.5)
@@ -60,13 +64,17 @@ class Coordination:
     model holds them; off: the second-order model alone"""
     limit_walls: bool = True
     """the walls also hold the output limits of the zones' free-P generators (with ``newton_walls``)"""
+    reactive_walls: str = "generators"
+    """... and the reactive limits of their free-Q generators (``generators``), of every SVC
+    (``all``) or of none (``none``): past one a zone's voltages lose that means, which its envelope
+    at the last active set does not see"""
 
     def check(self, source: str = "settings") -> None:
         """Refuse constants that cannot work, naming the field (InputError)."""
         from voltzone.errors import InputError
 
         for name in ("rho0", "rho_max", "curvature_rho", "curvature_floor", "newton_rho", "newton_max_step",
-                     "newton_max_radius"):
+                     "newton_max_radius", "newton_min_radius"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
                 raise InputError(source, f"coordination.{name}", v, "must be a positive number")
@@ -83,6 +91,9 @@ class Coordination:
         for name in ("newton_walls", "limit_walls"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(source, f"coordination.{name}", getattr(self, name), "must be true or false")
+        if self.reactive_walls not in REACTIVE_WALLS:
+            raise InputError(source, "coordination.reactive_walls", self.reactive_walls,
+                             f"known: {', '.join(REACTIVE_WALLS)}")
         lo, hi = self.backtrack
         if not 0 < lo <= hi < 1:
             raise InputError(source, "coordination.backtrack", self.backtrack, "needs 0 < low <= high < 1")
@@ -525,7 +536,7 @@ class NewtonRounds:
                 self.base = (dict(self.targets), NewtonModel(shared_of, data, walls), total)  # settle at this point
                 return True
             self.damping = min(high, 10.0 * self.damping)
-            self.radius, self.clipped = max(self.c.newton_max_step, self.radius / 4.0), False
+            self.radius, self.clipped = max(self.c.newton_min_radius, self.radius / 4.0), False
             targets, base_model, value = base
             tried = {b: (self.targets[b][0] - v, self.targets[b][1] - a) for b, (v, a) in targets.items()}
             frac = base_model.backtrack(tried, value, total, self.c.backtrack)

@@ -151,6 +151,10 @@ class ZoneModel:
         own = list(m.OWN) if c.newton_walls else []
         limited = [m.pfree[i] for i in m.FREEP if m.pfree[i].lb is not None or m.pfree[i].ub is not None] \
             if own and c.limit_walls else []
+        if own and c.reactive_walls != "none":
+            gens = {g.bus for g in self.net.generators if g.in_service}
+            limited += [m.qsvc[s] for s, sv in zip(m.S, self.svcs, strict=True)
+                        if c.reactive_walls == "all" or sv.bus in gens]
         watched = [m.vm[i] for i in own] + [m.eps[i] for i in own] + limited
         env = envelope(m, self.settings.solver, limit, held, target_variables(m), shared_variables(m), rho, watched)
         if env is None:
