@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pyomo.environ as pyo
+from scipy import sparse
 
 from voltzone.control.formulation import V_BOUNDS_PU, declare_parameters, hold
 
@@ -377,7 +378,10 @@ class NewtonModel:
         n = len(self.buses)
         self.k_mat = np.zeros((2 * n, 2 * n))
         self.grad = np.zeros(2 * n)
-        margins, weights, rows = [np.zeros(0)], [np.zeros(0)], [np.zeros((0, 2 * n))]
+        # a zone's walls move only its own copies: their rows are held sparse (dense, every zone's
+        # walls across every target took gigabytes on case2869pegase)
+        margins, weights, at, cols, vals = [np.zeros(0)], [np.zeros(0)], [np.zeros(0, int)], [np.zeros(0, int)], \
+            [np.zeros(0)]
         for z in sorted(data):
             e, g = data[z]
             idx = [self.pos[b] for b in shared_of[z]] + [n + self.pos[b] for b in shared_of[z]]
@@ -385,13 +389,15 @@ class NewtonModel:
             self.grad[idx] += g
             w = (walls or {}).get(z)
             if w is not None and len(w.margin):
-                r = np.zeros((len(w.margin), 2 * n))
-                r[:, idx] = w.rows
+                r, c = np.nonzero(w.rows)
+                at.append(sum(len(m) for m in margins) + r)
+                cols.append(np.asarray(idx, dtype=int)[c])
+                vals.append(w.rows[r, c])
                 margins.append(w.margin)
                 weights.append(w.weight)
-                rows.append(r)
         self.wall_margin, self.wall_weight = np.concatenate(margins), np.concatenate(weights)
-        self.wall_rows = np.vstack(rows)
+        self.wall_rows = sparse.csr_array((np.concatenate(vals), (np.concatenate(at), np.concatenate(cols))),
+                                          shape=(len(self.wall_margin), 2 * n))
         self._eig: tuple[np.ndarray, np.ndarray] | None = None
 
     def _wall_cost(self, dz: np.ndarray) -> float:
@@ -409,10 +415,11 @@ class NewtonModel:
         s, a, w = self.wall_rows, self.wall_margin, self.wall_weight
         for _ in range(50):
             r = a + s @ dz
-            on = r > 0.0
-            sw = s[on] * (2.0 * w[on])[:, None]
+            on = np.flatnonzero(r > 0.0)
+            s_on = s[on]
+            sw = sparse.diags_array(2.0 * w[on]) @ s_on
             grad = self.grad + k_mat @ dz + sw.T @ r[on]
-            d = -np.linalg.solve(k_mat + sw.T @ s[on], grad)
+            d = -np.linalg.solve(k_mat + (sw.T @ s_on).toarray(), grad)
             slope, base, t = float(grad @ d), cost(dz), 1.0
             while cost(dz + t * d) > base + 1e-4 * t * slope and t > 1e-6:
                 t *= 0.5
