@@ -171,8 +171,9 @@ class ZoneModel:
         that a step within the largest trust radius could reach.  A wall's weight is what holding
         the voltage past it costs the zone: the band's weight w_v in series with a spring of the
         zone's own compliance c at the bus (its devices push back), 1 / (2c + 1 / w_v).  Also the
-        bounds of the ``limited`` variables off them (a free-P generator's least output, pu): past
-        one the variable gives no more, and what it gave costs the zone's other means 1 / (2c)."""
+        bounds of the ``limited`` variables off them (a free-P generator's least output, a free-Q
+        generator's reactive limits, pu): past one the variable gives no more, and what it gave
+        costs the zone's other means 1 / (2c)."""
         m, k = self.model, len(own)
         v, eps = env.watched[:k], env.watched[k:2 * k]
         sens, comp = env.watched_sensitivity[:k], env.watched_compliance[:k]
