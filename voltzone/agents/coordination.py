@@ -378,8 +378,8 @@ class NewtonModel:
         n = len(self.buses)
         self.k_mat = np.zeros((2 * n, 2 * n))
         self.grad = np.zeros(2 * n)
-        # a zone's walls move only its own copies: their rows are held sparse (dense, every zone's
-        # walls across every target took gigabytes on case2869pegase)
+        # a zone's walls move only its own copies: their rows are held sparse (as dense rows across
+        # every target of the sum, the walls of a large grid's zones outgrew the zone models)
         margins, weights, at, cols, vals = [np.zeros(0)], [np.zeros(0)], [np.zeros(0, int)], [np.zeros(0, int)], \
             [np.zeros(0)]
         for z in sorted(data):

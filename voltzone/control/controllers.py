@@ -141,7 +141,7 @@ class OptimalController:
     def load_step(self, inp: StepInput) -> None:
         """The step's data into the model; the first step of a large grid also starts from the plant's
         flow of the step with the devices as they are (flat angles and idle generators, the model's
-        own start, are thousands of pu from a power flow there, and Ipopt does not find its way back)."""
+        own start, are far from any power flow there, and Ipopt does not find its way back)."""
         F.set_step_data(self.model, inp.p_mw, inp.q_mvar, self.local_steps(inp.prev_steps), self.weights,
                         first_step=inp.step == 0)
         if self.started:
