@@ -24,7 +24,7 @@ def folders() -> list[Path]:
 
 def run(folder: Path, reasons: dict | None = None) -> dict:
     """Run the folder's compare and return its per-method, per-step decisions (and, into ``reasons``,
-    each method's stop reason per step: a failure names them)."""
+    each step's stop reason, rounds and missing zones per method: a failure names them)."""
     from voltzone.orchestrator.cli import main
 
     spec = json.loads((folder / "case.json").read_text())
@@ -35,8 +35,21 @@ def run(folder: Path, reasons: dict | None = None) -> dict:
             raise RuntimeError(f"{folder.name}: voltzone compare exited {code}")
         doc = json.loads((out / "compare.json").read_text())
     if reasons is not None:
-        reasons.update({m: [s["stop_reason"] for s in res["steps"]] for m, res in doc["methods"].items()})
+        reasons.update({m: [_health(s) for s in res["steps"]] for m, res in doc["methods"].items()})
     return {m: [_decision(s) for s in res["steps"]] for m, res in doc["methods"].items()}
+
+
+def _health(step: dict) -> str:
+    """A step's stop reason, rounds, and what of the exchange was not whole (silent, missing or
+    fallback zones, rejected messages): what a departure over Zenoh points back to."""
+    extra = step.get("extra") or {}
+    text = f"{step['stop_reason']}/{step.get('rounds')}"
+    for name in ("silent_zones", "missing_zones", "fallback_zones"):
+        if extra.get(name):
+            text += f" {name.split('_')[0]} {extra[name]}"
+    if extra.get("rejected"):
+        text += f" rejected {extra['rejected']}"
+    return text
 
 
 def _decision(step: dict) -> dict:

@@ -521,3 +521,99 @@ def test_a_pass_whose_copies_do_not_meet_is_dropped_for_the_queued_candidates() 
     assert record.extra["rounds"] <= agent.relax_newton_rounds + 4 * agent.candidate_rounds
     assert record.max_violation_kv <= 0.1
     assert record.grid_objective <= 0.0645 * 1.05, record.grid_objective
+
+
+class _Lossy:
+    """An in-process transport that is not known to lose nothing (so its agent repeats what it sends);
+    ``drop`` decides which received messages its subscriptions lose, once each."""
+
+    lossless = False
+
+    def __init__(self, inner, drop=None) -> None:
+        self.inner, self.drop, self.lost = inner, drop, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def subscribe(self, pattern: str):
+        import queue
+
+        from voltzone.bus.codec import decode
+
+        sub, owner = self.inner.subscribe(pattern), self
+
+        class LosingQueue(queue.Queue):
+            def put(self, item, *args, **kwargs) -> None:
+                msg = decode(item[1])
+                if owner.drop is not None and owner.drop(msg) and (msg.kind, msg.step, msg.round) not in owner.lost:
+                    owner.lost.append((msg.kind, msg.step, msg.round))
+                    return
+                super().put(item, *args, **kwargs)
+
+        sub.queue = LosingQueue()
+        return sub
+
+
+def _lossy_run(prep, zoning, drop, round_timeout_s: float = 20.0, steps: int = 1, apart: bool = False):
+    """``steps`` light steps, exchange in process over :class:`_Lossy` transports; zone 0's loses what
+    ``drop`` picks.  ``apart``: the agents run in a thread of their own, as agent processes do (the
+    orchestrator then repeats what the agents may have lost), else the orchestrator drives them.
+    The last step's record and zone 0's transport."""
+    import threading
+    import uuid
+
+    from voltzone.agents.zone_agent import ZoneAgent, drive
+    from voltzone.bus.transport import InProcessHub, InProcessTransport
+    from voltzone.orchestrator.decentralized import DecentralizedController
+
+    net, hub, run = prep.case.network, InProcessHub(), uuid.uuid4().hex[:8]
+    settings = prep.settings(AgentSettings(round_timeout_s=round_timeout_s))
+    transports = [_Lossy(InProcessTransport(hub), drop if z.id == 0 else None) for z in zoning.zones]
+    agents = [ZoneAgent(net, prep.devices, settings, zoning, z.id, t, run)
+              for z, t in zip(zoning.zones, transports, strict=True)]
+    for a in agents:
+        a.start()
+    done = threading.Event()
+    driver = threading.Thread(target=drive, args=(agents, done.is_set), daemon=True) if apart else None
+    try:
+        if driver is not None:
+            driver.start()
+        with DecentralizedController(net, prep.devices, zoning, InProcessTransport(hub), run, settings,
+                                     None if apart else agents) as ctrl:
+            records = simulate(net, prep.devices, prep.weights, ctrl, prep.injections[:steps], progress=False)
+    finally:
+        done.set()
+        if driver is not None:
+            driver.join(30.0)
+        for a in agents:
+            a.stop()
+    return records[-1], transports[0]
+
+
+def test_a_round_message_one_zone_lost_is_sent_again_after_its_sender_moved_on(setup) -> None:
+    """Zone 0 loses zone 1's message of round 3 (and of the step's last round, in a second run).
+    Zone 1 has every message of those rounds and moves on (or decides): its copies of the round
+    before (and of the last round, with its repeated decision) let zone 0 end them.  Before, zone 0
+    waited for the round's timeout and went on with zone 1 silent for the rest of the step."""
+    prep, zoning = setup
+    clean, _ = _lossy_run(prep, zoning, None)
+    last = clean.extra["rounds"]
+    for lost in (3, last):
+        record, seen = _lossy_run(prep, zoning, lambda m, r=lost: m.kind == "boundary" and m.sender == 1
+                                  and m.round == r)
+        assert seen.lost == [("boundary", 0, lost)]
+        assert record.extra["silent_zones"] == [] and record.seconds < clean.seconds + 10.0
+        assert record.bank_steps == clean.bank_steps and record.extra["rounds"] == last
+        assert record.grid_objective == pytest.approx(clean.grid_objective, rel=1e-9)
+
+
+def test_a_step_message_one_zone_lost_is_sent_again(setup) -> None:
+    """Zone 0 loses the second step's message; the others begin the step and send their rounds.
+    The orchestrator sends the step again to a zone it has not heard of at that step, and zone 0
+    decides it with the others.  Before, it sent again only where no zone had answered: zone 0
+    stayed at the first step, was taken for hung and was taken over by the rule controller."""
+    prep, zoning = setup
+    record, seen = _lossy_run(prep, zoning, lambda m: m.kind == "step" and m.step == 1, steps=2, apart=True)
+    assert seen.lost == [("step", 1, 0)]
+    assert record.extra["fallback_zones"] == [] and record.extra["missing_zones"] == []
+    assert record.extra["silent_zones"] == [] and record.extra["stop_reason"] == "converged"

@@ -6,9 +6,11 @@ the sequence numbers, and a heartbeat thread that runs beside the solver: it bea
 decision a few times until the next step (one lost decision does not cost the zone its step), and
 while the zone waits for a round repeats its boundary message, ``resend_s`` after sending it and
 then at twice the last gap, up to the heartbeat period (a lost one costs a round that long, not a
-heartbeat; a neighbour solving for a minute is not sent a thousand copies to queue).  Over a
-transport that loses nothing (in process, no fault injected) nothing is repeated.  The agent's
-coordination never touches the transport.
+heartbeat; a neighbour solving for a minute is not sent a thousand copies to queue).  The message
+of the round before goes with each copy, and the last round's with each repeated decision: a
+zone that has every message of a round moves on, while a neighbour that lost its message still
+waits for that round.  Over a transport that loses nothing (in process, no fault injected)
+nothing is repeated.  The agent's coordination never touches the transport.
 """
 
 from __future__ import annotations
@@ -53,6 +55,9 @@ class AgentLink:
         self._decision: DecisionBody | None = None
         self._repeats_left = 0
         self._boundary: tuple[tuple[int, int], BoundaryBody] | None = None
+        self._previous: tuple[tuple[int, int], BoundaryBody] | None = None
+        """the message of the round before: a zone that ended that round may be the only one that got
+        everything; a neighbour that lost this message still waits for it"""
         self._sent_at = 0.0
         self._gap = 0.0
         """seconds from the boundary message's last copy to its next"""
@@ -126,6 +131,8 @@ class AgentLink:
         """Send this zone's message of a round, and repeat it until the round ends; its size (bytes)."""
         size = self.send(body, step, rnd)
         with self._lock:
+            last = self._boundary
+            self._previous = last if last is not None and last[0] == (step, rnd - 1) else None
             self._boundary = ((step, rnd), body)
             self._sent_at = self.clock()
             self._gap = self.timing[1] if self.timing is not None else 0.0
@@ -150,15 +157,18 @@ class AgentLink:
                 with self._lock:
                     again = self._decision if self._repeats_left > 0 and self.mode == Mode.IDLE else None
                     self._repeats_left -= again is not None
+                    last = [self._boundary] if again is not None and self.repeats and self._boundary else []
                 if again is not None:
                     self.send(again, *self.header())
+                for (step, rnd), body in last:  # the step's last round: a neighbour may still wait for it
+                    self.send(body, step, rnd)
             with self._lock:
-                boundary = None
+                copies = []
                 if self.repeats and self.mode == Mode.WAIT and now - self._sent_at >= self._gap:
-                    boundary, self._sent_at = self._boundary, now
+                    copies, self._sent_at = [b for b in (self._previous, self._boundary) if b is not None], now
                     self._gap = min(2.0 * self._gap, max(self.timing))
-            if boundary is not None:  # still waiting for a round: a lost message is covered by this copy
-                self.send(boundary[1], *boundary[0])
+            for (step, rnd), body in copies:  # still waiting for a round: a lost message is covered by a copy
+                self.send(body, step, rnd)
 
 
 __all__ = ["AgentLink", "Mode"]

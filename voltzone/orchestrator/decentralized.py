@@ -8,6 +8,7 @@ Zenoh) and assembles them into one decision for the plant.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -68,6 +69,10 @@ def step_traffic(decisions: list[DecisionBody]) -> dict:
             "agent_peak_rss_mb": max(d.peak_rss_mb or 0.0 for d in reports),
             **({"zones_crypto_s": sum(crypto), "zone_crypto_max_s": max(crypto)} if crypto else {})}
 
+
+STEP_RESEND_S = 1.0
+"""a step message is sent again this long after it (or twice the heartbeat period, if longer) while a
+zone has not been heard of at that step (s)"""
 
 LIVENESS_REFRESH_S = 0.25
 """a zone's boundary messages are news that it is alive at most this often (s), as its heartbeats
@@ -242,12 +247,17 @@ class DecentralizedController:
         if self.agents is not None:
             drive(self.agents, collect, self.failsafe.step_deadline_s + 60.0)
         else:
-            resend = time.monotonic() + 5.0
+            gap = max(STEP_RESEND_S, 2.0 * self.settings.agent.heartbeat_s)
+            resend = time.monotonic() + gap
             while not collect():
                 now = time.monotonic()
-                if boundary_msgs == 0 and not got and now > resend:  # the step may have been lost: send again
+                if now > resend and zones - set(seen) - set(got) - lost:
+                    # a zone not heard of at this step (each beats every heartbeat_s) may have lost the
+                    # step message (a copy under a new sequence number: a zone that has it ignores it)
+                    self.seq += 1
+                    msg = dataclasses.replace(msg, seq=self.seq)
                     self.transport.publish(key(self.run, "step"), encode(msg, self.signer))
-                    resend = now + 5.0
+                    resend = now + gap
                 self.transport.wait(0.005)
         decision = self._assemble(inp, got, boundary_msgs, time.perf_counter() - t0,
                                   vm if measured is not None else None)
