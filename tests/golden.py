@@ -9,31 +9,54 @@ say so in the commit.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 ROOT = Path(__file__).parent / "data" / "golden"
+HEAVY = ROOT / "south_norway16_heavy"
+SHARED = "south_norway16_heavy_golden"
+"""the xdist group of the tests that read :data:`HEAVY`'s run: one worker runs it once"""
 
 
 def folders() -> list[Path]:
     return sorted(p for p in ROOT.iterdir() if (p / "case.json").exists())
 
 
-def run(folder: Path, reasons: dict | None = None) -> dict:
-    """Run the folder's compare and return its per-method, per-step decisions (and, into ``reasons``,
-    each step's stop reason, rounds and missing zones per method: a failure names them)."""
+@functools.cache
+def compare_doc(folder: Path) -> dict:
+    """The folder's ``voltzone compare`` (records only, no figures): its compare.json, run once per
+    process (tests/test_centralized_study_case.py reads the heavy day's centralized records too)."""
     from voltzone.orchestrator.cli import main
 
     spec = json.loads((folder / "case.json").read_text())
     with tempfile.TemporaryDirectory(prefix="voltzone-golden-") as tmp:
         out = Path(tmp) / "out"
-        code = main(["compare", *spec["argv"], "--quiet", "--out", str(out)])
+        code = main(["compare", *spec["argv"], "--quiet", "--no-figures", "--out", str(out)])
         if code != 0:
             raise RuntimeError(f"{folder.name}: voltzone compare exited {code}")
-        doc = json.loads((out / "compare.json").read_text())
+        return json.loads((out / "compare.json").read_text())
+
+
+def records(doc: dict, method: str) -> list[SimpleNamespace]:
+    """A method's step records of a compare.json, their bus-keyed fields keyed by int as in a run."""
+    out = []
+    for step in doc["methods"][method]["steps"]:
+        r = dict(step)
+        for name in ("bank_steps", "svc_mvar", "plant_v_kv"):
+            r[name] = {int(k): v for k, v in step[name].items()}
+        out.append(SimpleNamespace(**r))
+    return out
+
+
+def run(folder: Path, reasons: dict | None = None) -> dict:
+    """Run the folder's compare and return its per-method, per-step decisions (and, into ``reasons``,
+    each step's stop reason, rounds and missing zones per method: a failure names them)."""
+    doc = compare_doc(folder)
     if reasons is not None:
         reasons.update({m: [_health(s) for s in res["steps"]] for m, res in doc["methods"].items()})
     return {m: [_decision(s) for s in res["steps"]] for m, res in doc["methods"].items()}

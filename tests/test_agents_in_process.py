@@ -132,8 +132,10 @@ def test_overlapping_regions_decide_only_their_own_devices(setup) -> None:
     assert records[0].extra["mismatch"] <= 1e-4
 
 
-def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> None:
-    """south_norway16 heavy, 3 zones, 12 steps: the issue's acceptance, measured against centralized.
+@pytest.mark.parametrize("steps", [4, pytest.param(12, marks=pytest.mark.slow)])
+def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band(steps: int) -> None:
+    """south_norway16 heavy, 3 zones, 12 steps (the default suite: the first 4, the cold one and the
+    load's rise): the issue's acceptance, measured against centralized.
 
     Both controllers decide every step from the same state (the one centralized's decisions lead
     to, :func:`side_by_side`), so each step compares one problem.  Every step ends with the
@@ -144,7 +146,7 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band() -> Non
     from voltzone.orchestrator.compare import make_controller, zoning_of
     from voltzone.orchestrator.simulate import side_by_side
 
-    prep = prepare(RunConfig(profile="heavy", steps=12, progress=False))
+    prep = prepare(RunConfig(profile="heavy", steps=steps, progress=False))
     net = prep.case.network
     with decentralized(prep, zoning_of(prep, 3)) as ctrl:
         cen, exc = side_by_side(net, prep.devices, prep.weights, make_controller("centralized", prep), [ctrl],

@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import golden
 import numpy as np
 import pytest
 
 from voltzone.control.controllers import OptimalController, StepInput
 from voltzone.orchestrator.runs import RunConfig, execute, prepare
 
+pytestmark = pytest.mark.xdist_group(golden.SHARED)
+
 
 @pytest.fixture(scope="module", params=["light", "heavy"])
 def run(request):
+    """The whole day's centralized run; the heavy day's is the golden run's (its compare.json)."""
     cfg = RunConfig(profile=request.param, controller="centralized", progress=False)
     prep = prepare(cfg)
+    if request.param == "heavy":
+        doc = golden.compare_doc(golden.HEAVY)
+        return prep, golden.records(doc, "centralized"), doc["methods"]["centralized"]["totals"]
     records, summary = execute(cfg, prep)
     return prep, records, summary
 

@@ -28,3 +28,20 @@ def test_compare_writes_records_per_method(tmp_path: Path, capsys) -> None:
 def test_compare_rejects_unknown_methods(capsys) -> None:
     assert main(["compare", "--methods", "centralized,telepathy", "--steps", "1", "--quiet"]) == 2
     assert "methods='telepathy'" in capsys.readouterr().err
+
+
+def test_no_figures_writes_the_records_and_no_png(tmp_path: Path, capsys) -> None:
+    """``--no-figures``: the same records (compare.json, per method steps.csv and summary.json), no PNG;
+    ``run`` the same."""
+    out = tmp_path / "cmp"
+    assert main(["compare", "--profile", "light", "--steps", "1", "--methods", "rule", "--quiet", "--no-figures",
+                 "--out", str(out)]) == 0
+    assert "and figures" not in capsys.readouterr().out
+    assert (out / "compare.json").exists() and (out / "rule" / "steps.csv").exists()
+    assert (out / "rule" / "summary.json").exists() and not list(out.rglob("*.png"))
+    run, drawn = tmp_path / "run", tmp_path / "drawn"
+    assert main(["run", "--controller", "rule", "--steps", "1", "--quiet", "--no-figures", "--out", str(run)]) == 0
+    assert main(["run", "--controller", "rule", "--steps", "1", "--quiet", "--out", str(drawn)]) == 0
+    assert (run / "steps.csv").exists() and not list(run.glob("*.png"))
+    assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in drawn.iterdir() if p.suffix != ".png")
+    assert list(drawn.glob("*.png"))

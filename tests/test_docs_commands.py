@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from voltzone.orchestrator.cli import main
+from voltzone.orchestrator.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -81,13 +81,28 @@ def test_every_documented_file_has_commands():
     assert all(shell_lines(p) for p in DOCS if p.name in ("README.md", "failsafe.md", "decentralized.md"))
 
 
+def meaning(argv: list[str]) -> str:
+    """A command line as the parser reads it: the same for the same options in another order or
+    spelled out at their defaults."""
+    args = vars(build_parser().parse_args(argv))
+    return repr(sorted((k, repr(v)) for k, v in args.items()))
+
+
 def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "voltzone.orchestrator.entry", *argv], cwd=cwd,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+RAN: dict[str, str] = {}
+"""the lines run so far in this process, by what they ask for (:func:`meaning`): the file that ran each"""
+SHARED = {"README.md", "failsafe.md"}
+"""files that repeat each other's lines (README shows the operation commands of docs/failsafe.md):
+one worker runs them, and a line that ran as written for one is not run again for the other"""
+
+
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+@pytest.mark.parametrize("doc", [pytest.param(d, marks=[pytest.mark.xdist_group("docs-shared")] if d.name in SHARED
+                                              else []) for d in DOCS], ids=lambda p: p.name)
 def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     background: list[tuple[str, subprocess.Popen]] = []
@@ -97,6 +112,10 @@ def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypat
             if in_background:
                 background.append((line, _start(argv, tmp_path)))
                 continue
+            asked = meaning(argv)
+            if RAN.get(asked, doc.name) != doc.name:  # the same command, run for another file
+                continue
+            RAN[asked] = doc.name
             with warnings.catch_warnings():
                 warnings.simplefilter("error")  # e.g. a figure-layout warning fails the line
                 code = main(argv)

@@ -9,7 +9,8 @@ import pytest
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("folder", golden.folders(), ids=lambda f: f.name)
+@pytest.mark.parametrize("folder", [pytest.param(f, marks=[pytest.mark.xdist_group(golden.SHARED)] if f == golden.HEAVY
+                                                 else []) for f in golden.folders()], ids=lambda f: f.name)
 def test_decisions_match_the_golden_results(folder):
     expected = json.loads((folder / "expected.json").read_text())
     reasons: dict = {}

@@ -41,10 +41,10 @@ def test_block_rows_are_the_power_flow_jacobian() -> None:
     assert max(abs(pyo.value(c.body) - pyo.value(c.upper)) for c in rows) < 1e-9
 
 
-@pytest.mark.parametrize("steps", [2, pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("steps", [1, pytest.param(4, marks=pytest.mark.slow)])
 def test_without_svcs_the_optimiser_stays_on_the_physical_branch(steps: int) -> None:
-    """Heavy day, no SVCs: every decision's voltages are the ones the plant flow finds (2 steps in
-    the default suite, 4 in the slow one)."""
+    """Heavy day, no SVCs: every decision's voltages are the ones the plant flow finds (the cold
+    step from the flat start in the default suite, 4 steps in the slow one)."""
     cfg = RunConfig(profile="heavy", controller="centralized", no_svc=True, steps=steps, progress=False)
     records, summary = execute(cfg)
     assert summary["plant_failures"] == 0

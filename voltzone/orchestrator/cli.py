@@ -187,8 +187,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     records, summary = execute(cfg, prep)
     print(summary_table({cfg.controller: summary}))
     if cfg.out:
-        write_run(cfg.out, cfg, prep, records, summary)
-        print(f"results written to {cfg.out}/ (steps.csv, summary.json, figures)")
+        write_run(cfg.out, cfg, prep, records, summary, figures=args.figures)
+        print(f"results written to {cfg.out}/ (steps.csv, summary.json{', figures' if args.figures else ''})")
     return 0
 
 
@@ -311,8 +311,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(out.table())
     _warn_poor_cuts(out.zoning)
     if args.out:
-        C.write(args.out, cfg, prep, out)
-        print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json and figures")
+        C.write(args.out, cfg, prep, out, figures=args.figures)
+        print(f"written {args.out}/compare.json and, per method, steps.csv, summary.json"
+              + (" and figures" if args.figures else ""))
     return 0
 
 
@@ -667,12 +668,17 @@ def _grid_parsers(sub) -> None:
                    "there is replaced; any other file is refused)")
 
 
+NO_FIGURES_HELP = ("with --out: the records only, no PNG figures (scripted runs: on a small grid the figures "
+                   "take longer than the steps)")
+
+
 def _run_parsers(sub) -> None:
     """run, compare, study, demo: simulations verified by the plant."""
     p = _sub(sub, "run", "simulate a controller over a load profile, verified by the plant flow", cmd_run)
     _add_run_options(p)
     p.add_argument("--controller", default="centralized", choices=CONTROLLERS, help="what decides the steps")
     p.add_argument("--out", help=f"write steps.csv, summary.json and figures into this folder ({REPLACE_HELP})")
+    p.add_argument("--no-figures", dest="figures", action="store_false", help=NO_FIGURES_HELP)
 
     p = _sub(sub, "compare", "run several methods on the same steps and compare them", cmd_compare)
     _add_run_options(p)
@@ -688,6 +694,7 @@ def _run_parsers(sub) -> None:
                         "centralized controller; the step record says so and why")
     p.add_argument("--out", help="write compare.json and, per method, steps.csv, summary.json and figures into "
                    f"this folder ({REPLACE_HELP})")
+    p.add_argument("--no-figures", dest="figures", action="store_false", help=NO_FIGURES_HELP)
     _add_deployment_options(p)
 
     _study_parser(_sub(sub, "study", "Monte Carlo study of several models (parallel, resumable) and its report",

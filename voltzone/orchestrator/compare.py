@@ -156,8 +156,9 @@ ROWS = [
 ]
 
 
-def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: Comparison) -> None:
-    """``compare.json`` and, per method, a run folder (steps.csv, summary.json, figures), atomically."""
+def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: Comparison, figures: bool = True) -> None:
+    """``compare.json`` and, per method, a run folder (steps.csv, summary.json, and with ``figures``
+    the figures), atomically."""
     with atomic_dir(out_dir, "compare") as tmp:
         doc = {**meta(cfg, prep), "zoning": out.zoning.to_json() if out.zoning else None, "methods": {}}
         for m, res in out.results.items():
@@ -169,5 +170,5 @@ def write(out_dir: str | Path, cfg: RunConfig, prep: Prepared, out: Comparison) 
                 steps.append(d)
             doc["methods"][m] = {"steps": steps, "totals": dict(res.summary)}
             fill_run(tmp / m, replace(cfg, controller=m), prep, res.records, res.summary,
-                     title=f"{prep.case.name} {prep.profile or ''} {m}")
+                     title=f"{prep.case.name} {prep.profile or ''} {m}", figures=figures)
         (tmp / "compare.json").write_text(json.dumps(doc, indent=1, default=float))

@@ -207,21 +207,24 @@ def _fmt(x: float | None) -> str:
 
 
 def fill_run(folder: Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict,
-             title: str | None = None) -> None:
-    """Write steps.csv, summary.json and the figures of one run into the existing ``folder``."""
+             title: str | None = None, figures: bool = True) -> None:
+    """Write steps.csv, summary.json and (``figures``) the figures of one run into the existing ``folder``."""
     from voltzone.orchestrator.figures import run_figures
 
     folder.mkdir(parents=True, exist_ok=True)
     write_steps_csv(folder / "steps.csv", prep, records)
     doc = {**meta(cfg, prep), "steps": [r.to_json() for r in records], "totals": _jsonable(summary)}
     (folder / "summary.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
-    run_figures(folder, prep, records, title=title or f"{prep.case.name} {prep.profile or ''} {cfg.controller}")
+    if figures:
+        run_figures(folder, prep, records, title=title or f"{prep.case.name} {prep.profile or ''} {cfg.controller}")
 
 
-def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict) -> Path:
-    """Write steps.csv, summary.json and the figures into ``out`` atomically (a ``run`` output folder)."""
+def write_run(out: str | Path, cfg: RunConfig, prep: Prepared, records: list[StepRecord], summary: dict,
+              figures: bool = True) -> Path:
+    """Write steps.csv, summary.json and (``figures``) the figures into ``out`` atomically (a ``run``
+    output folder)."""
     with atomic_dir(out, "run") as tmp:
-        fill_run(tmp, cfg, prep, records, summary)
+        fill_run(tmp, cfg, prep, records, summary, figures=figures)
     return Path(out)
 
 
