@@ -35,6 +35,9 @@ FAST.insert(2, ",".join(MESSAGE_FAULTS))
 DEADLINE_S = 30.0
 SETTINGS = {"profile": "heavy", "zones": "3", "deadline_s": DEADLINE_S, "heartbeat_s": 0.25,
             "heartbeat_timeout_s": 2.0, "progress": False}
+FAST_SETTINGS = {**SETTINGS, "profile": "light"}
+"""the default suite's fault runs: the light day, whose steps agree in a fifth of the heavy day's
+rounds (the campaign, `make study`, keeps the heavy day and its known shortfall)"""
 
 KNOWN_SHORT = {
     # line 1-16 carries bus 1's 1460 MW load: without it the heavy day is near voltage collapse for
@@ -58,16 +61,17 @@ def _check_row(row: dict, log: Path, steps: int) -> None:
 
 @pytest.fixture(scope="module")
 def two_step_baseline(tmp_path_factory):
-    cfg = SuperviseConfig(**SETTINGS, steps=2, log=str(tmp_path_factory.mktemp("base") / "d.jsonl"))
+    cfg = SuperviseConfig(**FAST_SETTINGS, steps=2, log=str(tmp_path_factory.mktemp("base") / "d.jsonl"))
     return prepare_supervised(cfg), supervised_run(cfg, [])
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("fast", FAST)
 def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, fast, tmp_path):
-    """Each fault of the campaign on 2 steps (at step 2), the faults of the messages all in one run."""
+    """Each fault of the campaign on 2 steps of the light day (at step 2), the faults of the messages
+    all in one run."""
     prep, baseline = two_step_baseline
-    cfg = SuperviseConfig(**SETTINGS, steps=2, log=str(tmp_path / "d.jsonl"))
+    cfg = SuperviseConfig(**FAST_SETTINGS, steps=2, log=str(tmp_path / "d.jsonl"))
     zone_ids = [z.id for z in zoning_for(prep.case, prep.devices, "3").zones]
     faults = parse_faults(fast, prep.case.network, zone_ids, 2)
     row = run_fault(cfg, prep, fast, faults, baseline, len(zone_ids))
@@ -81,11 +85,7 @@ def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, fast, t
         assert row["rejected"] > 0  # corrupted messages were rejected, not acted on
     if "line-out" in kinds:
         assert row["reference"] == "centralized with the same outage"
-    spec = fast.replace("@2", "@3")
-    if spec in KNOWN_SHORT:  # the measured shortfall holds on 2 steps too (7 bus-steps): it must keep holding
-        assert row["new_violations_0.1kv"] > 0, f"fixed? {KNOWN_SHORT[spec]}: update KNOWN_SHORT ({row})"
-    else:
-        assert row["new_violations_0.1kv"] == 0, row
+    assert row["new_violations_0.1kv"] == 0, row  # the light day has no known shortfall
 
 
 @pytest.fixture(scope="module")

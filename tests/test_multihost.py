@@ -57,10 +57,11 @@ def _check(result: dict, specs: list[str], steps: int) -> None:
 
 
 def test_the_fault_campaign_runs_with_every_process_on_its_own_host(tmp_path) -> None:
-    """A killed agent on 2 steps, over mutual TLS between hosts (every SPEC: the slow test below)."""
+    """A killed agent on 2 steps of the light day, over mutual TLS between hosts (every SPEC on the
+    heavy day: the slow test below)."""
     specs = ["kill:1@2"]
     with Lan(HOSTS) as lan:
-        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 2)
+        result = _faults(lan, _pki(tmp_path / "pki", lan), tmp_path / "f", specs, 2, "--profile", "light")
     _check(result, specs, 2)
     kill = next(r for r in result["rows"] if r["fault"] == "kill:1@2")
     assert kill["fallbacks_used"] >= 1
