@@ -525,6 +525,24 @@ def test_a_pass_whose_copies_do_not_meet_is_dropped_for_the_queued_candidates() 
     assert record.grid_objective <= 0.0645 * 1.05, record.grid_objective
 
 
+def test_a_candidate_whose_optimum_lies_on_a_reactive_limit_reaches_it() -> None:
+    """case14 in 2 zones, hours 0-2 of the day, side by side with centralized: at hour 2 centralized
+    holds the generator of bus 2 at its reactive limit (-40 MVAr).  With a soft wall there every
+    Newton step of the held candidate went past the limit and was rejected; its rounds settled at
+    -32 MVAr, 1.99 % above centralized.  The held steps' stiff walls stop each step at the limit."""
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
+
+    prep = prepare(RunConfig(case="case14", profile="day", steps=3, progress=False))
+    with decentralized(prep, zoning_of(prep, 2)) as ctrl:
+        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
+                                [ctrl], prep.injections, progress=False)
+    for c, e in zip(cen, exc, strict=True):
+        assert e.plant_ok and e.stop_reason == "converged" and e.max_violation_kv <= 0.1
+        assert e.grid_objective <= 1.01 * c.grid_objective, (e.step, e.grid_objective, c.grid_objective)
+    assert cen[2].svc_mvar[2] == pytest.approx(-40.0, abs=0.1) and exc[2].svc_mvar[2] == pytest.approx(-40.0, abs=1.0)
+
+
 class _Lossy:
     """An in-process transport that is not known to lose nothing (so its agent repeats what it sends);
     ``drop`` decides which received messages its subscriptions lose, once each."""

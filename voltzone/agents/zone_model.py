@@ -163,17 +163,22 @@ class ZoneModel:
         lam_v = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
         # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
         out = ZoneEnvelope(env.hessian, rho * (z - env.copies) - lam_v, env.result.objective,
-                           self._walls(env, own, limited) if own else None)
+                           self._walls(env, own, limited, frozen is not None) if own else None)
         return out, self.controller.decision_from_model(inp, env.result)
 
-    def _walls(self, env: Envelope, own: list[int], limited: list) -> Walls:
+    def _walls(self, env: Envelope, own: list[int], limited: list, held: bool = False) -> Walls:
         """The band limits of the buses inside their band (slack 0: not in the envelope's active set)
         that a step within the largest trust radius could reach.  A wall's weight is what holding
         the voltage past it costs the zone: the band's weight w_v in series with a spring of the
         zone's own compliance c at the bus (its devices push back), 1 / (2c + 1 / w_v).  Also the
         bounds of the ``limited`` variables off them (a free-P generator's least output, a free-Q
         generator's reactive limits, pu): past one the variable gives no more, and what it gave
-        costs the zone's other means 1 / (2c)."""
+        costs the zone's other means 1 / (2c).  With the steps ``held`` (a pass's or a candidate's
+        Newton rounds) such a wall is as stiff as the consensus penalty: where the optimum lies on
+        the limit (a generator at its reactive limit), a softer wall lets each step past it, the step
+        is rejected, and the rounds settle short of the limit; a step that stops at the limit leaves
+        the next round's envelope, at the limit's active set, to measure what lies beyond.  The
+        relaxed rounds keep the soft wall, whose point seeds the integer round."""
         m, k = self.model, len(own)
         v, eps = env.watched[:k], env.watched[k:2 * k]
         sens, comp = env.watched_sensitivity[:k], env.watched_compliance[:k]
@@ -184,6 +189,7 @@ class ZoneModel:
         rows = [sens[inside], -sens[inside]]
         weights = [band, band]
         x, sx, cx = env.watched[2 * k:], env.watched_sensitivity[2 * k:], env.watched_compliance[2 * k:]
+        stiff = self.settings.agent.coordination.newton_rho
         for j, var in enumerate(limited):
             if not cx[j] > 0.0:
                 continue
@@ -191,7 +197,7 @@ class ZoneModel:
                 if bound is not None and sign * (bound - x[j]) > ACTIVE_TOL:  # off that bound
                     margins.append(np.array([sign * (x[j] - bound)]))
                     rows.append(sign * sx[j:j + 1])
-                    weights.append(np.array([1.0 / (2.0 * cx[j])]))
+                    weights.append(np.array([stiff if held else 1.0 / (2.0 * cx[j])]))
         margins, rows, weights = np.concatenate(margins), np.vstack(rows), np.concatenate(weights)
         return Walls.near(margins, rows, weights, self.settings.agent.coordination.newton_max_radius)
 
