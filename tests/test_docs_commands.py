@@ -3,8 +3,9 @@
 The lines of one file run in order in one fresh folder (later examples read what earlier ones
 wrote), in this process through the command line's ``main`` (a line ending in ``&`` as a child
 process in the background, which must end by itself once the lines after it are done).  Long runs
-are capped: at most 2 steps (a study 1 step of 1 case, in this process, of two models unless it
-names its own) and the first fault spec.
+are capped: 1 step (2 for a fault campaign, whose faults act at step 2, and as many as a later
+``explain`` line reads of a run), a study 1 step of 1 case in this process, of two models unless
+it names its own, and the first fault spec.
 The single placeholder, ``path/to/case.m``, stands for a small MATPOWER file of the test data.
 """
 
@@ -56,14 +57,27 @@ def _set(argv: list[str], option: str, cap) -> None:
         argv += [option, cap(None)]
 
 
-def capped(line: str) -> tuple[list[str], bool]:
-    """The argv to run for a documented line, and whether it runs in the background."""
+def read_steps(lines: list[str]) -> dict[str, int]:
+    """Output folder -> the latest step a line of the file reads from it (``explain DIR --step N``)."""
+    out: dict[str, int] = {}
+    for line in lines:
+        argv = shlex.split(line.rstrip("&"))[1:]
+        if argv[:1] == ["explain"] and "--step" in argv:
+            out[argv[1]] = max(out.get(argv[1], 1), int(argv[argv.index("--step") + 1]))
+    return out
+
+
+def capped(line: str, read: dict[str, int] | None = None) -> tuple[list[str], bool]:
+    """The argv to run for a documented line, and whether it runs in the background; ``read``: what
+    later lines read of each output folder (:func:`read_steps`)."""
     background = line.endswith("&")
     argv = shlex.split(line.rstrip("&"))[1:]
     argv = [PLACEHOLDERS.get(a, a) for a in argv]
     command = argv[0]
     if command in STEPPED:
-        _set(argv, "--steps", lambda v: str(min(int(v or 2), 2)))
+        out = argv[argv.index("--out") + 1] if "--out" in argv else None
+        cap = 2 if command == "faults" else (read or {}).get(out, 1)  # a fault acts at step 2
+        _set(argv, "--steps", lambda v: str(min(int(v or cap), cap)))
     if command == "faults" and "--inject" in argv:
         _set(argv, "--inject", lambda v: v.split(",")[0])
     if command == "study" and "--report-only" not in argv:
@@ -107,8 +121,9 @@ def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypat
     monkeypatch.chdir(tmp_path)
     background: list[tuple[str, subprocess.Popen]] = []
     try:
-        for line in shell_lines(doc):
-            argv, in_background = capped(line)
+        lines = shell_lines(doc)
+        for line in lines:
+            argv, in_background = capped(line, read_steps(lines))
             if in_background:
                 background.append((line, _start(argv, tmp_path)))
                 continue

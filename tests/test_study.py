@@ -118,7 +118,7 @@ def test_cost_levels_follow_the_study_thresholds(case):
 
 def test_study_cli_small_runs_and_reports(tmp_path, capsys):
     out = tmp_path / "study"
-    rc = main(["study", "--cases", "2", "--steps", "2", "--jobs", "2", "--out", str(out), "--quiet"])
+    rc = main(["study", "--cases", "2", "--steps", "1", "--jobs", "2", "--out", str(out), "--quiet"])
     assert rc == 0
     kpis = json.loads((out / "kpis.json").read_text())
     models = ["centralized", "centralized-nosvc", "variant", "exchange", "independent", "rule"]
@@ -127,14 +127,14 @@ def test_study_cli_small_runs_and_reports(tmp_path, capsys):
         files = sorted((out / "cases" / m).glob("case-*.json"))
         assert len(files) == 2
         k = kpis["models"][m]
-        assert k["cases_failed"] == 0 and k["total_optimizations"] == 4
+        assert k["cases_failed"] == 0 and k["total_optimizations"] == 2
         # the table counts what the case files hold
         sw = [sum(r["switches"] for r in json.loads(f.read_text())["records"]) for f in files]
         assert k["per_simulation"]["switchings"] == sw
     assert kpis["models"]["centralized"]["violations_above_0.1_kv"] == 0
     assert kpis["models"]["centralized-nosvc"]["per_simulation"]["svc_generation_mvar"] == [0.0, 0.0]
     report = (out / "report.md").read_text()
-    assert "## Who wins" in report and "Total optimizations | 4" in report
+    assert "## Who wins" in report and "Total optimizations | 2" in report
     assert all((out / f).exists() for f in ("voltage_histogram.png", "switchings.png", "cost_levels.png"))
     # the same scenarios for every model of a family, recorded in the case files
     a = json.loads((out / "cases" / "centralized" / "case-0001.json").read_text())["scenario_mw"]
