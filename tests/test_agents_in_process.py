@@ -574,7 +574,7 @@ class _Lossy:
         return sub
 
 
-def _lossy_run(prep, zoning, drop, round_timeout_s: float = 20.0, steps: int = 1, apart: bool = False):
+def _lossy_run(prep, zoning, drop, steps: int = 1, apart: bool = False):
     """``steps`` light steps, exchange in process over :class:`_Lossy` transports; zone 0's loses what
     ``drop`` picks.  ``apart``: the agents run in a thread of their own, as agent processes do (the
     orchestrator then repeats what the agents may have lost), else the orchestrator drives them.
@@ -587,7 +587,7 @@ def _lossy_run(prep, zoning, drop, round_timeout_s: float = 20.0, steps: int = 1
     from voltzone.orchestrator.decentralized import DecentralizedController
 
     net, hub, run = prep.case.network, InProcessHub(), uuid.uuid4().hex[:8]
-    settings = prep.settings(AgentSettings(round_timeout_s=round_timeout_s))
+    settings = prep.settings(AgentSettings(round_timeout_s=20.0))
     transports = [_Lossy(InProcessTransport(hub), drop if z.id == 0 else None) for z in zoning.zones]
     agents = [ZoneAgent(net, prep.devices, settings, zoning, z.id, t, run)
               for z, t in zip(zoning.zones, transports, strict=True)]

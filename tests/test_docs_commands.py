@@ -122,8 +122,9 @@ def test_documented_commands_run_as_written(doc: Path, tmp_path: Path, monkeypat
     background: list[tuple[str, subprocess.Popen]] = []
     try:
         lines = shell_lines(doc)
+        read = read_steps(lines)
         for line in lines:
-            argv, in_background = capped(line, read_steps(lines))
+            argv, in_background = capped(line, read)
             if in_background:
                 background.append((line, _start(argv, tmp_path)))
                 continue

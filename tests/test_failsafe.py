@@ -27,7 +27,8 @@ from voltzone.zones.model import zoning_for
 
 SPECS = ["kill:1@2", "hang:2@2", "drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2",
          "partition:0@2-3", "solver-timeout:1@3", "line-out:5@3", "line-out:2@3", "kill-orchestrator@3"]
-"""the campaign (3 steps, `make study`); the default suite runs each on 2 steps, the fault at step 2"""
+"""the campaign (3 steps of the heavy day, `make study`); the default suite runs each but line 2's outage
+on 2 steps of the light day, the fault at step 2 (:data:`FAST`)"""
 MESSAGE_FAULTS = ("drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corrupt:0.2")
 """faults of the messages only: the default suite injects them together, in one run"""
 FAST = [s.replace("@3", "@2").replace("0@2-3", "0@1-2") for s in SPECS if s not in MESSAGE_FAULTS]
