@@ -543,6 +543,24 @@ def test_a_candidate_whose_optimum_lies_on_a_reactive_limit_reaches_it() -> None
     assert cen[2].svc_mvar[2] == pytest.approx(-40.0, abs=0.1) and exc[2].svc_mvar[2] == pytest.approx(-40.0, abs=1.0)
 
 
+def test_a_small_objective_is_agreed_to_a_fraction_of_itself() -> None:
+    """case30 in 8 zones, hours 0-3 of the day: its whole step objective is about 0.007, so the
+    absolute settle test alone (the model expecting less than 1e-4 from going on) stopped hour 3's
+    candidate after 2 rounds, 1.24 % above centralized.  The test relative to the summed value
+    takes its rounds on to within 1 % on every step."""
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
+
+    prep = prepare(RunConfig(case="case30", profile="day", steps=4, progress=False))
+    with decentralized(prep, zoning_of(prep, 8)) as ctrl:
+        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
+                                [ctrl], prep.injections, progress=False)
+    for c, e in zip(cen, exc, strict=True):
+        assert e.plant_ok and e.stop_reason == "converged" and e.max_violation_kv <= 0.1
+        assert e.grid_objective <= 1.01 * c.grid_objective, (e.step, e.grid_objective, c.grid_objective)
+        assert e.step == 0 or e.extra["rounds"] <= 6, (e.step, e.extra["rounds"])
+
+
 class _Lossy:
     """An in-process transport that is not known to lose nothing (so its agent repeats what it sends);
     ``drop`` decides which received messages its subscriptions lose, once each."""

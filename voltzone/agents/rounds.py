@@ -282,13 +282,16 @@ class ZoneRounds:
             if env.walls is not None:
                 walls[z] = env.walls
         relaxed = self.st.frozen is None
-        tol = self.settings.relaxed_decrease_tol if relaxed else self.settings.newton_decrease_tol
+        s = self.settings
+        # a candidate's value decides between candidates: its test is relative as well where the
+        # objective is small (the relaxed rounds' value only bounds the passes)
+        cap = s.newton_decrease_rel * abs(total) if s.newton_decrease_rel else float("inf")
+        tol = s.relaxed_decrease_tol if relaxed else min(s.newton_decrease_tol, cap)
         # no settling at a kink in the relaxed rounds: they have their own budget, and a point where
         # two cut-back steps still rise need not be an optimum of the relaxed problem (on case14 it
         # lay above the integer optimum), yet it seeds every pass and bounds them
-        kink = 0.0 if relaxed else self.settings.newton_decrease_tol
-        settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, kink, self.settings.newton_tol,
-                                         walls)
+        kink = 0.0 if relaxed else tol
+        settled = self.st.newton.advance(self.shared_of, data, total, complete, tol, kink, s.newton_tol, walls)
         if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
             n = self.st.newton
             logger.debug(f"[zone agents] step {self.step} round {self.round} newton: value {total:.6f}, "

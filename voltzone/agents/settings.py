@@ -102,6 +102,10 @@ class AgentSettings:
     """the Newton rounds of a pass or candidate may also stop where their model expects the summed
     objective to fall by less than this (objective units) at its minimum: a tenth of the centralized
     solver's absolute gap, as their values decide between candidates"""
+    newton_decrease_rel: float = 1e-3
+    """... or by less than this fraction of the summed value, where that is smaller: on a grid whose
+    objective is a few times ``newton_decrease_tol`` (case30's losses) the absolute test alone
+    stops a candidate a percent short of its optimum"""
     relaxed_decrease_tol: float = 1e-3
     """the same for the relaxed Newton rounds, whose value only bounds the passes (the model's expected
     minimum is taken as that bound) and whose point seeds the integer round: the centralized absolute
@@ -138,7 +142,8 @@ class AgentSettings:
         _whole(self, source, ("max_rounds", "relax_rounds", "relax_newton_rounds", "integer_rounds", "integer_passes",
                               "candidate_rounds"), 1)
         _whole(self, source, ("decision_repeats", "overlap", "revert_candidates"), 0)
-        _positive(self, source, ("newton_decrease_tol", "relaxed_decrease_tol"), zero=True)  # 0: that test is off
+        _positive(self, source, ("newton_decrease_tol", "newton_decrease_rel", "relaxed_decrease_tol"),
+                  zero=True)  # 0: that test is off
         _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",
                                  "resend_s", "heartbeat_timeout_s", "candidate_margin", "alpha"))
         if not 0 < self.deadline_share <= 1:
