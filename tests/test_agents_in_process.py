@@ -186,7 +186,9 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
     """Every zone's steps of an integer pass are in the integer round's messages, and those of a fixed
     candidate ("held", "rounded") are known at the end of the relaxed phase: one agreed already is
     skipped (the Newton rounds used to find it repeated in their first round). Against the same run
-    without the skips: the same decisions in fewer rounds."""
+    without the skips: the same decisions in fewer rounds.  Without swaps: the cold step then keeps
+    the reactor at bus 10, and the warm step's second pass repeats its first (with them, the warm
+    step's first pass is within the gap and ends the search)."""
     import numpy as np
 
     from voltzone.agents.candidates import CandidateSearch
@@ -195,7 +197,7 @@ def test_steps_agreed_before_take_no_newton_round(setup, monkeypatch) -> None:
     net = prep.case.network
 
     def run():
-        with decentralized(prep, zoning) as ctrl:
+        with decentralized(prep, zoning, swap_candidates=0) as ctrl:
             return simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
 
     skipping = run()
@@ -473,6 +475,30 @@ def test_revert_candidates_take_back_a_cold_steps_needless_switching() -> None:
         (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
     assert record.plant_ok and record.stop_reason == "converged"
     assert record.grid_objective <= 1.1583 * 1.03, record.grid_objective
+
+
+def test_a_swap_across_a_boundary_moves_the_cold_steps_reactor_where_centralized_puts_it() -> None:
+    """south_norway16's light day, cold step: centralized couples one reactor step at bus 14 (zone 2);
+    each zone's own descent put it at bus 10 (zone 1), 0.54 % dearer, and the later steps, which
+    keep their banks, paid for that with SVC use (up to +21 %, +8.4 % over the day).  No zone can
+    move a bank step into another zone; the swap candidates (one zone's bank up, another's down,
+    ranked by the zones' slopes in their held steps) can.  Without them the step keeps bus 10."""
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
+
+    prep = prepare(RunConfig(profile="light", steps=1, progress=False))
+    records = {}
+    for swaps in (0, AgentSettings().swap_candidates):
+        with decentralized(prep, zoning_of(prep, 3), swap_candidates=swaps) as ctrl:
+            (cen,), (exc,) = side_by_side(prep.case.network, prep.devices, prep.weights,
+                                          make_controller("centralized", prep), [ctrl], prep.injections,
+                                          progress=False)
+        records[swaps] = exc
+    reactors = {n: sorted(b for b, k in r.bank_steps.items() if k < 0) for n, r in records.items()}
+    assert sorted(b for b, k in cen.bank_steps.items() if k < 0) == [14]
+    assert reactors == {0: [10], AgentSettings().swap_candidates: [14]}, reactors
+    assert records[0].grid_objective > 1.004 * cen.grid_objective
+    assert records[AgentSettings().swap_candidates].grid_objective <= 1.001 * cen.grid_objective
 
 
 def test_relaxed_newton_rounds_not_agreed_within_their_budget_go_on_to_the_integer_round(caplog) -> None:

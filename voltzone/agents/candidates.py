@@ -2,8 +2,9 @@
 
 Pure bookkeeping, the same in every zone (every zone sees the same summed values): the integer
 passes still to run, the fixed candidates still to try (``held``: every zone keeps its previous
-steps; ``rounded``: the relaxed steps rounded), every candidate agreed so far with its summed
-objective, and the agreed relaxed value that bounds them.
+steps; ``rounded``: the relaxed steps rounded), the reverts and swaps of the cheapest agreed
+steps, every candidate agreed so far with its summed objective, and the agreed relaxed value that
+bounds them.
 """
 
 from __future__ import annotations
@@ -25,10 +26,25 @@ class Candidate(StrEnum):
     """a fixed candidate: every zone's previous steps held, or the relaxed steps rounded"""
     REVERT = "revert"
     """the cheapest agreed steps with one switched bank back at its previous steps"""
+    SWAP = "swap"
+    """the cheapest agreed steps with a bank of one zone a step up and a bank of another a step down"""
 
 
 Config = tuple
 """every zone's bank steps: ((zone, ((bus, steps), ...)), ...), the same in every zone"""
+
+Slopes = dict[int, tuple[float, float]]
+"""bank bus -> (slope of the summed value per step, the objective's own curvature per step^2) at an
+agreed candidate, from every zone's envelope of the round that agreed it"""
+
+
+def swap_bound(slopes: Slopes, up: int, down: int) -> float:
+    """The first-order change of the summed value when bank ``up`` goes a step up and ``down`` a step
+    down, g_u - g_d + c_u + c_d.  At agreed targets the zones' slopes in the targets sum to zero, so
+    a zone's slope in its own steps, targets held, is the whole grid's (the envelope theorem); the
+    centralized descent orders its swaps by the same sum (:func:`voltzone.control.descent.change_bound`)."""
+    (gu, cu), (gd, cd) = slopes[up], slopes[down]
+    return gu - gd + cu + cd
 
 
 @dataclass
@@ -55,6 +71,12 @@ class CandidateSearch:
     """revert candidates still allowed this step"""
     reverted: set = field(default_factory=set)
     """the configurations whose reverts were generated already"""
+    slopes: list[Slopes | None] = field(default_factory=list)
+    """the bank slopes of each agreed candidate (None: a zone's were missing)"""
+    swaps_left: int = 0
+    """swap candidates still allowed this step"""
+    swapped: set = field(default_factory=set)
+    """the configurations whose swaps were generated already"""
 
     def cheapest(self) -> float:
         """The lowest summed objective of the candidates agreed so far (inf: none)."""
@@ -70,10 +92,12 @@ class CandidateSearch:
         """Every zone's steps ``config`` (None: unknown) were agreed already this step."""
         return config is not None and config in self.evaluated
 
-    def agreed(self, value: float, decision: object, spread: float, config: Config | None) -> None:
-        """A candidate agreed at summed objective ``value``."""
+    def agreed(self, value: float, decision: object, spread: float, config: Config | None,
+               slopes: Slopes | None = None) -> None:
+        """A candidate agreed at summed objective ``value`` (its banks' ``slopes`` where known)."""
         self.passes.append((value, decision, spread))
         self.evaluated.append(config)
+        self.slopes.append(slopes)
 
     def _cheapest(self) -> int | None:
         """The index of the cheapest agreed candidate (None: none was agreed)."""
@@ -99,6 +123,28 @@ class CandidateSearch:
         self.reverts_left -= len(out)
         return out
 
+    def swaps(self, lo: dict[int, int], hi: dict[int, int], below: float) -> list[Config]:
+        """The swap candidates of the cheapest agreed configuration not swapped before: a bank of one
+        zone a step up and a bank of another zone a step down (within their limits ``lo``, ``hi``),
+        those whose :func:`swap_bound` is below ``-below``, lowest first (ties by bus), at most
+        :attr:`swaps_left`.  None without every zone's slopes.  A zone's own descent tries the moves
+        within the zone; a pair across a boundary, each move dear alone, only the zones together."""
+        i = self._cheapest()
+        if i is None or self.swaps_left <= 0 or self.evaluated[i] is None or self.slopes[i] is None:
+            return []
+        config, slopes = self.evaluated[i], self.slopes[i]
+        if config in self.swapped:
+            return []
+        self.swapped.add(config)
+        at = {b: (z, n) for z, steps in config for b, n in steps}
+        pairs = sorted((swap_bound(slopes, u, d), u, d) for u in at for d in at
+                       if at[u][0] != at[d][0] and u in slopes and d in slopes
+                       and at[u][1] < hi[u] and at[d][1] > lo[d])
+        chosen = [(u, d) for bound, u, d in pairs if bound < -below][: self.swaps_left]
+        self.swaps_left -= len(chosen)
+        return [tuple((z, tuple((b, n + (b == u) - (b == d)) for b, n in steps)) for z, steps in config)
+                for u, d in chosen]
+
     def best(self) -> tuple[object, float] | None:
         """(decision, spread) of the cheapest agreed candidate, None if none was agreed."""
         i = self._cheapest()
@@ -121,4 +167,4 @@ class CandidateSearch:
         return None
 
 
-__all__ = ["Candidate", "CandidateSearch", "Config"]
+__all__ = ["Candidate", "CandidateSearch", "Config", "Slopes", "swap_bound"]

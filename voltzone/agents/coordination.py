@@ -359,6 +359,9 @@ class ZoneEnvelope(NamedTuple):
     value: float
     """its optimal value (objective units)"""
     walls: Walls | None = None
+    bank_slopes: dict[int, tuple[float, float]] | None = None
+    """steps held: bank bus -> (the value's slope per step, the objective's own curvature per step^2),
+    what a move of that bank costs to first order (:func:`voltzone.agents.candidates.swap_bound`)"""
 
 
 class NewtonModel:

@@ -81,7 +81,7 @@ class ZoneRounds:
             inp=inp, t0=t0, deadline=deadline, time_limit=time_limit,
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in zm.shared_of.items()},
             phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(
-                agent.integer_passes, reverts_left=agent.revert_candidates))
+                agent.integer_passes, reverts_left=agent.revert_candidates, swaps_left=agent.swap_candidates))
         cold = zm.begin(inp, vm, va)
         if exchange:
             st.cons = zm.consensus(vm, va)
@@ -165,9 +165,12 @@ class ZoneRounds:
         if self.st.phase == Phase.CURVATURE and self.st.my_curvature is not None:
             extra["curvature"] = [float(x) for x in self.st.my_curvature.ravel()]
         if (self.st.phase == Phase.NEWTON or self._merged_integer_round()) and self.st.my_envelope is not None:
-            e, g, value, walls = self.st.my_envelope
+            e, g, value, walls, slopes = self.st.my_envelope
             extra = {"curvature": [float(x) for x in e.ravel()], "gradient": [float(x) for x in g],
                      "value": float(value), "walls": None if walls is None else walls.flat()}
+            if slopes is not None:  # empty for a zone without banks: the same in every zone's sums
+                extra["bank_slope"] = {b: sc[0] for b, sc in slopes.items()}
+                extra["bank_curvature"] = {b: sc[1] for b, sc in slopes.items()}
         body = BoundaryBody(
             vm={b: v for b, (v, _) in self.st.mine.items()}, va={b: a for b, (_, a) in self.st.mine.items()},
             steps={b.bus: int(n) for b, n in zip(self.zm.banks, steps, strict=True)}, phase=str(self.st.phase),
@@ -245,7 +248,12 @@ class ZoneRounds:
                 and isinstance(value, int | float)):
             return None
         walls = None if b.walls is None else Walls.of_flat(b.walls, n)
-        return ZoneEnvelope(np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value), walls)
+        slopes = None
+        if isinstance(b.bank_slope, dict) and isinstance(b.bank_curvature, dict):
+            slopes = {bus: (float(g), float(b.bank_curvature[bus])) for bus, g in b.bank_slope.items()
+                      if bus in b.bank_curvature}
+        return ZoneEnvelope(np.asarray(e, dtype=float).reshape(n, n), np.asarray(g, dtype=float), float(value), walls,
+                            slopes)
 
     def _newton_round(self, got: dict[int, Message], states: dict[int, dict[int, tuple[float, float]]]) -> bool:
         """Every zone's envelope of this round into :meth:`NewtonRounds.advance`; True once settled.
@@ -421,7 +429,7 @@ class ZoneRounds:
         # (a revert, one bank away from an agreed candidate, by the model's minimum wherever it lies:
         # from that candidate's point the first trust radii cannot reach it)
         kind = self.st.search.kind
-        expected = self.st.newton.optimistic if kind == Candidate.REVERT else self.st.newton.expected
+        expected = self.st.newton.optimistic if kind in (Candidate.REVERT, Candidate.SWAP) else self.st.newton.expected
         hopeless = (self.st.frozen is not None and self.st.search.passes and not settled
                     and (kind != Candidate.PASS or not self.st.admm_step)
                     and expected > (cheapest := self.st.search.cheapest()) + s.candidate_margin * abs(cheapest))
@@ -458,7 +466,11 @@ class ZoneRounds:
                     expected = self.st.newton.expected
                     self.st.search.relaxed_value = min(value, expected) if np.isfinite(expected) else value
             else:
-                self.st.search.agreed(self.st.newton.base[2], self.st.decision, mismatch, self._configuration(got))
+                self.st.search.agreed(self.st.newton.base[2], self.st.decision, mismatch, self._configuration(got),
+                                      self._slopes(got))
+                if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+                    logger.debug(f"[zone agents] step {self.step} round {self.round}: {self.st.search.kind} agreed at "
+                                 f"{self.st.newton.base[2]:.6f}")
                 self.st.search.unchanged = 0
             if self._next_candidate(got, states, mismatch):
                 return True
@@ -499,7 +511,7 @@ class ZoneRounds:
             self.st.phase, self.st.phase_round, self.st.search.kind = Phase.INTEGER, 0, Candidate.PASS
             return False
         steps = search.next_fixed()
-        if steps is None and self._queue_reverts():
+        if steps is None and self._queue_neighbours():
             steps = search.next_fixed()
         if steps is not None:  # those agreed already (every zone's steps) take no round
             self.st.frozen = steps
@@ -512,18 +524,38 @@ class ZoneRounds:
         self._publish_decision(rounds=self.round, mismatch=mismatch)
         return True
 
-    def _queue_reverts(self) -> bool:
-        """Queue the revert candidates of the cheapest agreed configuration (every zone computes the same
-        ones from the same configurations); True if any was queued.  Moves that a zone's own descent
-        took against its model of the neighbours are so checked against their agreed values."""
+    def _slopes(self, got: dict[int, Message]) -> dict[int, tuple[float, float]] | None:
+        """Every zone's bank slopes of this round's envelopes (None if a zone's are missing)."""
+        out: dict[int, tuple[float, float]] = {}
+        for z in self.zone_ids:
+            env = self.st.my_envelope if z == self.zone.id else (
+                self._their_envelope(got[z]) if z in got else None)
+            if env is None or env.bank_slopes is None:
+                return None
+            out.update(env.bank_slopes)
+        return out
+
+    def _queue_neighbours(self) -> bool:
+        """Queue the revert candidates of the cheapest agreed configuration, else its swap candidates
+        (every zone computes the same ones from the same configurations and slopes); True if any was
+        queued.  Moves that a zone's own descent took against its model of the neighbours are so
+        checked against their agreed values, and pairs of moves across a boundary are tried."""
         search = self.st.search
         pos = self.devices.bank_position
         prev = {b: int(self.st.inp.prev_steps[p]) for b, p in pos.items()}
-        configs = search.reverts(prev)
+        configs, search.queued = search.reverts(prev), Candidate.REVERT
+        if not configs:
+            lo = {b.bus: b.min_steps for b in self.devices.banks}
+            hi = {b.bus: b.max_steps for b in self.devices.banks}
+            cheapest = search.cheapest()
+            cap = self.settings.newton_decrease_rel * abs(cheapest) if self.settings.newton_decrease_rel else np.inf
+            configs, search.queued = search.swaps(lo, hi, min(self.settings.newton_decrease_tol, cap)), Candidate.SWAP
         if not configs:
             return False
+        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[zone agents] step {self.step} round {self.round}: {len(configs)} {search.queued} "
+                         f"candidates queued (cheapest agreed {search.cheapest():.6f})")
         banks = [b.bus for b in self.zm.banks]
-        search.queued = Candidate.REVERT
         for config in configs:
             mine = dict(dict(config)[self.zone.id])
             search.fixed.append(np.array([mine[b] for b in banks], dtype=int))

@@ -75,6 +75,11 @@ class AgentSettings:
     that they switched back at its previous steps, for each such bank in turn, and again from a
     cheaper one (a descent over reverts): a move one zone took against its second-order model of the
     neighbours is so checked against their agreed values (0: none)"""
+    swap_candidates: int = 3
+    """most swap candidates a step agrees after the others: the cheapest agreed steps with a bank of
+    one zone a step up and a bank of another a step down, the pairs whose first-order change (the
+    zones' slopes in their held steps) promises a decrease, most promising first, and again from a
+    cheaper one.  No zone's descent can make such a move, each half dear alone (0: none)"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     alpha: float = 1.6
@@ -141,7 +146,7 @@ class AgentSettings:
             raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
         _whole(self, source, ("max_rounds", "relax_rounds", "relax_newton_rounds", "integer_rounds", "integer_passes",
                               "candidate_rounds"), 1)
-        _whole(self, source, ("decision_repeats", "overlap", "revert_candidates"), 0)
+        _whole(self, source, ("decision_repeats", "overlap", "revert_candidates", "swap_candidates"), 0)
         _positive(self, source, ("newton_decrease_tol", "newton_decrease_rel", "relaxed_decrease_tol"),
                   zero=True)  # 0: that test is off
         _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",

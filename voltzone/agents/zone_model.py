@@ -162,8 +162,13 @@ class ZoneModel:
         z = np.array([z_vm[b] for b in self.shared] + [z_va[b] for b in self.shared])
         lam_v = np.array([lam_vm[b] for b in self.shared] + [lam_va[b] for b in self.shared])
         # d/dz of lam'(s - z) + rho/2 |s - z|^2 at the solution (envelope theorem)
+        slopes = None
+        if frozen is not None and env.result.step_gradient is not None:
+            slopes = {b.bus: (float(g), float(c)) for b, g, c in zip(self.banks, env.result.step_gradient,
+                                                                    env.result.step_curvature, strict=True)
+                      if np.isfinite(g) and np.isfinite(c)}
         out = ZoneEnvelope(env.hessian, rho * (z - env.copies) - lam_v, env.result.objective,
-                           self._walls(env, own, limited, frozen is not None) if own else None)
+                           self._walls(env, own, limited, frozen is not None) if own else None, slopes)
         return out, self.controller.decision_from_model(inp, env.result)
 
     def _walls(self, env: Envelope, own: list[int], limited: list, held: bool = False) -> Walls:

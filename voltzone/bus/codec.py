@@ -79,6 +79,11 @@ class BoundaryBody:
     walls: list | None = None
     """Newton rounds: the band limits within reach, row by row [margin, weight, sensitivities...]
     (:class:`~voltzone.agents.coordination.Walls`)"""
+    bank_slope: dict | None = None
+    """Newton rounds with steps held: bank bus -> the slope of the zone's value in that bank's steps
+    (objective units per step), from which every zone ranks the same swaps across a boundary"""
+    bank_curvature: dict | None = None
+    """... and the objective's own curvature in them (objective units per step^2)"""
     sent_at: float | None = None
     """the sender's wall clock when the round's message was first sent (s since the epoch): its
     receivers measure the message latency (meaningful where the clocks agree, as on one host)"""

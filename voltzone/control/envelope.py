@@ -150,8 +150,10 @@ def envelope(
     the targets z is the Moreau envelope of the value function V(s) of the copies; its gradient is
     rho (z - s*) and its Hessian E = rho (I - ds*/dz).  ds*/dz comes from the KKT system at the
     solution with its active set: [H A'; A 0] [dx; dmu] = [0; e_z], H the Hessian of the Lagrangian,
-    A the active constraints and bounds.  On success the solution is loaded into the model.  None
-    if the solve fails or the KKT matrix is singular.
+    A the active constraints and bounds.  The result's ``step_gradient`` and ``step_curvature`` are
+    the optimal value's slope in each ``held`` value and the objective's curvature there, in the
+    order of ``held``.  On success the solution is loaded into the model.  None if the solve fails
+    or the KKT matrix is singular.
     """
 
     t0 = time.perf_counter()
@@ -214,8 +216,16 @@ def envelope(
     for var, val in zip(sess.variables, x, strict=True):
         var.set_value(float(val), skip_validation=True)
     s_star = np.array([float(v.value) for v in copies])
+    # the optimal value's slope in each held value (its bound's multiplier) and the objective's own
+    # curvature there: what moving a held bank costs, to first order (nan: not in the model)
+    hpos = np.array([sess.position.get(id(var), -1) for var, _ in held], dtype=int)
+    grad, curv = np.full(len(held), np.nan), np.full(len(held), np.nan)
+    if np.any(hpos >= 0):
+        on = hpos >= 0
+        grad[on] = -np.asarray(out["lam_x"]).ravel()[hpos[on]]
+        curv[on] = sess.objective_curvature(x, hpos[on])
     result = SolveResult(Status.OPTIMAL, float(out["f"]), None, seconds,
-                         build + time.perf_counter() - t0 - seconds, None, "ipopt", ret)
+                         build + time.perf_counter() - t0 - seconds, None, "ipopt", ret, grad, curv)
     return Envelope(result, s_star, rho * (np.eye(n) - ds), w_val, w_sens, compliance)
 
 
