@@ -443,30 +443,32 @@ def test_the_candidate_search_skips_what_was_agreed_and_keeps_the_cheapest() -> 
 def test_swap_candidates_pair_banks_of_different_zones_by_their_first_order_change() -> None:
     """From the cheapest agreed configuration and its banks' slopes: one bank a step up and a bank of
     another zone a step down, where g_up - g_down + c_up + c_down is below minus the threshold,
-    lowest first, within the banks' limits; never twice from one configuration, never more than
-    allowed, none without every zone's slopes."""
+    lowest first, within the banks' limits, and never a capacitor step added at one and a reactor
+    step at the other; never twice from one configuration, never more than allowed, none without
+    every zone's slopes."""
     from voltzone.agents.candidates import CandidateSearch, swap_bound
 
-    config = ((0, ((1, 0), (2, 1))), (1, ((5, -1), (6, 7))))
-    # slopes per step: raising 1 saves 0.3, lowering 5 saves 0.2 (raising it would cost 0.2), ...
-    slopes = {1: (-0.3, 0.01), 2: (0.05, 0.01), 5: (0.2, 0.01), 6: (-0.5, 0.01)}
-    assert swap_bound(slopes, 1, 5) == pytest.approx(-0.3 - 0.2 + 0.02)
+    config = ((0, ((1, 0), (2, 2))), (1, ((5, -1), (6, 0))))
+    # per step up: 5 (a reactor out) saves 0.25, 6 saves 0.2; per step down: 2 saves 0.3, 1 saves 0.1
+    slopes = {1: (0.1, 0.01), 2: (0.3, 0.01), 5: (-0.25, 0.01), 6: (-0.2, 0.01)}
+    assert swap_bound(slopes, 5, 2) == pytest.approx(-0.25 - 0.3 + 0.02)
     lo, hi = dict.fromkeys((1, 2, 5, 6), -5), dict.fromkeys((1, 2, 5, 6), 7)
     search = CandidateSearch(integer_left=0, swaps_left=3)
     search.agreed(2.0, "dear", 1e-5, ((0, ((1, 0), (2, 0))), (1, ((5, 0), (6, 0)))), None)
     assert search.swaps(lo, hi, 0.01) == []  # the cheapest is unknown without slopes
     search.agreed(1.0, "cheap", 1e-5, config, slopes)
-    # pairs across zones: up 1 / down 5: -0.48; up 1 / down 6 (at its top, 7 > lo): -0.3+0.5+0.02 = 0.22;
-    # up 6 is past its limit; up 5 / down 1: 0.2+0.3+0.02 = 0.52; up 2 / down 5: -0.13; up 5 / down 2: 0.17
-    assert search.swaps(lo, hi, 0.01) == [((0, ((1, 1), (2, 1))), (1, ((5, -2), (6, 7)))),
-                                          ((0, ((1, 0), (2, 2))), (1, ((5, -2), (6, 7))))]
+    # up 5 / down 2: -0.53 (a reactor and a capacitor out); up 6 / down 2: -0.48 (a capacitor moved);
+    # up 5 / down 1: -0.33 (a reactor moved); up 6 / down 1: -0.28 but a capacitor in at 6 and a
+    # reactor in at 1: no swap; up 1 or 2 / down 5 or 6: positive, and circles too
+    assert search.swaps(lo, hi, 0.4) == [((0, ((1, 0), (2, 1))), (1, ((5, 0), (6, 0)))),
+                                         ((0, ((1, 0), (2, 1))), (1, ((5, -1), (6, 1))))]
     assert search.swaps_left == 1 and search.swaps(lo, hi, 0.01) == []  # that configuration is done
-    search.agreed(0.5, "cheaper", 1e-5, ((0, ((1, 1), (2, 1))), (1, ((5, -2), (6, 7)))),
-                  {1: (-0.3, 0.01), 2: (0.05, 0.01), 5: (0.2, 0.01), 6: (-0.5, 0.01)})
-    assert len(search.swaps(lo, hi, 0.01)) == 1 and search.swaps_left == 0
-    strict = CandidateSearch(integer_left=0, swaps_left=5)
-    strict.agreed(1.0, "cheap", 1e-5, config, slopes)
-    assert strict.swaps(lo, hi, 0.2) == [((0, ((1, 1), (2, 1))), (1, ((5, -2), (6, 7))))]
+    search.agreed(0.5, "cheaper", 1e-5, ((0, ((1, 0), (2, 1))), (1, ((5, 0), (6, 0)))), slopes)
+    assert search.swaps(lo, hi, 0.01) == [((0, ((1, 0), (2, 0))), (1, ((5, 1), (6, 0))))]  # capped at 1
+    assert search.swaps_left == 0
+    limited = CandidateSearch(integer_left=0, swaps_left=5)
+    limited.agreed(1.0, "cheap", 1e-5, config, slopes)
+    assert limited.swaps(lo, {**hi, 5: -1}, 0.01) == [((0, ((1, 0), (2, 1))), (1, ((5, -1), (6, 1))))]
 
 
 def test_revert_candidates_put_back_one_switched_bank_at_a_time() -> None:

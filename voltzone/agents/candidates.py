@@ -125,10 +125,13 @@ class CandidateSearch:
 
     def swaps(self, lo: dict[int, int], hi: dict[int, int], below: float) -> list[Config]:
         """The swap candidates of the cheapest agreed configuration not swapped before: a bank of one
-        zone a step up and a bank of another zone a step down (within their limits ``lo``, ``hi``),
+        zone a step up and a bank of another zone a step down (a capacitor or reactor step moved from
+        one bank to the other, or one of each taken out; within the limits ``lo``, ``hi``),
         those whose :func:`swap_bound` is below ``-below``, lowest first (ties by bus), at most
         :attr:`swaps_left`.  None without every zone's slopes.  A zone's own descent tries the moves
-        within the zone; a pair across a boundary, each move dear alone, only the zones together."""
+        within the zone; a pair across a boundary, each move dear alone, only the zones together.  A
+        pair that would add a capacitor step at one bank and a reactor step at the other (reactive
+        power sent in a circle, and a reactor coupled beside a capacitor) is no swap."""
         i = self._cheapest()
         if i is None or self.swaps_left <= 0 or self.evaluated[i] is None or self.slopes[i] is None:
             return []
@@ -137,9 +140,12 @@ class CandidateSearch:
             return []
         self.swapped.add(config)
         at = {b: (z, n) for z, steps in config for b, n in steps}
+        def moved(u: int, d: int) -> bool:  # u a step up, d a step down, no capacitor and reactor both added
+            (zu, nu), (zd, nd) = at[u], at[d]
+            return zu != zd and nu < hi[u] and nd > lo[d] and not (nu >= 0 and nd <= 0)
+
         pairs = sorted((swap_bound(slopes, u, d), u, d) for u in at for d in at
-                       if at[u][0] != at[d][0] and u in slopes and d in slopes
-                       and at[u][1] < hi[u] and at[d][1] > lo[d])
+                       if u in slopes and d in slopes and moved(u, d))
         chosen = [(u, d) for bound, u, d in pairs if bound < -below][: self.swaps_left]
         self.swaps_left -= len(chosen)
         return [tuple((z, tuple((b, n + (b == u) - (b == d)) for b, n in steps)) for z, steps in config)
