@@ -75,6 +75,11 @@ class AgentSettings:
     that they switched back at its previous steps, for each such bank in turn, and again from a
     cheaper one (a descent over reverts): a move one zone took against its second-order model of the
     neighbours is so checked against their agreed values (0: none)"""
+    zone_swaps: bool = False
+    """a zone's descent also tries swaps within the zone (one bank a step up, another a step down)
+    where no single move improves, as the centralized descent does, but none that adds a capacitor
+    step at one bank and a reactor step at the other: a reactor beside a capacitor, each dear to
+    take out alone, can go so (off: they cost each integer round more solves than they gain)"""
     swap_candidates: int = 3
     """most swap candidates a step agrees after the others: the cheapest agreed steps with a bank of
     one zone a step up and a bank of another a step down, the pairs whose first-order change (the

@@ -208,14 +208,16 @@ class ZoneModel:
 
     def integer(self, inp: StepInput, limit: float, start: np.ndarray | None, descend: bool,
                 gap_test: bool) -> Decision | None:
-        """The steps decided: with ``descend`` the pruned descent over one-step moves from ``start``
-        (the relaxed steps rounded where None), else (or where it finds no feasible start) the zonal
-        MINLP within ``limit``.  None where nothing safe was found."""
+        """The steps decided: with ``descend`` the pruned descent over one-step moves (and, with
+        ``zone_swaps``, swaps within the zone) from ``start`` (the relaxed steps rounded where None),
+        else (or where it finds no feasible start) the zonal MINLP within ``limit``.  None where
+        nothing safe was found."""
         m, opts = self.model, self.settings.solver
         decision = None
         if descend and opts.solver == "bonmin":
             first = self.controller.rounded_steps() if start is None else start
-            found = local_search(m, opts, limit, first, gap_test=gap_test)
+            found = local_search(m, opts, limit, first, gap_test=gap_test, swaps=self.settings.agent.zone_swaps,
+                                 circles=False)
             if found is not None:  # the model is at the descent's end
                 decision = self.controller.decision_from_model(inp, found[1])
         if decision is None:

@@ -68,14 +68,15 @@ class Budget:
 def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: float,
                  steps: np.ndarray, gap_test: bool = True, *, bound: float | None = None,
                  swaps: bool = False, budget: Budget | None = None, relative: bool = False,
-                 solved: SolveResult | None = None) -> tuple[np.ndarray, SolveResult] | None:
+                 solved: SolveResult | None = None, circles: bool = True) -> tuple[np.ndarray, SolveResult] | None:
     """Steepest descent over the bank steps from ``steps``: each round looks at every bank one step up
     and one down (the continuous part re-solved with the steps held, Ipopt warm-started) and takes
     the best move that lowers the objective, until none does, or until the current point is
     within ``options.absolute_gap`` of the relaxation's objective (as the controller's shortcut).
     ``bound``: that objective, where the caller has it; else, with ``gap_test``, it is solved here
     (without, the descent ends by local minimality only).  ``swaps``: where no single move improves,
-    pairs of opposite moves are tried too.  ``budget``: no move is started once it is spent, and a
+    pairs of opposite moves are tried too (without ``circles``, none that adds a capacitor step at one
+    bank and a reactor step at the other).  ``budget``: no move is started once it is spent, and a
     move's solve stops at the iterations left (it then records that the descent was cut).
     ``relative``: the gap test takes ``options.relative_gap`` too.  ``solved``: the solve at
     ``steps`` already done, the model (and its session's multipliers) left there.  The result is the
@@ -107,8 +108,8 @@ def local_search(m: pyo.ConcreteModel, options: SolverOptions, time_limit_s: flo
     while not within(value, bound) and not late():
         found = _best_move(m, options, time_limit_s, _single_moves(here, best, lo, hi), best, value, at_best, budget)
         if found is None and swaps and not late():
-            found = _best_move(m, options, time_limit_s, _swap_moves(here, best, lo, hi), best, value, at_best,
-                               budget)
+            found = _best_move(m, options, time_limit_s, _swap_moves(here, best, lo, hi, circles), best, value,
+                               at_best, budget)
         if found is None:
             break
         value, best, at_best, here = found
@@ -125,11 +126,14 @@ def _single_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarr
                   if lo[k] <= best[k] + d <= hi[k])
 
 
-def _swap_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[Move]:
-    """One bank up a step and another down, ordered by the sum of their bounds; the 4 n most promising."""
+def _swap_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                circles: bool = True) -> list[Move]:
+    """One bank up a step and another down, ordered by the sum of their bounds; the 4 n most promising
+    (without ``circles``: none that adds a capacitor step at one and a reactor step at the other)."""
     up = [(_move_bound(r, k, 1), k) for k in range(len(best)) if best[k] + 1 <= hi[k]]
     down = [(_move_bound(r, k, -1), k) for k in range(len(best)) if best[k] - 1 >= lo[k]]
-    moves = sorted((a + b, ((k, 1), (j, -1))) for a, k in up for b, j in down if k != j)
+    moves = sorted((a + b, ((k, 1), (j, -1))) for a, k in up for b, j in down
+                   if k != j and (circles or not (best[k] >= 0 and best[j] <= 0)))
     return moves[: 4 * len(best)]
 
 
