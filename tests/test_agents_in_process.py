@@ -19,6 +19,25 @@ def decentralized(prep, zoning, failsafe=None, **agent):
     return in_process(prep.case.network, prep.devices, zoning, prep.settings(AgentSettings(**agent)), failsafe)
 
 
+def beside_centralized(prep, zones: int, **agent):
+    """(centralized, exchange) records of every step, exchange in ``zones`` zones with these agent
+    settings deciding from the state centralized's decisions lead to."""
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
+
+    with decentralized(prep, zoning_of(prep, zones), **agent) as ctrl:
+        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
+                                [ctrl], prep.injections, progress=False)
+    return cen, exc
+
+
+def assert_within_1pct(cen, exc) -> None:
+    """Every exchange step converged, holds the band and is within 1 % of centralized's."""
+    for c, e in zip(cen, exc, strict=True):
+        assert e.plant_ok and e.stop_reason == "converged" and e.max_violation_kv <= 0.1
+        assert e.grid_objective <= 1.01 * c.grid_objective, (e.step, e.grid_objective, c.grid_objective)
+
+
 @pytest.fixture(scope="module")
 def setup():
     prep = prepare(RunConfig(profile="light", steps=2, progress=False))
@@ -143,14 +162,8 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band(steps: i
     1 % of centralized on every step, the cold first step included (without the walls of the
     free-P generator's least output, the cold step ended at 1.08 %).  See docs/decentralized.md.
     """
-    from voltzone.orchestrator.compare import make_controller, zoning_of
-    from voltzone.orchestrator.simulate import side_by_side
-
     prep = prepare(RunConfig(profile="heavy", steps=steps, progress=False))
-    net = prep.case.network
-    with decentralized(prep, zoning_of(prep, 3)) as ctrl:
-        cen, exc = side_by_side(net, prep.devices, prep.weights, make_controller("centralized", prep), [ctrl],
-                                prep.injections, progress=False)
+    cen, exc = beside_centralized(prep, 3)
     gaps = []
     for rc, re in zip(cen, exc, strict=True):
         assert re.plant_ok and re.extra["mismatch"] <= 1e-4 + 1e-9, (re.step, re.extra["mismatch"])
@@ -483,17 +496,10 @@ def test_a_swap_across_a_boundary_moves_the_cold_steps_reactor_where_centralized
     keep their banks, paid for that with SVC use (up to +21 %, +8.4 % over the day).  No zone can
     move a bank step into another zone; the swap candidates (one zone's bank up, another's down,
     ranked by the zones' slopes in their held steps) can.  Without them the step keeps bus 10."""
-    from voltzone.orchestrator.compare import make_controller, zoning_of
-    from voltzone.orchestrator.simulate import side_by_side
-
     prep = prepare(RunConfig(profile="light", steps=1, progress=False))
     records = {}
     for swaps in (0, AgentSettings().swap_candidates):
-        with decentralized(prep, zoning_of(prep, 3), swap_candidates=swaps) as ctrl:
-            (cen,), (exc,) = side_by_side(prep.case.network, prep.devices, prep.weights,
-                                          make_controller("centralized", prep), [ctrl], prep.injections,
-                                          progress=False)
-        records[swaps] = exc
+        (cen,), (records[swaps],) = beside_centralized(prep, 3, swap_candidates=swaps)
     reactors = {n: sorted(b for b, k in r.bank_steps.items() if k < 0) for n, r in records.items()}
     assert sorted(b for b, k in cen.bank_steps.items() if k < 0) == [14]
     assert reactors == {0: [10], AgentSettings().swap_candidates: [14]}, reactors
@@ -556,16 +562,9 @@ def test_a_candidate_whose_optimum_lies_on_a_reactive_limit_reaches_it() -> None
     holds the generator of bus 2 at its reactive limit (-40 MVAr).  With a soft wall there every
     Newton step of the held candidate went past the limit and was rejected; its rounds settled at
     -32 MVAr, 1.99 % above centralized.  The held steps' stiff walls stop each step at the limit."""
-    from voltzone.orchestrator.compare import make_controller, zoning_of
-    from voltzone.orchestrator.simulate import side_by_side
-
     prep = prepare(RunConfig(case="case14", profile="day", steps=3, progress=False))
-    with decentralized(prep, zoning_of(prep, 2)) as ctrl:
-        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
-                                [ctrl], prep.injections, progress=False)
-    for c, e in zip(cen, exc, strict=True):
-        assert e.plant_ok and e.stop_reason == "converged" and e.max_violation_kv <= 0.1
-        assert e.grid_objective <= 1.01 * c.grid_objective, (e.step, e.grid_objective, c.grid_objective)
+    cen, exc = beside_centralized(prep, 2)
+    assert_within_1pct(cen, exc)
     assert cen[2].svc_mvar[2] == pytest.approx(-40.0, abs=0.1) and exc[2].svc_mvar[2] == pytest.approx(-40.0, abs=1.0)
 
 
@@ -574,17 +573,10 @@ def test_a_small_objective_is_agreed_to_a_fraction_of_itself() -> None:
     absolute settle test alone (the model expecting less than 1e-4 from going on) stopped hour 3's
     candidate after 2 rounds, 1.24 % above centralized.  The test relative to the summed value
     takes its rounds on to within 1 % on every step."""
-    from voltzone.orchestrator.compare import make_controller, zoning_of
-    from voltzone.orchestrator.simulate import side_by_side
-
     prep = prepare(RunConfig(case="case30", profile="day", steps=4, progress=False))
-    with decentralized(prep, zoning_of(prep, 8)) as ctrl:
-        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
-                                [ctrl], prep.injections, progress=False)
-    for c, e in zip(cen, exc, strict=True):
-        assert e.plant_ok and e.stop_reason == "converged" and e.max_violation_kv <= 0.1
-        assert e.grid_objective <= 1.01 * c.grid_objective, (e.step, e.grid_objective, c.grid_objective)
-        assert e.step == 0 or e.extra["rounds"] <= 6, (e.step, e.extra["rounds"])
+    cen, exc = beside_centralized(prep, 8)
+    assert_within_1pct(cen, exc)
+    assert all(e.extra["rounds"] <= 6 for e in exc[1:]), [e.extra["rounds"] for e in exc]
 
 
 class _Lossy:

@@ -14,6 +14,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from voltzone.control.descent import is_circle
 from voltzone.control.options import SolverOptions
 
 
@@ -131,7 +132,7 @@ class CandidateSearch:
         :attr:`swaps_left`.  None without every zone's slopes.  A zone's own descent tries the moves
         within the zone; a pair across a boundary, each move dear alone, only the zones together.  A
         pair that would add a capacitor step at one bank and a reactor step at the other (reactive
-        power sent in a circle, and a reactor coupled beside a capacitor) is no swap."""
+        power sent in a circle: :func:`voltzone.control.descent.is_circle`) is no swap."""
         i = self._cheapest()
         if i is None or self.swaps_left <= 0 or self.evaluated[i] is None or self.slopes[i] is None:
             return []
@@ -142,7 +143,7 @@ class CandidateSearch:
         at = {b: (z, n) for z, steps in config for b, n in steps}
         def moved(u: int, d: int) -> bool:  # u a step up, d a step down, no capacitor and reactor both added
             (zu, nu), (zd, nd) = at[u], at[d]
-            return zu != zd and nu < hi[u] and nd > lo[d] and not (nu >= 0 and nd <= 0)
+            return zu != zd and nu < hi[u] and nd > lo[d] and not is_circle(nu, nd)
 
         pairs = sorted((swap_bound(slopes, u, d), u, d) for u in at for d in at
                        if u in slopes and d in slopes and moved(u, d))

@@ -293,8 +293,7 @@ class ZoneRounds:
         s = self.settings
         # a candidate's value decides between candidates: its test is relative as well where the
         # objective is small (the relaxed rounds' value only bounds the passes)
-        cap = s.newton_decrease_rel * abs(total) if s.newton_decrease_rel else float("inf")
-        tol = s.relaxed_decrease_tol if relaxed else min(s.newton_decrease_tol, cap)
+        tol = s.relaxed_decrease_tol if relaxed else s.candidate_decrease_tol(total)
         # no settling at a kink in the relaxed rounds: they have their own budget, and a point where
         # two cut-back steps still rise need not be an optimum of the relaxed problem (on case14 it
         # lay above the integer optimum), yet it seeds every pass and bounds them
@@ -547,9 +546,8 @@ class ZoneRounds:
         if not configs:
             lo = {b.bus: b.min_steps for b in self.devices.banks}
             hi = {b.bus: b.max_steps for b in self.devices.banks}
-            cheapest = search.cheapest()
-            cap = self.settings.newton_decrease_rel * abs(cheapest) if self.settings.newton_decrease_rel else np.inf
-            configs, search.queued = search.swaps(lo, hi, min(self.settings.newton_decrease_tol, cap)), Candidate.SWAP
+            below = self.settings.candidate_decrease_tol(search.cheapest())
+            configs, search.queued = search.swaps(lo, hi, below), Candidate.SWAP
         if not configs:
             return False
         if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):

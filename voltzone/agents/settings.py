@@ -140,6 +140,12 @@ class AgentSettings:
     def __post_init__(self) -> None:
         self.check()
 
+    def candidate_decrease_tol(self, value: float) -> float:
+        """The settle tolerance of a pass's or candidate's Newton rounds at summed value ``value``:
+        ``newton_decrease_tol``, or ``newton_decrease_rel`` of the value where that is smaller."""
+        cap = self.newton_decrease_rel * abs(value) if self.newton_decrease_rel else float("inf")
+        return min(self.newton_decrease_tol, cap)
+
     def check(self, source: str = "settings") -> None:
         """Refuse what cannot run, naming the field (InputError); ``max_rounds`` as ``--max-rounds``."""
         for name, known in (("method", COORDINATIONS), ("relax", POLISHES), ("polish", POLISHES),

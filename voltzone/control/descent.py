@@ -121,6 +121,13 @@ Move = tuple[float, tuple[tuple[int, int], ...]]
 """(lower bound on the objective's change, ((bank, steps), ...))"""
 
 
+def is_circle(up_steps: int, down_steps: int) -> bool:
+    """A swap from these steps (one bank a step up from ``up_steps``, another a step down from
+    ``down_steps``) adds a capacitor step at one bank and a reactor step at the other: reactive
+    power sent in a circle, and a reactor coupled beside a capacitor."""
+    return up_steps >= 0 and down_steps <= 0
+
+
 def _single_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[Move]:
     return sorted((_move_bound(r, k, d), ((k, d),)) for k in range(len(best)) for d in (-1, 1)
                   if lo[k] <= best[k] + d <= hi[k])
@@ -133,7 +140,7 @@ def _swap_moves(r: SolveResult, best: np.ndarray, lo: np.ndarray, hi: np.ndarray
     up = [(_move_bound(r, k, 1), k) for k in range(len(best)) if best[k] + 1 <= hi[k]]
     down = [(_move_bound(r, k, -1), k) for k in range(len(best)) if best[k] - 1 >= lo[k]]
     moves = sorted((a + b, ((k, 1), (j, -1))) for a, k in up for b, j in down
-                   if k != j and (circles or not (best[k] >= 0 and best[j] <= 0)))
+                   if k != j and (circles or not is_circle(best[k], best[j])))
     return moves[: 4 * len(best)]
 
 
@@ -306,4 +313,4 @@ class DescentController(OptimalController):
                                    extra={"relaxation_s": relaxation_s})
 
 
-__all__ = ["Budget", "DescentController", "change_bound", "local_search", "relaxation_gap_pct"]
+__all__ = ["Budget", "DescentController", "change_bound", "is_circle", "local_search", "relaxation_gap_pct"]
