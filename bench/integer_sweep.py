@@ -34,7 +34,8 @@ VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             "allreactive": {"coordination": Coordination(reactive_walls="all")},
             "minradius": {"coordination": Coordination(newton_min_radius=1e-3)},
             **{f"relax{n}": {"relax_newton_rounds": n} for n in (20, 30, 45, 300)},
-            **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True}}
+            **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True},
+            **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
 3 swaps, the walls of the free-P generators' limits, the default relaxed-round budget)"""
 DEFAULT_VARIANTS = "all3,one4,one7"

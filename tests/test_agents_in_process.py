@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from voltzone.agents.coordination import Coordination
@@ -578,6 +580,25 @@ def test_a_small_objective_is_agreed_to_a_fraction_of_itself() -> None:
     assert_within_1pct(cen, exc)
     assert all(e.extra["rounds"] <= 6 for e in exc[1:]), [e.extra["rounds"] for e in exc]
 
+
+def test_steps_are_compared_at_values_the_plant_reproduces() -> None:
+    """Monte Carlo scenario 64 of the study (seed 1; an SVC at every bus), steps 0-2 beside
+    centralized.  Every SVC regulates its bus to its zone's own voltage there, so copies agreed only
+    to 1e-4 pu leave the SVCs on either side of a tie line driving MVAr between them: the plant's
+    SVC outputs then lay 4.9-8.0 MVAr from the decided ones, and the summed values that ranked the
+    candidates 1.2-2.6 % below what the plant made of the chosen one (step 1: 5.1 % above
+    centralized).  Agreed to the default spread, the plant reproduces the decision."""
+    from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
+
+    prep, rules = prepare_model(StudyConfig(steps=3, progress=False), "exchange")
+    rows = scenario(rules, 12, 1, 64)[:3]
+    prep = replace(prep, injections=[prep.case.injections_of(r) for r in rows])
+    cen, exc = beside_centralized(prep, 3)
+    for e in exc[1:]:
+        assert e.stop_reason == "converged" and e.max_svc_dev_mvar <= 2.0, (e.step, e.max_svc_dev_mvar)
+        assert abs(e.grid_objective - e.objective) <= 2e-3 * e.grid_objective, (e.step, e.objective,
+                                                                                 e.grid_objective)
+    assert exc[1].grid_objective <= 1.02 * cen[1].grid_objective
 
 class _Lossy:
     """An in-process transport that is not known to lose nothing (so its agent repeats what it sends);

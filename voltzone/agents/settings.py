@@ -24,8 +24,14 @@ DEFAULT_MAX_ROUNDS = 600
 @dataclass(frozen=True)
 class AgentSettings:
     method: str = "exchange"
-    tol_vm_pu: float = 1e-4
-    tol_va_rad: float = 1e-4
+    tol_vm_pu: float = 2e-5
+    """spread of the copies of a shared voltage magnitude (pu) at which a candidate is agreed.  An SVC
+    holds its bus at its zone's own value, so two of them on either side of a tie line hold set
+    points from two zones' copies, and copies a little apart drive reactive power between them in
+    the plant; summed values agreed that loosely are optimistic and rank the candidates wrongly
+    (docs/decentralized.md; bench/integer_sweep.py's ``tol*`` variants)"""
+    tol_va_rad: float = 2e-5
+    """the same for a voltage angle (rad)"""
     max_rounds: int = DEFAULT_MAX_ROUNDS
     relax_rounds: int = 300
     """most rounds of the relaxed phase (bank steps continuous) before the integer round; relaxed Newton
