@@ -586,7 +586,7 @@ def test_steps_are_compared_at_values_the_plant_reproduces() -> None:
     centralized.  Every SVC regulates its bus to its zone's own voltage there, so copies agreed only
     to 1e-4 pu leave the SVCs on either side of a tie line driving MVAr between them: the plant's
     SVC outputs then lay 4.9-8.0 MVAr from the decided ones, and the summed values that ranked the
-    candidates 1.2-2.6 % below what the plant made of the chosen one (step 1: 5.1 % above
+    candidates 1.2-2.5 % below what the plant made of the chosen one (step 1: 5.1 % above
     centralized).  Agreed to the default spread, the plant reproduces the decision."""
     from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
 
