@@ -1,6 +1,7 @@
 """Exchange's search over bank steps, variant against variant: who re-decides in the integer passes
-(every zone at once, or one zone a pass in turn), the revert candidates, and the Newton model
-without the walls of the free-P generators' limits.
+(every zone at once, or one zone a pass in turn), the revert and swap candidates, the Newton model
+without the walls of the free-P generators' limits, and the spread at which the copies count as
+agreed (``tol*``).
 
 Run: .venv/bin/python bench/integer_sweep.py [--problems south_norway16:heavy:3:12,mc0,mc1,...]
 [--variants all3,revert8]
@@ -37,7 +38,8 @@ VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True},
             **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
-3 swaps, the walls of the free-P generators' limits, the default relaxed-round budget)"""
+3 swaps, the walls of the free-P generators' limits, the default relaxed-round budget, copies agreed
+to 2e-5)"""
 DEFAULT_VARIANTS = "all3,one4,one7"
 
 
