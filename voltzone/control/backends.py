@@ -273,6 +273,19 @@ class NlSession:
                                            [casadi.diag(casadi.hessian(self.f, self.x)[0])])
         return 0.5 * np.asarray(self._f_diag(x, self.parameter_values())).ravel()[positions]
 
+    def held_slopes(self, out: dict, x: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """At Ipopt's solution ``out`` (point ``x``) with variables held at ``positions`` (-1: not in the
+        NL): the optimal value's slope in each held value (the negated multiplier of its bound) and the
+        objective's own curvature there, nan where not in the NL.  What moving a held bank costs, to
+        first order (:func:`voltzone.control.descent.change_bound`)."""
+        positions = np.asarray(positions, dtype=int)
+        grad, curv = np.full(len(positions), np.nan), np.full(len(positions), np.nan)
+        on = positions >= 0
+        if on.any():
+            grad[on] = -np.asarray(out["lam_x"]).ravel()[positions[on]]
+            curv[on] = self.objective_curvature(x, positions[on])
+        return grad, curv
+
     def violation(self, x: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, integral: bool = True) -> float:
         """Largest constraint, bound or (``integral``) integrality violation of ``x``."""
         if not np.all(np.isfinite(x)):
@@ -491,9 +504,7 @@ def _casadi_solve(
         objective = float(out["f"]) if exact else float(pyo.value(model.objective))
     held_grad = held_curv = None
     if objective is not None and plugin == "ipopt" and fixed:
-        pos = np.fromiter(fixed.keys(), dtype=int)
-        held_grad = -np.asarray(out["lam_x"]).ravel()[pos]
-        held_curv = sess.objective_curvature(xs, pos)
+        held_grad, held_curv = sess.held_slopes(out, xs, np.fromiter(fixed.keys(), dtype=int))
     nodes = bound = None
     text = log[0] if log else ""
     if plugin == "bonmin":

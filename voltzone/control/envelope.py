@@ -216,14 +216,8 @@ def envelope(
     for var, val in zip(sess.variables, x, strict=True):
         var.set_value(float(val), skip_validation=True)
     s_star = np.array([float(v.value) for v in copies])
-    # the optimal value's slope in each held value (its bound's multiplier) and the objective's own
-    # curvature there: what moving a held bank costs, to first order (nan: not in the model)
-    hpos = np.array([sess.position.get(id(var), -1) for var, _ in held], dtype=int)
-    grad, curv = np.full(len(held), np.nan), np.full(len(held), np.nan)
-    if np.any(hpos >= 0):
-        on = hpos >= 0
-        grad[on] = -np.asarray(out["lam_x"]).ravel()[hpos[on]]
-        curv[on] = sess.objective_curvature(x, hpos[on])
+    # what moving a held bank costs, to first order (nan: not in the model)
+    grad, curv = sess.held_slopes(out, x, np.array([sess.position.get(id(var), -1) for var, _ in held], dtype=int))
     result = SolveResult(Status.OPTIMAL, float(out["f"]), None, seconds,
                          build + time.perf_counter() - t0 - seconds, None, "ipopt", ret, grad, curv)
     return Envelope(result, s_star, rho * (np.eye(n) - ds), w_val, w_sens, compliance)
