@@ -212,3 +212,16 @@ def test_a_large_grid_says_that_it_builds_its_model_before_step_one(tmp_path, mo
     assert err[1].startswith("relax-round: model built in ") and "step 1/1" in err[2]
     assert main([*argv, "--quiet", "--out", str(tmp_path / "quiet")]) == 0
     assert "building the model" not in capsys.readouterr().err
+
+
+def test_a_ctrl_c_inside_a_finaliser_is_remembered_and_not_reported():
+    """Python cannot raise out of a finaliser or weak-reference callback (the import system's module
+    locks use one): the interrupt is kept for the next check, with no "Exception ignored" report."""
+    code = ("import signal, sys\nfrom voltzone import interrupts\ninterrupts.install()\n"
+            "class Finalised:\n    def __del__(self):\n        signal.raise_signal(signal.SIGINT)\n"
+            "Finalised()\nprint(interrupts.requested())\n"
+            "try:\n    interrupts.check()\nexcept KeyboardInterrupt:\n    print('raised')\n"
+            "class Broken:\n    def __del__(self):\n        raise ValueError('a real defect')\nBroken()\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.stdout.split() == ["True", "raised"], done.stderr
+    assert "KeyboardInterrupt" not in done.stderr and "a real defect" in done.stderr  # others still reported

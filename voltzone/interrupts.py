@@ -7,11 +7,17 @@ puts a SIGINT handler in place that remembers the request before raising ``Keybo
 every solver call ends with :func:`after_solver`, which puts that handler back and raises
 ``KeyboardInterrupt`` when the solver swallowed one.  The command line turns it into exit code 130
 with nothing written as if complete.
+
+A Ctrl-C that lands while the interpreter runs a finaliser or a weak-reference callback (the import
+system uses those for its module locks) cannot propagate: Python reports it as "Exception ignored"
+and goes on.  The handler keeps such an interrupt quiet, because the request is remembered and the
+next :func:`check` raises it.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 
 _requested = threading.Event()
@@ -25,10 +31,22 @@ def _on_sigint(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def _quiet_unraisable(unraisable: object) -> None:
+    if isinstance(getattr(unraisable, "exc_value", None), KeyboardInterrupt) and _requested.is_set():
+        return  # remembered: the next check() raises it
+    _report_unraisable(unraisable)
+
+
+_report_unraisable = sys.unraisablehook
+
+
 def install() -> None:
     """Handle SIGINT (unless this process was started with it ignored, as background jobs are)."""
+    global _report_unraisable
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, _on_sigint)
+        if sys.unraisablehook is not _quiet_unraisable:
+            _report_unraisable, sys.unraisablehook = sys.unraisablehook, _quiet_unraisable
         _installed.set()
 
 

@@ -13,6 +13,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     interrupts.install()
     try:
         from voltzone.orchestrator.cli import main as cli_main
+
+        interrupts.check()  # a Ctrl-C the import system could only report, not raise
     except BaseException:
         if not interrupts.requested():
             raise

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from voltzone import interrupts
 from voltzone.control.controllers import Controller, Decision, StepInput
 from voltzone.control.devices import DeviceSet
 from voltzone.control.formulation import study_objective
@@ -238,6 +239,7 @@ def simulate(
     bar = Progress(len(injections), controller.name, progress)
     records = []
     for k, (p, q) in enumerate(injections):
+        interrupts.check()  # a Ctrl-C that a finaliser could only report stops the run here
         inp = state.step_input(k, net, devices, p, q)
         decision = controller.decide(inp)
         rec = record_step(net, devices, weights, inp, decision, state.voltage)
@@ -266,6 +268,7 @@ def side_by_side(
     bar = Progress(len(injections), f"{reference.name} side by side", progress)
     out: list[list[StepRecord]] = [[] for _ in range(1 + len(others))]
     for k, (p, q) in enumerate(injections):
+        interrupts.check()
         inp = state.step_input(k, net, devices, p, q)
         ref = reference.decide(inp)
         rec = record_step(net, devices, weights, inp, ref, state.voltage)
