@@ -61,10 +61,11 @@ def test_a_worker_killed_mid_study_has_its_case_run_again_and_none_counted_twice
         while not (cases.is_dir() and any(cases.glob("case-*.json"))) and time.monotonic() < deadline:
             assert study.poll() is None, study.stderr.read()
             time.sleep(0.1)
-        first = json.loads(next(cases.glob("case-*.json")).read_text())["ran_on"]["pid"]
-        killed = next(p for p in procs[1:3] if p.pid != first)  # the other worker is mid-case now
+        first = json.loads(next(cases.glob("case-*.json")).read_text())
+        killed = next(p for p in procs[1:3] if p.pid != first["ran_on"]["pid"])
+        time.sleep(0.3 * first["seconds"])  # the other worker is into a case now (the cases take alike)
+        killed_at = time.time()
         os.kill(killed.pid, signal.SIGKILL)
-        before = {f.name for f in cases.glob("case-*.json")}
         assert study.wait(timeout=600) == 0, study.stderr.read()
         assert "ran 4 cases (0 failed)" in study.stdout.read()
     finally:
@@ -79,8 +80,10 @@ def test_a_worker_killed_mid_study_has_its_case_run_again_and_none_counted_twice
                 p.wait()
     files = sorted(cases.glob("case-*.json"))
     assert [f.name for f in files] == [f"case-{i:04d}.json" for i in range(4)]
-    ran_on = {f.name: json.loads(f.read_text())["ran_on"]["pid"] for f in files}
-    assert {name for name, pid in ran_on.items() if pid == killed.pid} <= before  # its case under way ran again
+    ran_on = [json.loads(f.read_text())["ran_on"] for f in files]
+    # what the killed worker is credited with, it finished before it died; its case under way ran again
+    assert all(r["finished_unix_s"] < killed_at for r in ran_on if r["pid"] == killed.pid)
+    assert any(r["finished_unix_s"] > killed_at for r in ran_on if r["pid"] != killed.pid)
     assert all("records" in json.loads(f.read_text()) for f in files)
 
 

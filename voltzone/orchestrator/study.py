@@ -157,7 +157,7 @@ def solve_case(cfg: StudyConfig, model: str, index: int, case_file: tuple[str, s
             result["error"] = f"{type(exc).__name__}: {exc}"
             result["trace"] = traceback.format_exc(limit=6)
     result["seconds"] = time.perf_counter() - t0
-    result["ran_on"] = {"host": socket.gethostname(), "pid": os.getpid()}
+    result["ran_on"] = {"host": socket.gethostname(), "pid": os.getpid(), "finished_unix_s": time.time()}
     return result
 
 
