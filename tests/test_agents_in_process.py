@@ -600,6 +600,40 @@ def test_steps_are_compared_at_values_the_plant_reproduces() -> None:
                                                                                  e.grid_objective)
     assert exc[1].grid_objective <= 1.02 * cen[1].grid_objective
 
+
+def test_a_stressed_step_agrees_in_few_rounds() -> None:
+    """Monte Carlo scenario 47 of the study (seed 1; an SVC at every bus), step 10 from the state that
+    centralized's step 9 leaves: every capacitor bank near its top step, band limits binding on both
+    sides of the boundaries.  The zones' curvature in their copies lies far above the Newton
+    penalty there, and each multiplier update closed only a few percent of the spread: 323 rounds,
+    and the candidates ranked on copies still apart chose one 1.6 % above centralized.  With the
+    penalty raised where the updates stall, the step agrees in a few dozen rounds."""
+    import numpy as np
+
+    from voltzone.orchestrator.compare import controller_for, make_controller, zoning_of
+    from voltzone.orchestrator.simulate import PlantState, record_step
+    from voltzone.orchestrator.study import StudyConfig, prepare_model, scenario
+
+    prep, rules = prepare_model(StudyConfig(steps=12, progress=False), "exchange")
+    net, dev = prep.case.network, prep.devices
+    p, q = prep.case.injections_of(scenario(rules, 12, 1, 47)[10])
+    below_top = {4: 4, 5: 6, 8: 3, 10: 4, 11: 0, 12: 0, 13: 0, 14: 0, 15: 0, 16: 0}  # the others at 7
+    svc_mvar = {1: 59.96, 2: 34.76, 3: 27.4, 4: 6.5, 5: 11.42, 6: 31.16, 7: 10.3, 8: 2.45, 9: 27.14, 10: 10.79,
+                11: 8.83, 12: 5.78, 13: 5.12, 14: 3.45, 15: 1.92, 16: 0.0}
+    kv = {1: 399.978, 2: 414.999, 3: 417.61, 4: 420.022, 5: 417.53, 6: 399.995, 7: 419.052, 8: 420.012,
+          9: 404.253, 10: 417.984, 11: 417.493, 12: 413.679, 13: 413.272, 14: 412.443, 15: 410.103, 16: 410.0}
+    base_kv = {b.id: b.base_kv for b in net.buses}
+    state = PlantState(np.array([below_top.get(b.bus, 7) for b in dev.banks]),
+                       np.array([svc_mvar[s.bus] for s in dev.svcs]),
+                       np.array([kv[s.bus] / base_kv[s.bus] for s in dev.svcs]))
+    inp = state.step_input(10, net, dev, p, q)
+    cen = record_step(net, dev, prep.weights, inp, make_controller("centralized", prep).decide(inp), None)
+    with controller_for("exchange", prep, zoning_of(prep, 3), "inprocess", RunConfig(profile=None), 600) as ctrl:
+        exc = record_step(net, dev, prep.weights, inp, ctrl.decide(inp), None)
+    assert exc.stop_reason == "converged" and exc.extra["rounds"] <= 60, (exc.stop_reason, exc.extra["rounds"])
+    assert exc.grid_objective <= 1.01 * cen.grid_objective, (exc.grid_objective, cen.grid_objective)
+
+
 class _Lossy:
     """An in-process transport that is not known to lose nothing (so its agent repeats what it sends);
     ``drop`` decides which received messages its subscriptions lose, once each."""

@@ -42,6 +42,8 @@ def test_settings_round_trip_through_json_and_digest_every_field():
 @pytest.mark.parametrize(("doc", "field"), [
     ({"agent": {"max_rounds": 0}}, "agent.max_rounds"),
     ({"agent": {"coordination": {"rho0": -1.0}}}, "agent.coordination.rho0"),
+    ({"agent": {"coordination": {"multiplier_stall": 1.5}}}, "agent.coordination.multiplier_stall"),
+    ({"agent": {"coordination": {"newton_rho": 1e9}}}, "agent.coordination.newton_rho"),
     ({"agent": {"method": "gossip"}}, "agent.method"),
     ({"agent": {"integer_sweep": "two"}}, "agent.integer_sweep"),
     ({"agent": {"revert_candidates": -1}}, "agent.revert_candidates"),

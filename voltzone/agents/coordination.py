@@ -49,6 +49,13 @@ class Coordination:
     newton_rho: float = 1e6
     """penalty pulling a zone's copies to the common targets in the Newton rounds: the copies end
     within |gradient| / newton_rho of the targets"""
+    newton_rho_max: float = 1e8
+    """largest penalty of the Newton rounds.  Between the multiplier updates of a candidate the copies'
+    spread shrinks by about H / (H + rho) at a zone curvature H in them; where an update leaves more
+    than ``multiplier_stall`` of the spread at the previous one (a stressed step: zones at their band
+    walls and reactive limits, H far above newton_rho), the penalty grows tenfold for the rest of the step"""
+    multiplier_stall: float = 0.5
+    """the share of the copies' spread that a multiplier update may leave before the penalty grows"""
     newton_max_step: float = 0.01
     """largest change of a target in the first Newton round of a candidate (pu or rad): the trust
     radius, doubled after each accepted step that went the whole radius, cut fourfold after a rejected one"""
@@ -74,13 +81,19 @@ class Coordination:
         """Refuse constants that cannot work, naming the field (InputError)."""
         from voltzone.errors import InputError
 
-        for name in ("rho0", "rho_max", "curvature_rho", "curvature_floor", "newton_rho", "newton_max_step",
-                     "newton_max_radius", "newton_min_radius"):
+        for name in ("rho0", "rho_max", "curvature_rho", "curvature_floor", "newton_rho", "newton_rho_max",
+                     "newton_max_step", "newton_max_radius", "newton_min_radius"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf"):
                 raise InputError(source, f"coordination.{name}", v, "must be a positive number")
         if self.rho0 > self.rho_max:
             raise InputError(source, "coordination.rho0", self.rho0, f"exceeds rho_max={self.rho_max:g}")
+        if self.newton_rho > self.newton_rho_max:
+            raise InputError(source, "coordination.newton_rho", self.newton_rho,
+                             f"exceeds newton_rho_max={self.newton_rho_max:g}")
+        if isinstance(self.multiplier_stall, bool) or not isinstance(self.multiplier_stall, int | float) \
+                or not 0 < self.multiplier_stall <= 1:
+            raise InputError(source, "coordination.multiplier_stall", self.multiplier_stall, "must lie in (0, 1]")
         if self.newton_max_step > self.newton_max_radius:
             raise InputError(source, "coordination.newton_max_step", self.newton_max_step, "exceeds newton_max_radius")
         if isinstance(self.stall_rounds, bool) or not isinstance(self.stall_rounds, int) or self.stall_rounds < 1:

@@ -81,7 +81,8 @@ class ZoneRounds:
             inp=inp, t0=t0, deadline=deadline, time_limit=time_limit,
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in zm.shared_of.items()},
             phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(
-                agent.integer_passes, reverts_left=agent.revert_candidates, swaps_left=agent.swap_candidates))
+                agent.integer_passes, reverts_left=agent.revert_candidates, swaps_left=agent.swap_candidates),
+            newton_rho=agent.coordination.newton_rho)
         cold = zm.begin(inp, vm, va)
         if exchange:
             st.cons = zm.consensus(vm, va)
@@ -212,12 +213,13 @@ class ZoneRounds:
             targets = {b: (float(np.mean([v for v, _ in x])), float(np.mean([a for _, a in x])))
                        for b, x in by_bus.items()}
         # the multipliers stay fixed through the Newton rounds, so each zone's value is a function of z
+        self.st.updated_spread = float("inf")
         self.st.newton = NewtonRounds.start(self.coord, targets, (dict(self.st.cons.lam_vm), dict(self.st.cons.lam_va)))
 
     def _newton_solve(self, limit: float) -> None:
         """Solve the zone pulled to the common targets and take the envelope's gradient and Hessian."""
         n = self.st.newton
-        env, decision = self.zm.envelope(self.st.inp, n.targets, n.lam, self.st.frozen, limit)
+        env, decision = self.zm.envelope(self.st.inp, n.targets, n.lam, self.st.frozen, limit, self.st.newton_rho)
         self.st.my_envelope = env
         if decision is not None:
             self.st.decision = decision
@@ -283,7 +285,7 @@ class ZoneRounds:
                 s_last = np.array([last[b][0] for b in buses] + [last[b][1] for b in buses])
                 tg = self.st.newton.targets
                 zt = np.array([tg[b][0] for b in buses] + [tg[b][1] for b in buses])
-                data[z] = (self.coord.newton_rho * np.diag(hold), self.coord.newton_rho * hold * (zt - s_last))
+                data[z] = (self.st.newton_rho * np.diag(hold), self.st.newton_rho * hold * (zt - s_last))
                 continue
             data[z] = (env.hessian, env.gradient)
             total += env.value
@@ -451,12 +453,7 @@ class ZoneRounds:
             # the targets are optimal, the copies still apart: a multiplier update (method of
             # multipliers) moves each zone's linear term to the gradient it reported, then Newton
             # goes on with the new value functions
-            z = self.st.newton.base[0]
-            lam_vm, lam_va = self.st.newton.lam
-            for b, (v, a) in self.st.mine.items():
-                lam_vm[b] += self.coord.newton_rho * (v - z[b][0])
-                lam_va[b] += self.coord.newton_rho * (a - z[b][1])
-            self.st.newton.restart()
+            self._update_multipliers(max(pv / s.tol_vm_pu, pa / s.tol_va_rad))
         elif settled or relaxed_over:
             if self.st.frozen is None:  # the relaxed phase ends; the passes start from its accepted targets
                 self.st.search.fixed = self._fixed_candidates(got)
@@ -474,6 +471,21 @@ class ZoneRounds:
             if self._next_candidate(got, states, mismatch):
                 return True
         return False
+
+    def _update_multipliers(self, spread_now: float) -> None:
+        """Method of multipliers at the settled targets; the Newton penalty grows tenfold (to
+        ``newton_rho_max``) where the spread shrank by less than ``multiplier_stall`` since the last
+        update.  Every zone sees the same spread, so all raise it in the same round."""
+        z = self.st.newton.base[0]
+        lam_vm, lam_va = self.st.newton.lam
+        rho = self.st.newton_rho
+        for b, (v, a) in self.st.mine.items():
+            lam_vm[b] += rho * (v - z[b][0])
+            lam_va[b] += rho * (a - z[b][1])
+        if spread_now > self.coord.multiplier_stall * self.st.updated_spread:
+            self.st.newton_rho = min(10.0 * rho, self.coord.newton_rho_max)
+        self.st.updated_spread = spread_now
+        self.st.newton.restart()
 
     def _configuration(self, got: dict[int, Message]) -> tuple | None:
         """Every zone's bank steps of this round (None if a zone's message is missing)."""
@@ -498,7 +510,7 @@ class ZoneRounds:
             theirs = {z: self._their_envelope(msg) for z, msg in got.items() if z != self.zone.id}
             self.st.q_integer = combined_curvature(
                 self.shared, self.shared_of,
-                {z: None if e is None else unsmoothed(e.hessian, self.coord.newton_rho) for z, e in theirs.items()},
+                {z: None if e is None else unsmoothed(e.hessian, self.st.newton_rho) for z, e in theirs.items()},
                 self.st.cons.rho)
             # the integer round expands the neighbours around the agreed point: the targets there,
             # and the multipliers that agree them (the neighbours' marginal values)

@@ -67,6 +67,10 @@ class StepState:
     """until then the zone waits for the other zones' messages of a round (s)"""
     spread_now: tuple[float, float] = (float("inf"), float("inf"))
     """the spread (V pu, theta rad) of the round just ended"""
+    newton_rho: float = 0.0
+    """the penalty of this step's Newton rounds (grows where the multiplier updates stall)"""
+    updated_spread: float = float("inf")
+    """the copies' spread (in tolerances) at the candidate's last multiplier update"""
 
 
 __all__ = ["StepState", "Values"]

@@ -137,12 +137,12 @@ class ZoneModel:
                                c.curvature_rho)
 
     def envelope(self, inp: StepInput, targets: Values, lam: tuple[dict, dict], frozen: np.ndarray | None,
-                 limit: float) -> tuple[ZoneEnvelope | None, Decision | None]:
+                 limit: float, rho: float | None = None) -> tuple[ZoneEnvelope | None, Decision | None]:
         """The zone pulled to the common ``targets`` (the multipliers ``lam`` as the linear term, the
         steps ``frozen`` where given): its envelope in the targets, and the decision there; (None, None)
         where the solve failed."""
         m, c = self.model, self.settings.agent.coordination
-        rho = c.newton_rho
+        rho = c.newton_rho if rho is None else rho
         z_vm = {b: targets[b][0] for b in self.shared}
         z_va = {b: targets[b][1] for b in self.shared}
         lam_vm, lam_va = lam
@@ -168,10 +168,10 @@ class ZoneModel:
                                                                     env.result.step_curvature, strict=True)
                       if np.isfinite(g) and np.isfinite(c)}
         out = ZoneEnvelope(env.hessian, rho * (z - env.copies) - lam_v, env.result.objective,
-                           self._walls(env, own, limited, frozen is not None) if own else None, slopes)
+                           self._walls(env, own, limited, rho if frozen is not None else None) if own else None, slopes)
         return out, self.controller.decision_from_model(inp, env.result)
 
-    def _walls(self, env: Envelope, own: list[int], limited: list, held: bool = False) -> Walls:
+    def _walls(self, env: Envelope, own: list[int], limited: list, held: float | None = None) -> Walls:
         """The band limits of the buses inside their band (slack 0: not in the envelope's active set)
         that a step within the largest trust radius could reach.  A wall's weight is what holding
         the voltage past it costs the zone: the band's weight w_v in series with a spring of the
@@ -183,7 +183,8 @@ class ZoneModel:
         the limit (a generator at its reactive limit), a softer wall lets each step past it, the step
         is rejected, and the rounds settle short of the limit; a step that stops at the limit leaves
         the next round's envelope, at the limit's active set, to measure what lies beyond.  The
-        relaxed rounds keep the soft wall, whose point seeds the integer round."""
+        relaxed rounds keep the soft wall, whose point seeds the integer round.  ``held``: the
+        consensus penalty of those rounds (None: the relaxed rounds)."""
         m, k = self.model, len(own)
         v, eps = env.watched[:k], env.watched[k:2 * k]
         sens, comp = env.watched_sensitivity[:k], env.watched_compliance[:k]
@@ -194,7 +195,6 @@ class ZoneModel:
         rows = [sens[inside], -sens[inside]]
         weights = [band, band]
         x, sx, cx = env.watched[2 * k:], env.watched_sensitivity[2 * k:], env.watched_compliance[2 * k:]
-        stiff = self.settings.agent.coordination.newton_rho
         for j, var in enumerate(limited):
             if not cx[j] > 0.0:
                 continue
@@ -202,7 +202,7 @@ class ZoneModel:
                 if bound is not None and sign * (bound - x[j]) > ACTIVE_TOL:  # off that bound
                     margins.append(np.array([sign * (x[j] - bound)]))
                     rows.append(sign * sx[j:j + 1])
-                    weights.append(np.array([stiff if held else 1.0 / (2.0 * cx[j])]))
+                    weights.append(np.array([held if held is not None else 1.0 / (2.0 * cx[j])]))
         margins, rows, weights = np.concatenate(margins), np.vstack(rows), np.concatenate(weights)
         return Walls.near(margins, rows, weights, self.settings.agent.coordination.newton_max_radius)
 
