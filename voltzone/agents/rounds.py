@@ -484,6 +484,10 @@ class ZoneRounds:
             lam_va[b] += rho * (a - z[b][1])
         if spread_now > self.coord.multiplier_stall * self.st.updated_spread:
             self.st.newton_rho = min(10.0 * rho, self.coord.newton_rho_max)
+        if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
+            logger.debug(f"[zone agents] step {self.step} round {self.round}: multiplier update at spread "
+                         f"{spread_now:.3g} tolerances (last {self.st.updated_spread:.3g}), "
+                         f"rho_N {self.st.newton_rho:.0e}")
         self.st.updated_spread = spread_now
         self.st.newton.restart()
 
