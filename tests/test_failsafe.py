@@ -61,6 +61,8 @@ def _check_row(row: dict, log: Path, steps: int) -> None:
     assert [e["step"] for e in entries] == list(range(steps))
     n_banks = len(case_device_set(load_case("south_norway16")).banks)
     assert all(len(e["bank_steps"]) == n_banks and len(e["record"]["bank_steps"]) == n_banks for e in entries)
+    assert row["objective"] == pytest.approx(sum(e["record"]["grid_objective"] for e in entries), rel=1e-12)
+    assert row["reference_objective"] > 0.0
 
 
 @pytest.fixture(scope="module")

@@ -154,11 +154,17 @@ def _running(pid: int) -> bool:
         return True
 
 
-def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, int]], deadline_s: float,
+def objective_sum(records: list[dict]) -> float | None:
+    """The plant's objective summed over the run; None where a step's plant flow failed."""
+    values = [r.get("grid_objective") for r in records]
+    return None if any(v is None for v in values) else float(sum(values))
+
+
+def row(spec: str, net: Network, records: list[dict], reference: list[dict], deadline_s: float,
         reference_name: str, n_zones: int) -> dict:
-    """One line of the fault table; ``every_zone_decided``: each step has each zone's decision, from its
-    agent or from the rule controller's takeover."""
-    viol = violating(net, records)
+    """One line of the fault table against the ``reference`` run's records; ``every_zone_decided``: each
+    step has each zone's decision, from its agent or from the rule controller's takeover."""
+    viol, ref_viol = violating(net, records), violating(net, reference)
     walls = [r["extra"].get("wall_seconds", r["seconds"]) for r in records]
     return {
         "fault": spec,
@@ -166,9 +172,11 @@ def row(spec: str, net: Network, records: list[dict], reference: set[tuple[int, 
         "steps_degraded": sum(bool(r["extra"].get("degraded")) for r in records),
         "fallbacks_used": sum(len(r["extra"].get("fallback_zones", [])) for r in records),
         "violations_0.1kv": len(viol),
-        "reference_violations_0.1kv": len(reference),
+        "reference_violations_0.1kv": len(ref_viol),
         "reference": reference_name,
-        "new_violations_0.1kv": len(viol - reference),
+        "new_violations_0.1kv": len(viol - ref_viol),
+        "objective": objective_sum(records),
+        "reference_objective": objective_sum(reference),
         "max_step_s": max(walls, default=0.0),
         "deadline_s": deadline_s,
         "rejected": max((r["extra"].get("rejected", 0) for r in records), default=0),
@@ -204,7 +212,7 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
         say("fault-free run ...")
         base_cfg = replace(cfg, log=log_of("none"), progress=False)
         baseline = supervised_run(base_cfg, [])
-        rows = [row("none", net, baseline, violating(net, baseline), cfg.deadline_s, "itself", len(zone_ids))]
+        rows = [row("none", net, baseline, baseline, cfg.deadline_s, "itself", len(zone_ids))]
         rows[0]["log"] = "none/decisions.jsonl"
         for k, (spec, faults) in enumerate(parsed, start=1):
             say(f"[{k}/{len(parsed)}] {spec} ...")
@@ -227,18 +235,19 @@ def run_fault(cfg: SuperviseConfig, prep: Prepared, spec: str, faults: list[Faul
     records = _kill_orchestrator_run(cfg, spec, orch[0].step) if orch else supervised_run(cfg, faults)
     outages = {f.line: f.step for f in faults if f.kind == "line-out"}
     ref_name = "centralized with the same outage" if outages else "fault-free run"
-    reference = violating(net, centralized_with_outages(prep, outages) if outages else baseline)
+    reference = centralized_with_outages(prep, outages) if outages else baseline
     return row(spec, net, records, reference, cfg.deadline_s, ref_name, n_zones)
 
 
 COLUMNS = (("fault", "fault"), ("steps", "steps_completed"), ("degraded", "steps_degraded"),
            ("fallbacks", "fallbacks_used"), ("viol>0.1kV", "violations_0.1kv"),
            ("reference", "reference_violations_0.1kv"), ("new", "new_violations_0.1kv"),
+           ("objective", "objective"), ("ref objective", "reference_objective"),
            ("max step s", "max_step_s"), ("rejected", "rejected"))
 
 
 def table_rows(result: dict) -> tuple[list[str], list[list[object]]]:
-    return [c for c, _ in COLUMNS], [[r[k] for _, k in COLUMNS] for r in result["rows"]]
+    return [c for c, _ in COLUMNS], [["-" if r[k] is None else r[k] for _, k in COLUMNS] for r in result["rows"]]
 
 
-__all__ = ["campaign", "contingencies", "run_fault", "violating", "table_rows"]
+__all__ = ["campaign", "contingencies", "run_fault", "violating", "objective_sum", "table_rows"]
