@@ -1,7 +1,8 @@
 """Exchange's search over bank steps, variant against variant: who re-decides in the integer passes
 (every zone at once, or one zone a pass in turn), the revert and swap candidates, the Newton model
-without the walls of the free-P generators' limits, and the spread at which the copies count as
-agreed (``tol*``).
+without the walls of the free-P generators' limits, the spread at which the copies count as
+agreed (``tol*``), and the Newton penalty held at its start where multiplier updates stall
+(``rhofixed``).
 
 Run: .venv/bin/python bench/integer_sweep.py [--problems south_norway16:heavy:3:12,mc0,mc1,...]
 [--variants all3,revert8]
@@ -36,7 +37,8 @@ VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             "minradius": {"coordination": Coordination(newton_min_radius=1e-3)},
             **{f"relax{n}": {"relax_newton_rounds": n} for n in (20, 30, 45, 300)},
             **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True},
-            **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")}}
+            **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")},
+            "rhofixed": {"coordination": Coordination(newton_rho_max=Coordination().newton_rho)}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
 3 swaps, the walls of the free-P generators' limits, the default relaxed-round budget, copies agreed
 to 2e-5)"""
