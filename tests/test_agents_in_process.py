@@ -510,10 +510,10 @@ def test_a_swap_across_a_boundary_moves_the_cold_steps_reactor_where_centralized
 
 
 def test_relaxed_newton_rounds_not_agreed_within_their_budget_go_on_to_the_integer_round(caplog) -> None:
-    """case118 in 4 zones, hour 0 of the day, cold: the relaxed Newton rounds do not agree within their
-    budget (30 rounds); the integer round then starts from their last accepted targets, and exchange
-    ends within 1 % of the centralized objective of that state (0.5150, BONMIN, stored here).  Before
-    the budget the relaxed rounds ran to round 64 and the step ended 1.36 % above."""
+    """case118 in 4 zones, hour 0 of the day, cold, with a budget of 20 relaxed rounds (the relaxed
+    Newton rounds agree by round 30 here): the integer round starts from their last accepted targets
+    at round 21, and exchange ends within 1 % of the centralized objective of that state (0.5150,
+    BONMIN, stored here)."""
     import logging
     import re
     from dataclasses import replace
@@ -522,9 +522,9 @@ def test_relaxed_newton_rounds_not_agreed_within_their_budget_go_on_to_the_integ
 
     prep = prepare(RunConfig(case="case118", profile="day", progress=False))
     prep = replace(prep, injections=prep.injections[:1])
-    budget = AgentSettings().relax_newton_rounds
+    budget = 20
     with caplog.at_level(logging.DEBUG, logger="voltzone.agents.rounds"):
-        with decentralized(prep, zoning_of(prep, 4)) as ctrl:
+        with decentralized(prep, zoning_of(prep, 4), relax_newton_rounds=budget) as ctrl:
             (record,) = simulate(prep.case.network, prep.devices, prep.weights, ctrl, prep.injections,
                                  progress=False)
     integer = [int(m.group(1)) for m in (re.search(r"round (\d+) integer:", r.getMessage()) for r in caplog.records)
@@ -632,6 +632,23 @@ def test_a_stressed_step_agrees_in_few_rounds() -> None:
         exc = record_step(net, dev, prep.weights, inp, ctrl.decide(inp), None)
     assert exc.stop_reason == "converged" and exc.extra["rounds"] <= 60, (exc.stop_reason, exc.extra["rounds"])
     assert exc.grid_objective <= 1.01 * cen.grid_objective, (exc.grid_objective, cen.grid_objective)
+
+
+def test_a_cold_step_after_a_line_outage_has_relaxed_rounds_to_agree() -> None:
+    """The heavy day's first step with line 12 out (the zoning of the intact grid, as the agents keep
+    it): the relaxed rounds need about 60 rounds to move the boundary targets to the tripped grid's
+    optimum.  Cut off after 30 (the budget before), the integer round started near the measured
+    state and the step ended 5.5 % above centralized."""
+    from voltzone.orchestrator.compare import make_controller, zoning_of
+    from voltzone.orchestrator.simulate import side_by_side
+
+    prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
+    zoning = zoning_of(prep, 3)
+    prep = replace(prep, case=replace(prep.case, network=prep.case.network.without_branch(12)))
+    with decentralized(prep, zoning) as ctrl:
+        cen, exc = side_by_side(prep.case.network, prep.devices, prep.weights, make_controller("centralized", prep),
+                                [ctrl], prep.injections, progress=False)
+    assert_within_1pct(cen, exc)
 
 
 class _Lossy:

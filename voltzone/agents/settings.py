@@ -36,9 +36,11 @@ class AgentSettings:
     relax_rounds: int = 300
     """most rounds of the relaxed phase (bank steps continuous) before the integer round; relaxed Newton
     rounds stop at ``relax_newton_rounds`` already"""
-    relax_newton_rounds: int = 30
+    relax_newton_rounds: int = 100
     """most relaxed rounds when they are Newton rounds (``relax="newton"``; at most ``relax_rounds``):
-    the integer round then starts from their last accepted targets"""
+    the integer round then starts from their last accepted targets.  A step after a line outage
+    needs some 60 to move the boundary targets to the tripped grid's optimum; cut off earlier, the
+    integer round starts near the measured state and cannot reach the steps centralized takes"""
     relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1
