@@ -27,7 +27,7 @@ browser:
 # both cores: a file's tests on one worker (they share its fixtures), the docs commands spread
 test: $(STAMP) browser
 	$(BIN)/ruff check voltzone tests bench
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=12
 
 lint: $(STAMP)
 	$(BIN)/ruff check voltzone tests bench
