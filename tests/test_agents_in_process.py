@@ -634,6 +634,7 @@ def test_a_stressed_step_agrees_in_few_rounds() -> None:
     assert exc.grid_objective <= 1.01 * cen.grid_objective, (exc.grid_objective, cen.grid_objective)
 
 
+@pytest.mark.slow  # about 25 s in the parallel suite; the budget itself: the case118 test above
 def test_a_cold_step_after_a_line_outage_has_relaxed_rounds_to_agree() -> None:
     """The heavy day's first step with line 12 out (the zoning of the intact grid, as the agents keep
     it): the relaxed rounds need about 60 rounds to move the boundary targets to the tripped grid's
