@@ -38,9 +38,10 @@ class AgentSettings:
     rounds stop at ``relax_newton_rounds`` already"""
     relax_newton_rounds: int = 100
     """most relaxed rounds when they are Newton rounds (``relax="newton"``; at most ``relax_rounds``):
-    the integer round then starts from their last accepted targets.  A step after a line outage
-    needs some 60 to move the boundary targets to the tripped grid's optimum; cut off earlier, the
-    integer round starts near the measured state and cannot reach the steps centralized takes"""
+    the integer round then starts from their last accepted targets.  The budget leaves room for a
+    step after a line outage, whose boundary targets must travel far from the measured state; cut
+    off before they arrive, the integer round starts near the previous steps and cannot reach the
+    ones centralized takes (bench/integer_sweep.py's ``relax*`` variants)"""
     relax_tol: float = 1e-4
     """boundary spread (pu and rad) at which the relaxed phase hands over to the integer round"""
     integer_rounds: int = 1

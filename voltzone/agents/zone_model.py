@@ -137,12 +137,11 @@ class ZoneModel:
                                c.curvature_rho)
 
     def envelope(self, inp: StepInput, targets: Values, lam: tuple[dict, dict], frozen: np.ndarray | None,
-                 limit: float, rho: float | None = None) -> tuple[ZoneEnvelope | None, Decision | None]:
-        """The zone pulled to the common ``targets`` (the multipliers ``lam`` as the linear term, the
-        steps ``frozen`` where given): its envelope in the targets, and the decision there; (None, None)
-        where the solve failed."""
+                 limit: float, rho: float) -> tuple[ZoneEnvelope | None, Decision | None]:
+        """The zone pulled to the common ``targets`` with penalty ``rho`` (the multipliers ``lam`` as
+        the linear term, the steps ``frozen`` where given): its envelope in the targets, and the
+        decision there; (None, None) where the solve failed."""
         m, c = self.model, self.settings.agent.coordination
-        rho = c.newton_rho if rho is None else rho
         z_vm = {b: targets[b][0] for b in self.shared}
         z_va = {b: targets[b][1] for b in self.shared}
         lam_vm, lam_va = lam
