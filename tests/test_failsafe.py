@@ -18,6 +18,7 @@ from voltzone.orchestrator.decision_log import HEADER, DecisionLog
 from voltzone.orchestrator.fault_campaign import campaign, run_fault
 from voltzone.orchestrator.supervisor import (
     SuperviseConfig,
+    centralized_with_outages,
     parse_fault,
     parse_faults,
     prepare_supervised,
@@ -90,8 +91,22 @@ def test_each_fault_on_two_steps_is_survived_and_seen(two_step_baseline, fast, t
     if "corrupt" in kinds:
         assert row["rejected"] > 0  # corrupted messages were rejected, not acted on
     if "line-out" in kinds:
-        assert row["reference"] == "centralized with the same outage"
+        _check_outage_yardstick(prep, faults, row, DecisionLog(tmp_path / "d.jsonl").entries)
     assert row["new_violations_0.1kv"] == 0, row  # the light day has no known shortfall
+
+
+def _check_outage_yardstick(prep, faults, row: dict, entries: list[dict]) -> None:
+    """A line-out's yardstick: the run's own steps before the trip, then centralized control from the
+    state the run was in; each step from the trip on within 1 % of centralized from the same state."""
+    assert row["reference"] == "centralized facing the same outage"
+    outages = {f.line: f.step for f in faults if f.kind == "line-out"}
+    first = min(outages.values())
+    reference = centralized_with_outages(prep, outages, entries)
+    assert reference[:first] == [e["record"] for e in entries[:first]]
+    same = centralized_with_outages(prep, outages, entries, same_state=True)
+    assert same[first]["bank_steps"] == reference[first]["bank_steps"]  # both start where the run was
+    assert row["reference_objective"] == pytest.approx(sum(r["grid_objective"] for r in reference), rel=1e-9)
+    assert row["same_state_gap_pct"] is not None and row["same_state_gap_pct"] <= 1.0, row
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +142,7 @@ def test_faults_are_seen_where_they_should_be(fault_table):
     assert rows["hang:2@2"]["fallbacks_used"] >= 1
     assert rows["partition:0@2-3"]["steps_degraded"] >= 2
     assert rows["corrupt:0.2"]["rejected"] > 0  # corrupted messages were rejected, not acted on
-    assert rows["line-out:2@3"]["reference"] == "centralized with the same outage"
+    assert rows["line-out:2@3"]["reference"] == "centralized facing the same outage"
 
 
 def test_decision_log_cuts_a_torn_line_and_refuses_gaps(tmp_path):

@@ -2,9 +2,10 @@
 
 Each SPEC gets its own run (fresh agents, its own decision log) and one row: steps completed,
 steps degraded, fallbacks used, plant violations above 0.1 kV against the fault-free run (for a
-line-out against the centralized controller facing the same outage), the new ones among them,
-the longest step and the rejected messages.  ``n-1[@STEP]`` stands for one ``line-out`` run per
-in-service branch whose outage leaves the grid connected (:func:`contingencies`).
+line-out against the centralized controller facing the same outage from the same state), the new
+ones among them, the summed objectives, the longest step and the rejected messages.
+``n-1[@STEP]`` stands for one ``line-out`` run per in-service branch whose outage leaves the grid
+connected (:func:`contingencies`).
 """
 
 from __future__ import annotations
@@ -229,25 +230,44 @@ def campaign(cfg: SuperviseConfig, specs: list[str], out: str | Path, progress: 
 def run_fault(cfg: SuperviseConfig, prep: Prepared, spec: str, faults: list[Fault], baseline: list[dict],
               n_zones: int) -> dict:
     """One supervised run with ``faults`` (logged to ``cfg.log``) and its row against ``baseline``, the
-    fault-free run's records (for a line-out: against centralized control facing the same outage)."""
+    fault-free run's records.  A line-out is measured against centralized control facing the same
+    outage from the state the run was in when the line tripped, closed loop from there; its
+    ``same_state_gap_pct`` is the largest gap of a step from the outage on to centralized's decision
+    from the same state (% of centralized's objective)."""
     net = prep.case.network
     orch = [f for f in faults if f.kind == "kill-orchestrator"]
     records = _kill_orchestrator_run(cfg, spec, orch[0].step) if orch else supervised_run(cfg, faults)
     outages = {f.line: f.step for f in faults if f.kind == "line-out"}
-    ref_name = "centralized with the same outage" if outages else "fault-free run"
-    reference = centralized_with_outages(prep, outages) if outages else baseline
-    return row(spec, net, records, reference, cfg.deadline_s, ref_name, n_zones)
+    if not outages:
+        return row(spec, net, records, baseline, cfg.deadline_s, "fault-free run", n_zones)
+    entries = DecisionLog(cfg.log).entries
+    reference = centralized_with_outages(prep, outages, entries)
+    out = row(spec, net, records, reference, cfg.deadline_s, "centralized facing the same outage", n_zones)
+    same = centralized_with_outages(prep, outages, entries, same_state=True)
+    first = min(outages.values())
+    out["same_state_gap_pct"] = same_state_gap_pct(records[first:], same[first:])
+    return out
+
+
+def same_state_gap_pct(records: list[dict], same_state: list[dict]) -> float | None:
+    """The largest gap (% of the yardstick's objective) of a step to the yardstick's decision from the
+    same state; None where a plant flow failed."""
+    pairs = [(r.get("grid_objective"), c.get("grid_objective")) for r, c in zip(records, same_state, strict=True)]
+    if not pairs or any(a is None or b is None for a, b in pairs):
+        return None
+    return float(max(100.0 * (a / b - 1.0) for a, b in pairs))
 
 
 COLUMNS = (("fault", "fault"), ("steps", "steps_completed"), ("degraded", "steps_degraded"),
            ("fallbacks", "fallbacks_used"), ("viol>0.1kV", "violations_0.1kv"),
            ("reference", "reference_violations_0.1kv"), ("new", "new_violations_0.1kv"),
            ("objective", "objective"), ("ref objective", "reference_objective"),
+           ("same-state gap %", "same_state_gap_pct"),
            ("max step s", "max_step_s"), ("rejected", "rejected"))
 
 
 def table_rows(result: dict) -> tuple[list[str], list[list[object]]]:
-    return [c for c, _ in COLUMNS], [["-" if r[k] is None else r[k] for _, k in COLUMNS] for r in result["rows"]]
+    return [c for c, _ in COLUMNS], [["-" if r.get(k) is None else r[k] for _, k in COLUMNS] for r in result["rows"]]
 
 
-__all__ = ["campaign", "contingencies", "run_fault", "violating", "objective_sum", "table_rows"]
+__all__ = ["campaign", "contingencies", "run_fault", "violating", "objective_sum", "same_state_gap_pct", "table_rows"]

@@ -166,14 +166,17 @@ def prepare_supervised(cfg: SuperviseConfig) -> Prepared:
                              weights=cfg.weights, progress=False))
 
 
+def state_of(entry: dict) -> PlantState:
+    """The plant's device state a decision-log entry records (after its step)."""
+    setp = None if entry["svc_setpoint_pu"] is None else np.asarray(entry["svc_setpoint_pu"], dtype=float)
+    return PlantState(np.asarray(entry["bank_steps"], dtype=int), np.asarray(entry["svc_mvar"], dtype=float), setp)
+
+
 def _state(log: DecisionLog, prep: Prepared) -> tuple[PlantState, tuple[int, ...]]:
     """The plant's device state and the outages after the log's last complete step."""
     if not log.entries:
         return PlantState.initial(prep.devices), ()
-    e = log.entries[-1]
-    setp = None if e["svc_setpoint_pu"] is None else np.asarray(e["svc_setpoint_pu"], dtype=float)
-    state = PlantState(np.asarray(e["bank_steps"], dtype=int), np.asarray(e["svc_mvar"], dtype=float), setp)
-    return state, tuple(e["outages"])
+    return state_of(log.entries[-1]), tuple(log.entries[-1]["outages"])
 
 
 def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
@@ -290,13 +293,22 @@ def _after_step(k: int, faults: list[Fault], ctrl: DecentralizedController, agen
         wait_alive(ctrl.transport, ctrl.run, {f"zone{z}" for z in restarted}, cfg.deadline_s)
 
 
-def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[dict]:
-    """The centralized yardstick of a line-out: branch ``id`` trips at step ``outages[id]`` (0-based)."""
+def centralized_with_outages(prep: Prepared, outages: dict[int, int], entries: list[dict] | None = None,
+                             same_state: bool = False) -> list[dict]:
+    """The centralized yardstick of a line-out: branch ``id`` trips at step ``outages[id]`` (0-based).
+
+    With ``entries``, the decision log of the run under test: its steps before the first outage are
+    copied, and centralized control faces the outage from the state that run was in when the line
+    tripped; with ``same_state`` as well, every later step starts from the state the run's own
+    previous step left (the per-step yardstick: one problem per step, as in ``side_by_side``)."""
     net0 = prep.case.network
     devices, weights = prep.devices, prep.weights
-    state = PlantState.initial(devices)
-    records, key, ctrl = [], None, None
-    for k, (p, q) in enumerate(prep.injections):
+    first = min(outages.values(), default=0) if entries is not None else 0
+    records = [e["record"] for e in (entries or [])[:first]]
+    state = state_of(entries[first - 1]) if entries is not None and first > 0 else PlantState.initial(devices)
+    key, ctrl = None, None
+    for k in range(first, len(prep.injections)):
+        p, q = prep.injections[k]
         out = tuple(sorted(b for b, s in outages.items() if s <= k))
         if out != key:
             net = net0
@@ -304,6 +316,8 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
                 net = net.without_branch(b)
             ctrl = OptimalController(net, devices, weights, prep.options, stability_limit=prep.stability_limit)
             key = out
+        if same_state and entries is not None and k > 0:
+            state = state_of(entries[k - 1])
         inp = state.step_input(k, ctrl.net, devices, p, q)
         d: Decision = ctrl.decide(inp)
         rec = record_step(ctrl.net, devices, weights, inp, d, state.voltage)
@@ -313,4 +327,4 @@ def centralized_with_outages(prep: Prepared, outages: dict[int, int]) -> list[di
 
 
 __all__ = ["Fault", "parse_fault", "parse_faults", "SuperviseConfig", "supervised_run", "centralized_with_outages",
-           "FAULT_KINDS", "SPEC_HELP"]
+           "state_of", "FAULT_KINDS", "SPEC_HELP"]
