@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/decentralized.py
 	$(BIN)/python bench/decentralized.py --case case118 --start 12
 	$(BIN)/python bench/integer_sweep.py
+	$(BIN)/python bench/n1_rezone.py
 	$(BIN)/python bench/signing.py
 	$(BIN)/python bench/study_dask.py
 	$(BIN)/python -m pip install --quiet -e '.[test,pegase]'  # case1354pegase comes from pandapower

@@ -452,6 +452,25 @@ def test_with_a_line_out_the_last_resort_decides_on_the_tripped_grid() -> None:
         assert r.grid_objective == pytest.approx(c["grid_objective"], rel=1e-6)
 
 
+def test_re_zoned_after_a_splitting_outage_every_zone_decides_its_new_devices() -> None:
+    """Line 13 (10-11) out cuts bus 11 off the rest of zone 1; with ``rezone_after_outage`` the
+    orchestrator and every agent move it (and its bank and SVC) to zone 2, the zone it borders, and
+    that agent's decision for them is taken in: every zone decided by its agent, none refused."""
+    from voltzone.orchestrator.compare import zoning_of
+
+    prep = prepare(RunConfig(profile="light", steps=1, progress=False))
+    zoning = zoning_of(prep, 3)
+    assert 11 in zoning.zones[1].buses
+    with decentralized(prep, zoning, rezone_after_outage=True) as ctrl:
+        ctrl.set_outages((13,))
+        assert ctrl.zoning.zones[2].buses == (11, 12, 13, 14, 15) and 11 in ctrl.zoning.zones[2].banks
+        records = simulate(ctrl.net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        assert [a.zone for a in ctrl.agents] == list(ctrl.zoning.zones)
+    rec = records[0]
+    assert rec.plant_ok and rec.stop_reason == "converged" and rec.max_violation_kv <= 0.1
+    assert rec.extra["decided_by"] == {"0": "agent", "1": "agent", "2": "agent"} and rec.extra["rejected"] == 0
+
+
 def test_one_zone_a_pass_in_turn_does_not_overcorrect_a_cold_step() -> None:
     """The Monte Carlo study's scenario 0 (seed 1), its first step, in 3 zones: re-deciding one zone a
     pass, in turn, exchange ends within 1.5 % of the centralized objective of that state (1.1583,

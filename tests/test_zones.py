@@ -221,3 +221,43 @@ def test_zone_file_round_trip(tmp_path: Path, capsys) -> None:
                        operating_point(case, case_device_set(case))[0])
     assert again.to_json()["zones"] == raw["zones"]
     assert again.coupling_index == pytest.approx(raw["coupling_index"])
+
+
+def test_a_zone_an_outage_splits_keeps_its_device_rich_piece_and_the_rest_joins_a_neighbour() -> None:
+    """Two 3-bus zones on a ring with a chord: tripping 2-3 leaves zone 0 as {1, 2} and {3}, joined
+    only through zone 1.  {1, 2} holds as many devices as {3} and more buses, so it stays; bus 3 and
+    its bank join zone 1, the only zone it borders.  Ties, boundaries and devices are those of the
+    new zones; an outage that splits nothing leaves the zoning as it was."""
+    from voltzone.zones.model import after_outage, describe
+
+    buses = [Bus(i, f"b{i}", 400.0, BusType.REF if i == 1 else BusType.PQ) for i in range(1, 7)]
+    pairs = [(1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 1), (2, 5)]
+    net = Network("ring", 100.0, tuple(buses), tuple(Branch(k, a, b, 0.001, 0.01) for k, (a, b) in enumerate(pairs, 1)),
+                  loads=tuple(Load(i, 10.0, 5.0) for i in range(2, 7)))
+    devs = DeviceSet("d", 100.0, (Bank(1, 10, -2, 2), Bank(3, 10, -2, 2), Bank(5, 10, -2, 2)), ())
+    zoning = describe(net, devs, [{1, 2, 3}, {4, 5, 6}], sensitivity(net, None, "bpp"), "file", 0)
+    assert after_outage(zoning, net.without_branch(7), devs) is zoning  # the chord 2-5 splits no zone
+    split = after_outage(zoning, net.without_branch(2), devs)
+    assert [z.buses for z in split.zones] == [(1, 2), (3, 4, 5, 6)]
+    assert [z.banks for z in split.zones] == [(1,), (3, 5)]
+    assert split.zones[0].tie_lines == (6, 7) and split.zones[0].boundary_buses == (5, 6)
+
+
+def test_south_norway16_outages_that_split_a_zone_rezone_it_whole() -> None:
+    """Every single line outage of south_norway16 in its 3 zones: afterwards every zone is connected
+    on the tripped grid and holds a device, every bus is in one zone; line 17 (13-14) leaves zone 2
+    as {12, 13} and {14, 15}, equal in devices and buses, so the piece with the lowest bus stays."""
+    from voltzone.orchestrator.fault_campaign import contingencies
+    from voltzone.zones.model import after_outage, zoning_for
+
+    case = load_case("south_norway16")
+    devs = case_device_set(case)
+    zoning = zoning_for(case, devs, 3)
+    specs, _ = contingencies(["n-1"], case.network, 1)
+    for spec in specs:
+        line = int(spec.split(":")[1].split("@")[0])
+        tripped = case.network.without_branch(line)
+        zones = after_outage(zoning, tripped, devs).zones
+        assert sorted(b for z in zones for b in z.buses) == sorted(b.id for b in tripped.buses)
+        assert all(nx.is_connected(tripped.graph.subgraph(z.buses)) and z.banks for z in zones), line
+    assert [z.buses for z in after_outage(zoning, case.network.without_branch(17), devs).zones][2] == (12, 13)

@@ -100,6 +100,11 @@ class AgentSettings:
     """over-relaxation of the consensus update (1: plain ADMM; Boyd et al. 2011 suggest 1.5-1.8)"""
     overlap: int = 0
     """rings of neighbouring buses a zone models with their power balance and devices (0: none)"""
+    rezone_after_outage: bool = False
+    """where a line outage leaves a zone in pieces joined only through other zones, its smaller pieces
+    join the neighbouring zone they are most tied to (:func:`voltzone.zones.model.after_outage`;
+    the orchestrator and every agent derive the same).  Off: the zone keeps its pieces, each held in
+    place by the copies of its boundary voltages (bench/n1_rezone.py measures both)"""
     integer_rho: float | None = None
     """consensus penalty during the integer rounds (None: the current one; ``penalty`` coupling only)"""
     switch_envelope: bool = False

@@ -34,7 +34,7 @@ from voltzone.control.devices import DeviceSet
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.settings import Settings
-from voltzone.zones.model import Zoning
+from voltzone.zones.model import Zoning, after_outage
 
 logger = logging.getLogger(__name__)
 
@@ -73,7 +73,8 @@ class ZoneAgent:
                  cut: Callable[[], bool] | None = None, credentials: Credentials | None = None) -> None:
         self._configure(settings)
         self._settings_text = ""
-        self.zoning = zoning
+        self.base_zoning = self.zoning = zoning
+        """the run's zoning, and the one on the grid as it stands (:func:`after_outage`)"""
         self.zone = zoning.zones[zone_id]
         self.zone_ids = [z.id for z in zoning.zones]
         self.base_net, self.devices = net, devices
@@ -253,6 +254,9 @@ class ZoneAgent:
             for b in out:
                 net = net.without_branch(b)
             self.outages = out
+            self.zoning = (after_outage(self.base_zoning, net, self.devices) if self.settings.rezone_after_outage
+                           else self.base_zoning)
+            self.zone = self.zoning.zones[self.zone.id]
             self._build(net)
         self.rounds = ZoneRounds.begin(self.zm, p, msg.step, self.settings, self.options, self.zone, self.zone_ids,
                                        self.devices, t0)

@@ -34,7 +34,7 @@ from voltzone.control.status import Status, StopReason
 from voltzone.errors import PowerFlowError, VoltzoneError
 from voltzone.grid.network import Network, band_excess
 from voltzone.settings import Settings
-from voltzone.zones.model import Zoning
+from voltzone.zones.model import Zoning, after_outage
 
 _STATUS_ORDER = ["error", "infeasible", "interrupted", "optimal"]
 _STOPS = {str(r) for r in StopReason}
@@ -91,7 +91,9 @@ class DecentralizedController:
         self.name = settings.agent.method
         self.settings, self.digest = settings, settings.digest()
         self._settings_text = json.dumps(settings.to_json(), separators=(",", ":"))
-        self.base_net, self.net, self.devices, self.zoning = net, net, devices, zoning
+        self.base_net, self.net, self.devices = net, net, devices
+        self.base_zoning = self.zoning = zoning
+        """the run's zoning, and the one on the grid as it stands (the agents derive the same)"""
         self.transport, self.run, self.agents = transport, run, agents
         self.failsafe = failsafe or FailSafe()
         self.sub_dec = transport.subscribe(key(run, "zone", "*", "decision"))
@@ -133,6 +135,8 @@ class DecentralizedController:
         for b in sorted(branch_ids):
             net = net.without_branch(b)
         self.net, self.outages = net, tuple(sorted(branch_ids))
+        self.zoning = (after_outage(self.base_zoning, net, self.devices) if self.settings.agent.rezone_after_outage
+                       else self.base_zoning)
         self.rule = RuleController(net, self.devices)
         if self.last_resort is not None and self.last_resort_on is not None:
             self.last_resort = self.last_resort_on(net)

@@ -233,3 +233,44 @@ def load_zones(path: str | Path, net: Network, devices: DeviceSet, coupling: Cou
     seed = int(raw.get("seed", 0)) if isinstance(raw.get("seed", 0), int) else 0
     zoning = describe(net, devices, groups, coupling or sensitivity(net, None, "bpp"), method, seed)
     return replace(zoning, case=net.name, operating_point=point)
+
+
+def after_outage(zoning: Zoning, net: Network, devices: DeviceSet) -> Zoning:
+    """The zoning on ``net``, a grid that has lost branches: where the outage leaves a zone in pieces
+    joined only through other zones, the zone keeps the piece with the most devices (then buses,
+    then the lowest bus id) and every other piece joins the neighbouring zone that holds most of its
+    neighbour buses (then the lowest zone id).  ``zoning`` itself where no zone is split; every process
+    derives the same result from the same outage."""
+    graph = net.graph
+    groups = [set(z.buses) for z in zoning.zones]
+    dev = set(devices.bank_buses) | set(devices.svc_buses)
+    moves: list[tuple[set[int], int]] = []
+    for z, grp in enumerate(groups):
+        pieces = sorted(nx.connected_components(graph.subgraph(grp)),
+                        key=lambda c: (-len(c & dev), -len(c), min(c)))
+        moves += [(piece, z) for piece in pieces[1:]]
+    if not moves:
+        return zoning
+    for piece, z in moves:
+        groups[z] -= piece
+    pending = list(moves)
+    while pending:  # a piece joins a zone as it now stands, so one that borders only moved pieces waits
+        zone_of = {b: i for i, grp in enumerate(groups) for b in grp}
+        left = []
+        for piece, z in pending:
+            links: dict[int, int] = {}
+            for b in piece:
+                for nb in graph.neighbors(b):
+                    if nb in zone_of:
+                        links[zone_of[nb]] = links.get(zone_of[nb], 0) + graph.number_of_edges(b, nb)
+            if links:
+                groups[min(links, key=lambda i: (-links[i], i))] |= piece
+            else:
+                left.append((piece, z))
+        if len(left) == len(pending):  # an islanded piece (the grid split): it stays where it was
+            for piece, z in left:
+                groups[z] |= piece
+            break
+        pending = left
+    out = describe(net, devices, groups, sensitivity(net, None, "bpp"), zoning.method, zoning.seed)
+    return replace(out, case=zoning.case, operating_point=zoning.operating_point)
