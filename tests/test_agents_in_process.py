@@ -471,6 +471,39 @@ def test_re_zoned_after_a_splitting_outage_every_zone_decides_its_new_devices() 
     assert rec.extra["decided_by"] == {"0": "agent", "1": "agent", "2": "agent"} and rec.extra["rejected"] == 0
 
 
+def test_an_agreed_decision_the_grid_cannot_hold_is_replaced_by_one_it_can() -> None:
+    """The heavy day with line 1 (1-16) out: at step 8 the zones once agreed on steps (bank 2 one step
+    down) whose flow has no solution, and the plant collapsed (stored in tests/data).  An agreed step
+    is checked for that too: a candidate of the automatics that holds replaces it.  A decision whose
+    flow solves is left as it is, violations and all (that candidate's)."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from voltzone.control.plant import plant_flow
+    from voltzone.errors import PowerFlowError
+    from voltzone.orchestrator.compare import zoning_of
+    from voltzone.orchestrator.supervisor import state_of
+
+    doc = json.loads((Path(__file__).parent / "data" / "collapse_line1_step8.json").read_text())
+    prep = prepare(RunConfig(profile="heavy", progress=False))
+    with decentralized(prep, zoning_of(prep, 3)) as ctrl:
+        ctrl.set_outages((doc["line_out"],))
+        k = doc["step"]
+        inp = state_of(doc["state"]).step_input(k, ctrl.net, prep.devices, *prep.injections[k])
+        dec = doc["decision"]
+        steps, svc, setp = (np.array(dec[f]) for f in ("bank_steps", "svc_mvar", "svc_setpoint_pu"))
+        with pytest.raises(PowerFlowError):
+            plant_flow(ctrl.net, *prep.injections[k], prep.devices, steps, svc, None, setp)
+        safe, safe_setp, _, how = ctrl._safety_check(inp, steps, svc, setp, {}, collapse_only=True)
+        assert how is not None and not np.array_equal(safe, steps)
+        pf = plant_flow(ctrl.net, *prep.injections[k], prep.devices, safe, svc, None, safe_setp).pf
+        assert np.all(np.isfinite(pf.vm_pu))
+        kept, _, _, none = ctrl._safety_check(inp, safe, svc, safe_setp, {}, collapse_only=True)
+        assert none is None and np.array_equal(kept, safe)  # violations are not enough for an agreed step
+
+
 def test_one_zone_a_pass_in_turn_does_not_overcorrect_a_cold_step() -> None:
     """The Monte Carlo study's scenario 0 (seed 1), its first step, in 3 zones: re-deciding one zone a
     pass, in turn, exchange ends within 1.5 % of the centralized objective of that state (1.1583,

@@ -335,9 +335,10 @@ class DecentralizedController:
         free.discard(self.net.buses[self.net.ref_index].id)
         if not free <= set(p_free):
             p_free = {}  # a silent zone's free-P bus: the plant shares the balance (as its frequency control would)
-        safety = None
-        if degraded or unconverged:
-            steps, setp, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free)
+        # every step is checked: a degraded or unconverged one for any violation, an agreed one for a
+        # flow with no solution (copies agreed at the edge of collapse)
+        steps, setp, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free,
+                                                         collapse_only=not (degraded or unconverged))
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
         # the zones' own objectives summed: the decision's value as the agents see it (None where a zone
         # was taken over or has none); the plant's whole objective is in the step record's grid_objective
@@ -397,8 +398,10 @@ class DecentralizedController:
         return float(np.sum(out**2)), pf.vm_pu
 
     def _safety_check(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
-                      p_free: dict[int, float]) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None]:
-        """A degraded or unconverged step is checked in the grid model before it is applied.
+                      p_free: dict[int, float], collapse_only: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None]:
+        """A step is checked in the grid model before it is applied: a degraded or unconverged one
+        for any violation, an agreed one (``collapse_only``) only for a flow without a solution.
 
         Candidates: the assembled decision; the local automatics' out-of-band corrections on top of
         it; the previous steps with the automatics' corrections (the plant sharing the balance), with
@@ -421,7 +424,7 @@ class DecentralizedController:
             return score, cur
 
         base, _ = self._violation(inp, steps, svc, setp, p_free)
-        if base == 0.0:
+        if base == 0.0 or (collapse_only and np.isfinite(base)):
             return steps, setp, p_free, None
         best = (base, steps, setp, p_free, None)
         held = inp.prev_svc_setpoint_pu if inp.prev_svc_setpoint_pu is not None else setp
