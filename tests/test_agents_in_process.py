@@ -474,8 +474,9 @@ def test_re_zoned_after_a_splitting_outage_every_zone_decides_its_new_devices() 
 def test_an_agreed_decision_the_grid_cannot_hold_is_replaced_by_one_it_can() -> None:
     """The heavy day with line 1 (1-16) out: at step 8 the zones once agreed on steps (bank 2 one step
     down) whose flow has no solution, and the plant collapsed (stored in tests/data).  An agreed step
-    is checked for that too: a candidate of the automatics that holds replaces it.  A decision whose
-    flow solves is left as it is, violations and all (that candidate's)."""
+    is checked for that too: a candidate of the automatics that holds replaces it (with a last resort,
+    the centralized controller decides such a step).  An agreed decision whose flow solves is left as
+    it is, violations and all (that candidate's)."""
     import json
     from pathlib import Path
 
@@ -496,12 +497,13 @@ def test_an_agreed_decision_the_grid_cannot_hold_is_replaced_by_one_it_can() -> 
         steps, svc, setp = (np.array(dec[f]) for f in ("bank_steps", "svc_mvar", "svc_setpoint_pu"))
         with pytest.raises(PowerFlowError):
             plant_flow(ctrl.net, *prep.injections[k], prep.devices, steps, svc, None, setp)
-        safe, safe_setp, _, how = ctrl._safety_check(inp, steps, svc, setp, {}, collapse_only=True)
-        assert how is not None and not np.array_equal(safe, steps)
+        safe, safe_setp, _, how, no_solution = ctrl._checked(inp, steps, svc, setp, {}, agreed=True)
+        assert no_solution and how is not None and not np.array_equal(safe, steps)
         pf = plant_flow(ctrl.net, *prep.injections[k], prep.devices, safe, svc, None, safe_setp).pf
         assert np.all(np.isfinite(pf.vm_pu))
-        kept, _, _, none = ctrl._safety_check(inp, safe, svc, safe_setp, {}, collapse_only=True)
-        assert none is None and np.array_equal(kept, safe)  # violations are not enough for an agreed step
+        assert ctrl._violation(inp, safe, svc, safe_setp, {})[0] > 0.0  # it holds, outside the band
+        kept, _, _, none, no_solution = ctrl._checked(inp, safe, svc, safe_setp, {}, agreed=True)
+        assert (none, no_solution) == (None, False) and np.array_equal(kept, safe)  # agreed: only a collapse counts
 
 
 def test_one_zone_a_pass_in_turn_does_not_overcorrect_a_cold_step() -> None:

@@ -268,15 +268,17 @@ class DecentralizedController:
         decision.extra["zones_health"] = self._health(zones, got, seen)
         if self.signer is not None:
             decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
-        if self.last_resort is not None and decision.extra["unconverged"]:
+        if self.last_resort is not None and (decision.extra["unconverged"] or decision.extra["no_flow_solution"]):
             decision = self._decided_centrally(inp, decision)
         return decision
 
     def _decided_centrally(self, inp: StepInput, agreed: Decision) -> Decision:
-        """The zones stopped before their copies agreed: the centralized controller decides the step; the
-        zones' decision stays where it finds nothing usable, or a line is out and it cannot be rebuilt."""
+        """The zones stopped before their copies agreed, or agreed on steps whose flow has no solution:
+        the centralized controller decides the step; the zones' decision (made safe) stays where it
+        finds nothing usable, or a line is out and it cannot be rebuilt."""
         extra = agreed.extra
-        why = f"{extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
+        why = (f"the zones stopped by {extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
+               if extra["unconverged"] else "the zones agreed on steps whose flow has no solution")
         if self.outages and self.last_resort_on is None:
             extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
             return agreed
@@ -286,7 +288,7 @@ class DecentralizedController:
             extra["last_resort"] = f"not used: {why}, and the centralized controller found nothing ({alt.status})"
             return agreed
         extra = {**(alt.extra or {}), **extra, "stop_reason": str(StopReason.LAST_RESORT), "safety": None,
-                 "last_resort": f"centralized: the zones stopped by {why}",
+                 "last_resort": f"centralized: {why}",
                  "decided_by": {str(z.id): "centralized" for z in self.zoning.zones}}
         return replace(alt, seconds=agreed.seconds + time.perf_counter() - t0, extra=extra,
                        message=f"{agreed.message}; decided by the centralized last resort")
@@ -335,10 +337,8 @@ class DecentralizedController:
         free.discard(self.net.buses[self.net.ref_index].id)
         if not free <= set(p_free):
             p_free = {}  # a silent zone's free-P bus: the plant shares the balance (as its frequency control would)
-        # every step is checked: a degraded or unconverged one for any violation, an agreed one for a
-        # flow with no solution (copies agreed at the edge of collapse)
-        steps, setp, p_free, safety = self._safety_check(inp, steps, svc, setp, p_free,
-                                                         collapse_only=not (degraded or unconverged))
+        steps, setp, p_free, safety, no_solution = self._checked(inp, steps, svc, setp, p_free,
+                                                                 agreed=not (degraded or unconverged))
         worst = min(statuses, key=lambda s: _STATUS_ORDER.index(s) if s in _STATUS_ORDER else 0, default="error")
         # the zones' own objectives summed: the decision's value as the agents see it (None where a zone
         # was taken over or has none); the plant's whole objective is in the step record's grid_objective
@@ -351,7 +351,8 @@ class DecentralizedController:
             + (f", zones {missing} taken over by the rule controller" if missing else ""),
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
-                   "unconverged": unconverged, "safety": safety, "stop_reason": str(stop),
+                   "unconverged": unconverged, "safety": safety, "no_flow_solution": no_solution,
+                   "stop_reason": str(stop),
                    "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
                    "silent_zones": sorted(silent), "rejected": self.rejected,
                    "rejected_by": dict(sorted(self.guard.rejected.items())),
@@ -397,11 +398,22 @@ class DecentralizedController:
         out = band_excess(pf.vm_pu, self.net.vmin_pu, self.net.vmax_pu) * self.net.base_kv
         return float(np.sum(out**2)), pf.vm_pu
 
+    def _checked(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
+                 p_free: dict[int, float], agreed: bool
+                 ) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None, bool]:
+        """Every step is checked in the grid model before it is applied: a degraded or unconverged
+        one for any violation (:meth:`_safety_check`), an ``agreed`` one for a flow without a
+        solution (copies can agree at the edge of collapse), which then goes through the same
+        check.  Returns what :meth:`_safety_check` does and whether the agreed flow had no solution."""
+        if not agreed:
+            return (*self._safety_check(inp, steps, svc, setp, p_free), False)
+        if np.isfinite(self._violation(inp, steps, svc, setp, p_free)[0]):
+            return steps, setp, p_free, None, False
+        return (*self._safety_check(inp, steps, svc, setp, p_free), True)
+
     def _safety_check(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
-                      p_free: dict[int, float], collapse_only: bool = False
-                      ) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None]:
-        """A step is checked in the grid model before it is applied: a degraded or unconverged one
-        for any violation, an agreed one (``collapse_only``) only for a flow without a solution.
+                      p_free: dict[int, float]) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None]:
+        """A step checked for its violations in the grid model before it is applied.
 
         Candidates: the assembled decision; the local automatics' out-of-band corrections on top of
         it; the previous steps with the automatics' corrections (the plant sharing the balance), with
@@ -424,7 +436,7 @@ class DecentralizedController:
             return score, cur
 
         base, _ = self._violation(inp, steps, svc, setp, p_free)
-        if base == 0.0 or (collapse_only and np.isfinite(base)):
+        if base == 0.0:
             return steps, setp, p_free, None
         best = (base, steps, setp, p_free, None)
         held = inp.prev_svc_setpoint_pu if inp.prev_svc_setpoint_pu is not None else setp
