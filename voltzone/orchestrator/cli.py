@@ -542,9 +542,11 @@ def _add_supervise_options(p: argparse.ArgumentParser) -> None:
                    "solver-timeout:ZONE@STEP, line-out:LINE@STEP, kill-orchestrator@STEP (steps 1-based); "
                    "voltzone faults also takes n-1[@STEP]: every single line outage that islands nothing")
     p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
-    p.add_argument("--last-resort", action="store_true",
-                   help="a step the zones stop before they agree is decided by the centralized controller "
-                        "(on the tripped grid while lines are out); the step record says so and why")
+    p.add_argument("--last-resort", action=argparse.BooleanOptionalAction, default=True,
+                   help="a step the zones stop before they agree, or agree on steps whose flow has no solution, "
+                        "is decided by the centralized controller (on the tripped grid while lines are out); the "
+                        "step record says so and why (default: on; --no-last-resort: the automatics' safety "
+                        "check only)")
     _add_agent_settings(p, "a zone silent this long is taken over")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     _add_deployment_options(p)

@@ -93,7 +93,7 @@ def _kill_orchestrator_run(cfg: SuperviseConfig, spec: str, step: int) -> list[d
     argv = [sys.executable, "-m", "voltzone.orchestrator.cli", "supervise", "--case", cfg.case, "--zones", cfg.zones,
             "--method", cfg.method, "--log", cfg.log, "--pids-file", str(pids), "--deadline", str(cfg.deadline_s),
             "--heartbeat", str(cfg.heartbeat_s), "--heartbeat-timeout", str(cfg.heartbeat_timeout_s),
-            "--max-rounds", str(cfg.max_rounds), "--quiet", *(["--last-resort"] if cfg.last_resort else [])]
+            "--max-rounds", str(cfg.max_rounds), "--quiet", "--last-resort" if cfg.last_resort else "--no-last-resort"]
     if cfg.profile:
         argv += ["--profile", cfg.profile]
     if cfg.steps:
@@ -172,6 +172,7 @@ def row(spec: str, net: Network, records: list[dict], reference: list[dict], dea
         "steps_completed": len(records),
         "steps_degraded": sum(bool(r["extra"].get("degraded")) for r in records),
         "fallbacks_used": sum(len(r["extra"].get("fallback_zones", [])) for r in records),
+        "last_resort_steps": sum(r.get("stop_reason") == "last-resort" for r in records),
         "violations_0.1kv": len(viol),
         "reference_violations_0.1kv": len(ref_viol),
         "reference": reference_name,
@@ -259,7 +260,7 @@ def same_state_gap_pct(records: list[dict], same_state: list[dict]) -> float | N
 
 
 COLUMNS = (("fault", "fault"), ("steps", "steps_completed"), ("degraded", "steps_degraded"),
-           ("fallbacks", "fallbacks_used"), ("viol>0.1kV", "violations_0.1kv"),
+           ("fallbacks", "fallbacks_used"), ("last resort", "last_resort_steps"), ("viol>0.1kV", "violations_0.1kv"),
            ("reference", "reference_violations_0.1kv"), ("new", "new_violations_0.1kv"),
            ("objective", "objective"), ("ref objective", "reference_objective"),
            ("same-state gap %", "same_state_gap_pct"),
