@@ -474,8 +474,9 @@ def test_re_zoned_after_a_splitting_outage_every_zone_decides_its_new_devices() 
 def test_an_agreed_decision_the_grid_cannot_hold_is_replaced_by_one_it_can() -> None:
     """The heavy day with line 1 (1-16) out: at step 8 the zones once agreed on steps (bank 2 one step
     down) whose flow has no solution, and the plant collapsed (stored in tests/data).  An agreed step
-    is checked for that too: a candidate of the automatics that holds replaces it (with a last resort,
-    the centralized controller decides such a step).  An agreed decision whose flow solves is left as
+    is checked for that too where the run operates the grid (``voltzone supervise``; a comparison
+    measures the method as it is): a candidate of the automatics that holds replaces it (with a last
+    resort, the centralized controller decides such a step).  An agreed decision whose flow solves is left as
     it is, violations and all (that candidate's)."""
     import json
     from pathlib import Path
@@ -497,6 +498,10 @@ def test_an_agreed_decision_the_grid_cannot_hold_is_replaced_by_one_it_can() -> 
         steps, svc, setp = (np.array(dec[f]) for f in ("bank_steps", "svc_mvar", "svc_setpoint_pu"))
         with pytest.raises(PowerFlowError):
             plant_flow(ctrl.net, *prep.injections[k], prep.devices, steps, svc, None, setp)
+        vm, va = ctrl._measure(inp)
+        ctrl.present = vm * np.exp(1j * va)  # the checks start where the plant is, as in a step
+        assert ctrl._checked(inp, steps, svc, setp, {}, agreed=True)[3:] == (None, False)  # a comparison's
+        ctrl.check_agreed_flows = True  # as voltzone supervise holds it
         safe, safe_setp, _, how, no_solution = ctrl._checked(inp, steps, svc, setp, {}, agreed=True)
         assert no_solution and how is not None and not np.array_equal(safe, steps)
         pf = plant_flow(ctrl.net, *prep.injections[k], prep.devices, safe, svc, None, safe_setp).pf

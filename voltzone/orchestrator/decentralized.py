@@ -96,6 +96,12 @@ class DecentralizedController:
         """the run's zoning, and the one on the grid as it stands (the agents derive the same)"""
         self.transport, self.run, self.agents = transport, run, agents
         self.failsafe = failsafe or FailSafe()
+        self.check_agreed_flows = False
+        """the runs that operate the grid (``voltzone supervise``) also check an agreed step for a flow
+        without a solution (:meth:`_checked`); a comparison measures each method as it is"""
+        self.present: np.ndarray | None = None
+        """the plant's complex bus voltages (pu) measured before the step under way: where the
+        orchestrator's checks of a decision start their flows"""
         self.sub_dec = transport.subscribe(key(run, "zone", "*", "decision"))
         self.sub_bnd = transport.subscribe(key(run, "zone", "*", "boundary"))
         self.sub_hb = transport.subscribe(key(run, "zone", "*", "heartbeat"))
@@ -203,6 +209,7 @@ class DecentralizedController:
         crypto0 = self.crypto_s()
         measured = self._measure(inp)
         vm, va = measured if measured is not None else (np.ones(self.net.n_bus), np.zeros(self.net.n_bus))
+        self.present = None if measured is None else vm * np.exp(1j * va)
         ids = self.net.bus_ids
         self.seq += 1
         msg = Message.of(self.run, inp.step, 0, ORCHESTRATOR, self.seq, StepBody(
@@ -392,7 +399,7 @@ class DecentralizedController:
         (inf where the flow has no solution), and the voltages (pu)."""
         try:
             pf = plant_flow(self.net, inp.p_mw, inp.q_mvar, self.devices, steps, svc, p_free or None,
-                            setp if self.devices.svcs else None).pf
+                            setp if self.devices.svcs else None, self.present).pf
         except PowerFlowError:
             return float("inf"), None
         out = band_excess(pf.vm_pu, self.net.vmin_pu, self.net.vmax_pu) * self.net.base_kv
@@ -401,13 +408,14 @@ class DecentralizedController:
     def _checked(self, inp: StepInput, steps: np.ndarray, svc: np.ndarray, setp: np.ndarray,
                  p_free: dict[int, float], agreed: bool
                  ) -> tuple[np.ndarray, np.ndarray, dict[int, float], str | None, bool]:
-        """Every step is checked in the grid model before it is applied: a degraded or unconverged
-        one for any violation (:meth:`_safety_check`), an ``agreed`` one for a flow without a
-        solution (copies can agree at the edge of collapse), which then goes through the same
-        check.  Returns what :meth:`_safety_check` does and whether the agreed flow had no solution."""
+        """A step is checked in the grid model before it is applied: a degraded or unconverged one for
+        any violation (:meth:`_safety_check`); with :attr:`check_agreed_flows`, an ``agreed`` one for
+        a flow without a solution (copies can agree at the edge of collapse), which then goes through
+        the same check.  Returns what :meth:`_safety_check` does and whether the agreed flow had no
+        solution."""
         if not agreed:
             return (*self._safety_check(inp, steps, svc, setp, p_free), False)
-        if np.isfinite(self._violation(inp, steps, svc, setp, p_free)[0]):
+        if not self.check_agreed_flows or np.isfinite(self._violation(inp, steps, svc, setp, p_free)[0]):
             return steps, setp, p_free, None, False
         return (*self._safety_check(inp, steps, svc, setp, p_free), True)
 

@@ -217,6 +217,7 @@ def supervised_run(cfg: SuperviseConfig, faults: list[Fault]) -> list[dict]:
             ctrl = DecentralizedController(case.network, devices, zoning, transport, run, settings,
                                            failsafe=FailSafe(cfg.deadline_s, cfg.heartbeat_timeout_s),
                                            credentials=cfg.deployment.credentials())
+            ctrl.check_agreed_flows = True  # this run operates the grid: no agreed step may collapse it
             if cfg.last_resort:
                 ctrl.use_last_resort(lambda net: centralized_on(prep, net))
             ctrl.wait_for_agents(cfg.deployment.wait_s, endpoints, None if external else dict(agents.procs))
