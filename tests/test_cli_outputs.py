@@ -217,14 +217,13 @@ def test_a_large_grid_says_that_it_builds_its_model_before_step_one(tmp_path, mo
 def test_a_ctrl_c_inside_a_finaliser_is_remembered_and_not_reported():
     """Python cannot raise out of a finaliser or weak-reference callback (the import system's module
     locks use one): the interrupt is kept for the next check, with no "Exception ignored" report."""
-    # the sleep inside the finaliser runs the handler there (an interrupted sleep checks for signals at
-    # once; elsewhere Python may run it only at a later check, outside the finaliser)
-    code = ("import signal, sys, time\nfrom voltzone import interrupts\ninterrupts.install()\n"
+    code = ("import signal, sys\nfrom voltzone import interrupts\ninterrupts.install()\n"
             "class Finalised:\n    def __del__(self):\n        signal.raise_signal(signal.SIGINT)\n"
-            "        time.sleep(0.5)\n"
             "Finalised()\nprint(interrupts.requested())\n"
             "try:\n    interrupts.check()\nexcept KeyboardInterrupt:\n    print('raised')\n"
             "class Broken:\n    def __del__(self):\n        raise ValueError('a real defect')\nBroken()\n")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    # Ctrl-C as a terminal delivers it: a test worker may run with SIGINT ignored, which children inherit
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert done.stdout.split() == ["True", "raised"], done.stderr
     assert "KeyboardInterrupt" not in done.stderr and "a real defect" in done.stderr  # others still reported
