@@ -35,22 +35,23 @@ MESSAGE_FAULTS = ("drop:0.2", "delay:50", "duplicate:0.3", "reorder:0.3", "corru
 FAST = [s.replace("@3", "@2").replace("0@2-3", "0@1-2") for s in SPECS if s not in MESSAGE_FAULTS]
 FAST.insert(2, ",".join(MESSAGE_FAULTS))
 FAST = [pytest.param(s, marks=pytest.mark.slow) if s == "line-out:2@2" else s for s in FAST]
-"""line 2's outage is the heavy day's known shortfall (the campaign's); on the light day line 5's
+"""line 2's outage is the heavy day's step the zones do not agree on (the campaign's); on the light day line 5's
 outage covers the same path (the grid rebuilt, centralized with the outage as the reference)"""
 DEADLINE_S = 30.0
 SETTINGS = {"profile": "heavy", "zones": "3", "deadline_s": DEADLINE_S, "heartbeat_s": 0.25,
             "heartbeat_timeout_s": 2.0, "progress": False}
 FAST_SETTINGS = {**SETTINGS, "profile": "light"}
 """the default suite's fault runs: the light day, whose steps agree in a fifth of the heavy day's
-rounds (the campaign, `make study`, keeps the heavy day and its known shortfall)"""
+rounds (the campaign, `make study`, keeps the heavy day and its last-resort step)"""
 
-KNOWN_SHORT = {
+LAST_RESORT = {
     # line 1-16 carries bus 1's 1460 MW load: without it the heavy day is near voltage collapse for
-    # every model (centralized: 28 bus-steps above 0.1 kV); a meshed line (5: 4-5) is survived cleanly
-    "line-out:2@3": "measured on 3 steps: exchange does not agree on the tripped grid (spread 4.4e-3 after "
-                    "600 rounds, the step's automatics keep it standing): 15 bus-steps above 0.1 kV where "
-                    "centralized with the same outage has 13",
+    # every model (centralized: 13 bus-steps above 0.1 kV); a meshed line (5: 4-5) is survived cleanly
+    "line-out:2@3": "exchange does not agree on the tripped grid (spread 4.4e-3 after 600 rounds): the "
+                    "centralized last resort decides that step, and no violation is new (on its own "
+                    "exchange had 15 bus-steps above 0.1 kV where centralized has 13)",
 }
+"""faults whose steps the zones do not agree on, decided by the last resort (on by default)"""
 
 
 def _check_row(row: dict, log: Path, steps: int) -> None:
@@ -123,10 +124,9 @@ def test_every_fault_ends_every_step_on_time_with_a_safe_decision(fault_table, s
     out, result = fault_table
     row = next(r for r in result["rows"] if r["fault"] == spec)
     _check_row(row, out / row["log"], 3)
-    if spec in KNOWN_SHORT:  # a measured shortfall of the exchange method: holds today, so must keep holding
-        assert row["new_violations_0.1kv"] > 0, f"fixed? {KNOWN_SHORT[spec]}: update KNOWN_SHORT ({row})"
-    else:
-        assert row["new_violations_0.1kv"] == 0, row
+    assert row["new_violations_0.1kv"] == 0, row
+    if spec in LAST_RESORT:  # measured: the zones alone do not agree there, so the last resort decides
+        assert row["last_resort_steps"] >= 1, f"agreed now? {LAST_RESORT[spec]}: update LAST_RESORT ({row})"
 
 
 @pytest.mark.slow
