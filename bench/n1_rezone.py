@@ -31,14 +31,10 @@ VARIANTS = {"kept": False, "rezoned": True}
 def splitting_lines(prep, zoning) -> list[int]:
     """The branches whose outage keeps the grid whole but splits a zone."""
     net = prep.case.network
-    specs, _ = contingencies(["n-1"], net, 1)
-    out = []
-    for spec in specs:
-        line = int(spec.split(":")[1].split("@")[0])
-        tripped = net.without_branch(line).graph
-        if any(not nx.is_connected(tripped.subgraph(z.buses)) for z in zoning.zones):
-            out.append(line)
-    return out
+    _, islanding = contingencies(["n-1"], net, 1)
+    lines = [br.id for br in net.in_service_branches if br.id not in islanding]
+    return [line for line in lines if any(not nx.is_connected(net.without_branch(line).graph.subgraph(z.buses))
+                                          for z in zoning.zones)]
 
 
 def outage(prep, zoning, line: int) -> list[tuple[str, list[float], list[int]]]:

@@ -253,9 +253,8 @@ def test_south_norway16_outages_that_split_a_zone_rezone_it_whole() -> None:
     case = load_case("south_norway16")
     devs = case_device_set(case)
     zoning = zoning_for(case, devs, 3)
-    specs, _ = contingencies(["n-1"], case.network, 1)
-    for spec in specs:
-        line = int(spec.split(":")[1].split("@")[0])
+    _, islanding = contingencies(["n-1"], case.network, 1)
+    for line in (br.id for br in case.network.in_service_branches if br.id not in islanding):
         tripped = case.network.without_branch(line)
         zones = after_outage(zoning, tripped, devs).zones
         assert sorted(b for z in zones for b in z.buses) == sorted(b.id for b in tripped.buses)

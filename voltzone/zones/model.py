@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -258,11 +259,7 @@ def after_outage(zoning: Zoning, net: Network, devices: DeviceSet) -> Zoning:
         zone_of = {b: i for i, grp in enumerate(groups) for b in grp}
         left = []
         for piece, z in pending:
-            links: dict[int, int] = {}
-            for b in piece:
-                for nb in graph.neighbors(b):
-                    if nb in zone_of:
-                        links[zone_of[nb]] = links.get(zone_of[nb], 0) + graph.number_of_edges(b, nb)
+            links = Counter(zone_of[nb] for b in piece for nb in graph.neighbors(b) if nb in zone_of)
             if links:
                 groups[min(links, key=lambda i: (-links[i], i))] |= piece
             else:
