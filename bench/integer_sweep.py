@@ -37,6 +37,8 @@ VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             "minradius": {"coordination": Coordination(newton_min_radius=1e-3)},
             **{f"relax{n}": {"relax_newton_rounds": n} for n in (20, 30, 45, 100, 300)},
             **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True},
+            **{f"moves{n}": {"move_candidates": n} for n in (0, 3, 6)},
+            "n1": {"zone_swaps": True, "tol_vm_pu": 1e-5, "tol_va_rad": 1e-5},
             **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")},
             "rhofixed": {"coordination": Coordination(newton_rho_max=Coordination().newton_rho)}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,

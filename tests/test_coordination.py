@@ -471,6 +471,35 @@ def test_swap_candidates_pair_banks_of_different_zones_by_their_first_order_chan
     assert limited.swaps(lo, {**hi, 5: -1}, 0.01) == [((0, ((1, 0), (2, 1))), (1, ((5, -1), (6, 1))))]
 
 
+def test_move_candidates_move_one_bank_a_step_by_its_first_order_change() -> None:
+    """From the cheapest agreed configuration and its banks' slopes: one bank a step up or down, where
+    g d + c d^2 is below minus the threshold, lowest first, within the bank's limits; never twice
+    from one configuration, never more than allowed, none without every zone's slopes."""
+    from voltzone.agents.candidates import CandidateSearch, move_bound
+
+    config = ((0, ((1, 0), (2, 2))), (1, ((5, -1),)))
+    slopes = {1: (0.1, 0.01), 2: (0.3, 0.02), 5: (-0.25, 0.01)}
+    assert move_bound(slopes, 2, -1) == pytest.approx(-0.3 + 0.02)
+    lo, hi = dict.fromkeys((1, 2, 5), -5), dict.fromkeys((1, 2, 5), 7)
+    search = CandidateSearch(integer_left=0, moves_left=3)
+    search.agreed(2.0, "dear", 1e-5, ((0, ((1, 0), (2, 0))), (1, ((5, 0),))), slopes)
+    search.agreed(1.0, "cheap", 1e-5, config, None)
+    assert search.moves(lo, hi, 0.01) == []  # the cheapest one's slopes are unknown
+    search = CandidateSearch(integer_left=0, moves_left=3)
+    search.agreed(1.0, "cheap", 1e-5, config, slopes)
+    # 2 down: -0.28; 5 up: -0.24; 1 down: -0.09, not below -0.1; 1 or 2 up and 5 down rise
+    assert search.moves(lo, hi, 0.1) == [((0, ((1, 0), (2, 1))), (1, ((5, -1),))),
+                                         ((0, ((1, 0), (2, 2))), (1, ((5, 0),)))]
+    assert search.moves_left == 1 and search.moves(lo, hi, 0.0) == []  # that configuration is done
+    search.agreed(0.5, "cheaper", 1e-5, ((0, ((1, 0), (2, 1))), (1, ((5, -1),))), slopes)
+    assert search.moves(lo, {**hi, 2: 1}, 0.0) == [((0, ((1, 0), (2, 0))), (1, ((5, -1),)))]  # capped at 1
+    assert search.moves_left == 0
+    limited = CandidateSearch(integer_left=0, moves_left=5)
+    limited.agreed(1.0, "cheap", 1e-5, config, slopes)
+    # 2 at its lowest, 5 at its highest: only 1 down (-0.09) is left
+    assert limited.moves({**lo, 2: 2}, {**hi, 5: -1}, 0.05) == [((0, ((1, -1), (2, 2))), (1, ((5, -1),)))]
+
+
 def test_revert_candidates_put_back_one_switched_bank_at_a_time() -> None:
     """From the cheapest agreed configuration, one candidate per bank it switched (in bus order), the
     others as they are; never twice from the same configuration, never more than allowed, none once

@@ -29,6 +29,8 @@ class Candidate(StrEnum):
     """the cheapest agreed steps with one switched bank back at its previous steps"""
     SWAP = "swap"
     """the cheapest agreed steps with a bank of one zone a step up and a bank of another a step down"""
+    MOVE = "move"
+    """the cheapest agreed steps with one bank a step up or down"""
 
 
 Config = tuple
@@ -46,6 +48,13 @@ def swap_bound(slopes: Slopes, up: int, down: int) -> float:
     centralized descent orders its swaps by the same sum (:func:`voltzone.control.descent.change_bound`)."""
     (gu, cu), (gd, cd) = slopes[up], slopes[down]
     return gu - gd + cu + cd
+
+
+def move_bound(slopes: Slopes, bus: int, d: int) -> float:
+    """The first-order change of the summed value when bank ``bus`` moves ``d`` steps, g d + c d^2 (as
+    the centralized descent's bound of a single move)."""
+    g, c = slopes[bus]
+    return g * d + c * d * d
 
 
 @dataclass
@@ -78,6 +87,13 @@ class CandidateSearch:
     """swap candidates still allowed this step"""
     swapped: set = field(default_factory=set)
     """the configurations whose swaps were generated already"""
+    passes_agreed: int = 0
+    """integer passes agreed so far: the steps the zones decided themselves, not a fixed or neighbour
+    candidate"""
+    moves_left: int = 0
+    """single-move candidates still allowed this step"""
+    moved: set = field(default_factory=set)
+    """the configurations whose single moves were generated already"""
 
     def cheapest(self) -> float:
         """The lowest summed objective of the candidates agreed so far (inf: none)."""
@@ -95,7 +111,8 @@ class CandidateSearch:
 
     def agreed(self, value: float, decision: object, spread: float, config: Config | None,
                slopes: Slopes | None = None) -> None:
-        """A candidate agreed at summed objective ``value`` (its banks' ``slopes`` where known)."""
+        """A candidate of :attr:`kind` agreed at summed objective ``value`` (its banks' ``slopes`` where known)."""
+        self.passes_agreed += self.kind == Candidate.PASS
         self.passes.append((value, decision, spread))
         self.evaluated.append(config)
         self.slopes.append(slopes)
@@ -133,14 +150,10 @@ class CandidateSearch:
         within the zone; a pair across a boundary, each move dear alone, only the zones together.  A
         pair that would add a capacitor step at one bank and a reactor step at the other (reactive
         power sent in a circle: :func:`voltzone.control.descent.is_circle`) is no swap."""
-        i = self._cheapest()
-        if i is None or self.swaps_left <= 0 or self.evaluated[i] is None or self.slopes[i] is None:
+        got = self._unexpanded(self.swapped, self.swaps_left)
+        if got is None:
             return []
-        config, slopes = self.evaluated[i], self.slopes[i]
-        if config in self.swapped:
-            return []
-        self.swapped.add(config)
-        at = {b: (z, n) for z, steps in config for b, n in steps}
+        config, slopes, at = got
         def moved(u: int, d: int) -> bool:  # u a step up, d a step down, no capacitor and reactor both added
             (zu, nu), (zd, nd) = at[u], at[d]
             return zu != zd and nu < hi[u] and nd > lo[d] and not is_circle(nu, nd)
@@ -149,8 +162,37 @@ class CandidateSearch:
                        if u in slopes and d in slopes and moved(u, d))
         chosen = [(u, d) for bound, u, d in pairs if bound < -below][: self.swaps_left]
         self.swaps_left -= len(chosen)
-        return [tuple((z, tuple((b, n + (b == u) - (b == d)) for b, n in steps)) for z, steps in config)
-                for u, d in chosen]
+        return [_shifted(config, {u: 1, d: -1}) for u, d in chosen]
+
+    def moves(self, lo: dict[int, int], hi: dict[int, int], below: float) -> list[Config]:
+        """The single-move candidates of the cheapest agreed configuration not moved before: one bank a
+        step up or down (within ``lo``, ``hi``), those whose :func:`move_bound` is below ``-below``,
+        lowest first (ties by bus), at most :attr:`moves_left`; none without every zone's slopes.  A
+        zone's own descent judges such a move by its second-order model of the neighbours, which a
+        line outage or a stressed step can leave far from their true response; the agreed slopes
+        are the whole grid's, and the candidate's agreed value is the true sum."""
+        got = self._unexpanded(self.moved, self.moves_left)
+        if got is None:
+            return []
+        config, slopes, at = got
+        bounds = sorted((move_bound(slopes, b, d), b, d) for b in at if b in slopes for d in (1, -1)
+                        if lo[b] <= at[b][1] + d <= hi[b])
+        chosen = [(b, d) for bound, b, d in bounds if bound < -below][: self.moves_left]
+        self.moves_left -= len(chosen)
+        return [_shifted(config, {b: d}) for b, d in chosen]
+
+    def _unexpanded(self, done: set, left: int) -> tuple[Config, Slopes, dict[int, tuple[int, int]]] | None:
+        """(configuration, slopes, bus -> (zone, steps)) of the cheapest agreed candidate, marked in
+        ``done``; None where nothing is ``left``, its configuration or slopes are unknown, or it is
+        in ``done`` already."""
+        i = self._cheapest()
+        if i is None or left <= 0 or self.evaluated[i] is None or self.slopes[i] is None:
+            return None
+        config = self.evaluated[i]
+        if config in done:
+            return None
+        done.add(config)
+        return config, self.slopes[i], {b: (z, n) for z, steps in config for b, n in steps}
 
     def best(self) -> tuple[object, float] | None:
         """(decision, spread) of the cheapest agreed candidate, None if none was agreed."""
@@ -174,4 +216,9 @@ class CandidateSearch:
         return None
 
 
-__all__ = ["Candidate", "CandidateSearch", "Config", "Slopes", "swap_bound"]
+def _shifted(config: Config, shift: dict[int, int]) -> Config:
+    """``config`` with the banks of ``shift`` (bus -> steps) moved so."""
+    return tuple((z, tuple((b, n + shift.get(b, 0)) for b, n in steps)) for z, steps in config)
+
+
+__all__ = ["Candidate", "CandidateSearch", "Config", "Slopes", "move_bound", "swap_bound"]

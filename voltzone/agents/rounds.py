@@ -81,7 +81,8 @@ class ZoneRounds:
             inp=inp, t0=t0, deadline=deadline, time_limit=time_limit,
             last_values={z: {b: (vm[b], va[b]) for b in buses} for z, buses in zm.shared_of.items()},
             phase=Phase.RELAX if exchange else Phase.INTEGER, search=CandidateSearch(
-                agent.integer_passes, reverts_left=agent.revert_candidates, swaps_left=agent.swap_candidates),
+                agent.integer_passes, reverts_left=agent.revert_candidates, swaps_left=agent.swap_candidates,
+                moves_left=agent.move_candidates),
             newton_rho=agent.coordination.newton_rho)
         cold = zm.begin(inp, vm, va)
         if exchange:
@@ -430,7 +431,8 @@ class ZoneRounds:
         # (a revert, one bank away from an agreed candidate, by the model's minimum wherever it lies:
         # from that candidate's point the first trust radii cannot reach it)
         kind = self.st.search.kind
-        expected = self.st.newton.optimistic if kind in (Candidate.REVERT, Candidate.SWAP) else self.st.newton.expected
+        neighbour = kind in (Candidate.REVERT, Candidate.SWAP, Candidate.MOVE)
+        expected = self.st.newton.optimistic if neighbour else self.st.newton.expected
         hopeless = (self.st.frozen is not None and self.st.search.passes and not settled
                     and (kind != Candidate.PASS or not self.st.admm_step)
                     and expected > (cheapest := self.st.search.cheapest()) + s.candidate_margin * abs(cheapest))
@@ -551,10 +553,11 @@ class ZoneRounds:
         return out
 
     def _queue_neighbours(self) -> bool:
-        """Queue the revert candidates of the cheapest agreed configuration, else its swap candidates
-        (every zone computes the same ones from the same configurations and slopes); True if any was
-        queued.  Moves that a zone's own descent took against its model of the neighbours are so
-        checked against their agreed values, and pairs of moves across a boundary are tried."""
+        """Queue the revert candidates of the cheapest agreed configuration, else its swap candidates,
+        else its single moves (every zone computes the same ones from the same configurations and
+        slopes); True if any was queued.  Moves that a zone's own descent took or left against its
+        model of the neighbours are so checked against their agreed values, and pairs of moves
+        across a boundary are tried."""
         search = self.st.search
         pos = self.devices.bank_position
         prev = {b: int(self.st.inp.prev_steps[p]) for b, p in pos.items()}
@@ -564,6 +567,8 @@ class ZoneRounds:
             hi = {b.bus: b.max_steps for b in self.devices.banks}
             below = self.settings.candidate_decrease_tol(search.cheapest())
             configs, search.queued = search.swaps(lo, hi, below), Candidate.SWAP
+            if not configs:
+                configs, search.queued = search.moves(lo, hi, below), Candidate.MOVE
         if not configs:
             return False
         if self.zone.id == 0 and logger.isEnabledFor(logging.DEBUG):
@@ -624,7 +629,8 @@ class ZoneRounds:
             bank_steps=steps, svc_mvar=svc, svc_setpoint_pu=setp, p_free_mw=pfree, vm=vm, status=status,
             objective=obj, rounds=rounds, mismatch=mismatch if np.isfinite(mismatch) else 1e9,
             seconds=seconds, degraded=int(late or bool(self.st.silent)),
-            silent={z: 1 for z in sorted(self.st.silent)}, settings=digest, stop=str(stop), phase=str(self.st.phase))
+            silent={z: 1 for z in sorted(self.st.silent)}, settings=digest, stop=str(stop), phase=str(self.st.phase),
+            passes_agreed=self.st.search.passes_agreed if self.settings.method == "exchange" else None)
         return body
 
 

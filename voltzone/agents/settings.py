@@ -30,8 +30,10 @@ class AgentSettings:
     points from two zones' copies, and copies a little apart drive reactive power between them in
     the plant; summed values agreed that loosely are optimistic and rank the candidates wrongly
     (docs/decentralized.md; bench/integer_sweep.py's ``tol*`` variants)"""
-    tol_va_rad: float = 2e-5
-    """the same for a voltage angle (rad)"""
+    tol_va_rad: float = 1e-5
+    """the same for a voltage angle (rad), tighter: where SVCs sit at their limits the plant's flow
+    follows the angles of a tie line's copies, and copies agreed as loosely as the magnitudes left
+    a bus below what the zones' sum predicted (``voltzone faults --inject n-1``)"""
     max_rounds: int = DEFAULT_MAX_ROUNDS
     relax_rounds: int = 300
     """most rounds of the relaxed phase (bank steps continuous) before the integer round; relaxed Newton
@@ -84,16 +86,23 @@ class AgentSettings:
     that they switched back at its previous steps, for each such bank in turn, and again from a
     cheaper one (a descent over reverts): a move one zone took against its second-order model of the
     neighbours is so checked against their agreed values (0: none)"""
-    zone_swaps: bool = False
+    zone_swaps: bool = True
     """a zone's descent also tries swaps within the zone (one bank a step up, another a step down)
     where no single move improves, as the centralized descent does, but none that adds a capacitor
     step at one bank and a reactor step at the other: a reactor beside a capacitor, each dear to
-    take out alone, can go so (off: they cost each integer round more solves than they gain)"""
+    take out alone, can go so.  After a line outage a zone's best steps can lie a swap away from
+    where its single moves stop, and the trajectory pays for that step after step (off: fewer
+    solves per integer round)"""
     swap_candidates: int = 3
     """most swap candidates a step agrees after the others: the cheapest agreed steps with a bank of
     one zone a step up and a bank of another a step down, the pairs whose first-order change (the
     zones' slopes in their held steps) promises a decrease, most promising first, and again from a
     cheaper one.  No zone's descent can make such a move, each half dear alone (0: none)"""
+    move_candidates: int = 3
+    """most single-move candidates a step agrees after the swaps: the cheapest agreed steps with one bank a
+    step up or down, where the zones' slopes promise a decrease, most promising first, and again
+    from a cheaper one.  A zone's descent judges such a move by its second-order model of the
+    neighbours, which a line outage can leave far from their response (0: none)"""
     round_timeout_s: float = 30.0
     """how long to wait for the other zones' messages of a round before going on with what arrived"""
     alpha: float = 1.6
@@ -171,7 +180,8 @@ class AgentSettings:
             raise InputError(source, "candidates", self.candidates, f"known: {', '.join(CANDIDATES)}")
         _whole(self, source, ("max_rounds", "relax_rounds", "relax_newton_rounds", "integer_rounds", "integer_passes",
                               "candidate_rounds"), 1)
-        _whole(self, source, ("decision_repeats", "overlap", "revert_candidates", "swap_candidates"), 0)
+        _whole(self, source, ("decision_repeats", "overlap", "revert_candidates", "swap_candidates",
+                              "move_candidates"), 0)
         _positive(self, source, ("newton_decrease_tol", "newton_decrease_rel", "relaxed_decrease_tol"),
                   zero=True)  # 0: that test is off
         _positive(self, source, ("tol_vm_pu", "tol_va_rad", "relax_tol", "newton_tol", "round_timeout_s", "heartbeat_s",

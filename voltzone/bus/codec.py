@@ -126,6 +126,8 @@ class DecisionBody:
     """CPU time the zone spent signing its records and checking others' in the step (s)"""
     phase: str | None = None
     """the :class:`~voltzone.agents.zone_agent.Phase` of the zone's last round"""
+    passes_agreed: int | None = None
+    """integer passes agreed in the step (``exchange``): 0 where only fixed or neighbour candidates were"""
 
 
 @dataclass(frozen=True)
