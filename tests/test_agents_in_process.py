@@ -432,6 +432,30 @@ def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_res
     assert summarize(net, rescued)["stop_reasons"] == {"last-resort": 1}
 
 
+def test_a_step_agreed_only_on_fixed_candidates_is_decided_by_the_last_resort() -> None:
+    """south_norway16 heavy, the first step, each candidate given one Newton round
+    (``candidate_rounds=1``): every integer pass is dropped before it agrees, and the step ends on a
+    fixed candidate (the steps held or the relaxed ones rounded), which the record flags
+    (``no_pass_agreed``).  With the defaults a pass agrees; with the last resort held, the
+    centralized controller decides the flagged step and the record says why."""
+    from voltzone.orchestrator.runs import make_controller
+
+    prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
+    net = prep.case.network
+    zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
+    with decentralized(prep, zoning) as ctrl:
+        agreed = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert [r.extra["no_pass_agreed"] for r in agreed] == [False]
+    with decentralized(prep, zoning, candidate_rounds=1) as ctrl:
+        fixed = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert all(r.stop_reason == "converged" and r.extra["no_pass_agreed"] for r in fixed)
+    with decentralized(prep, zoning, candidate_rounds=1) as ctrl:
+        ctrl.last_resort = make_controller("centralized", prep)
+        rescued = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    for r in rescued:
+        assert r.stop_reason == "last-resort" and "only on fixed ones" in r.extra["last_resort"]
+
+
 def test_with_a_line_out_the_last_resort_decides_on_the_tripped_grid() -> None:
     """Line 5 (4-5, meshed) out from the first step, exchange capped at 5 rounds: the last resort is
     rebuilt without the line and decides as the centralized controller facing the same outage."""

@@ -55,7 +55,8 @@ def controller(p: Problem, method: str = "centralized") -> Controller:
 def decentralized(p: Problem, zoning: Zoning, method: str = "exchange",
                   agent: AgentSettings | None = None, last_resort: bool = False) -> DecentralizedController:
     """One agent per zone in this process (``independent`` or ``exchange``); use with ``with``.
-    ``last_resort``: a step the zones stop before they agree is decided by the centralized controller."""
+    ``last_resort``: a step the zones stop before they agree, or agree only on fixed candidates, is decided by the
+    centralized controller."""
     settings = p.settings(agent or AgentSettings(method=method))
     central = make_controller("centralized", p) if last_resort else None  # built before any agent starts
     ctrl = in_process(p.case.network, p.devices, zoning, settings)

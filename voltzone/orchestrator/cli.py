@@ -543,8 +543,9 @@ def _add_supervise_options(p: argparse.ArgumentParser) -> None:
                    "voltzone faults also takes n-1[@STEP]: every single line outage that islands nothing")
     p.add_argument("--deadline", type=float, default=60.0, help="every step ends by then, s")
     p.add_argument("--last-resort", action=argparse.BooleanOptionalAction, default=True,
-                   help="a step the zones stop before they agree, or agree on steps whose flow has no solution, "
-                        "is decided by the centralized controller (on the tripped grid while lines are out); the "
+                   help="a step the zones stop before they agree, agree on steps whose flow has no solution, "
+                        "or agree only on fixed candidates (none of their integer passes), is decided by the "
+                        "centralized controller (on the tripped grid while lines are out); the "
                         "step record says so and why (default: on; --no-last-resort: the automatics' safety "
                         "check only)")
     _add_agent_settings(p, "a zone silent this long is taken over")
@@ -692,8 +693,9 @@ def _run_parsers(sub) -> None:
     p.add_argument("--max-rounds", type=_positive(int, "--max-rounds"), default=AgentSettings.max_rounds,
                    help="coordination rounds per step at most")
     p.add_argument("--last-resort", action="store_true",
-                   help="a step the zones stop before they agree (round cap or deadline) is decided by the "
-                        "centralized controller; the step record says so and why")
+                   help="a step the zones stop before they agree (round cap or deadline), or agree only on fixed "
+                        "candidates (none of their integer passes), is decided by the centralized controller; "
+                        "the step record says so and why")
     p.add_argument("--out", help="write compare.json and, per method, steps.csv, summary.json and figures into "
                    f"this folder ({REPLACE_HELP})")
     p.add_argument("--no-figures", dest="figures", action="store_false", help=NO_FIGURES_HELP)

@@ -275,17 +275,23 @@ class DecentralizedController:
         decision.extra["zones_health"] = self._health(zones, got, seen)
         if self.signer is not None:
             decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
-        if self.last_resort is not None and (decision.extra["unconverged"] or decision.extra["no_flow_solution"]):
+        if self.last_resort is not None and (decision.extra["unconverged"] or decision.extra["no_flow_solution"]
+                                             or decision.extra["no_pass_agreed"]):
             decision = self._decided_centrally(inp, decision)
         return decision
 
     def _decided_centrally(self, inp: StepInput, agreed: Decision) -> Decision:
-        """The zones stopped before their copies agreed, or agreed on steps whose flow has no solution:
+        """The zones stopped before their copies agreed, agreed on steps whose flow has no solution, or
+        agreed on none of their integer passes (only on fixed candidates such as the steps held):
         the centralized controller decides the step; the zones' decision (made safe) stays where it
         finds nothing usable, or a line is out and it cannot be rebuilt."""
         extra = agreed.extra
-        why = (f"the zones stopped by {extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
-               if extra["unconverged"] else "the zones agreed on steps whose flow has no solution")
+        if extra["unconverged"]:
+            why = f"the zones stopped by {extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
+        elif extra["no_flow_solution"]:
+            why = "the zones agreed on steps whose flow has no solution"
+        else:
+            why = "the zones agreed on none of the steps they decided themselves, only on fixed ones"
         if self.outages and self.last_resort_on is None:
             extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
             return agreed
@@ -337,6 +343,8 @@ class DecentralizedController:
             statuses += ["interrupted"] * len(missing)
             stops.append(StopReason.TAKEOVER)
         stop = StopReason.worst(stops)
+        # no integer pass agreed (every zone counts the same): the zones' own decisions never met
+        no_pass = bool(got) and all(m.body.passes_agreed == 0 for m in got.values())
         # stopped before the copies agreed (out of rounds or time) and they still differ
         tol = max(self.settings.agent.tol_vm_pu, self.settings.agent.tol_va_rad)
         unconverged = self.name == "exchange" and stop in (StopReason.ROUND_CAP, StopReason.DEADLINE) and mismatch > tol
@@ -359,6 +367,7 @@ class DecentralizedController:
             extra={"rounds": rounds, "messages": boundary_msgs + len(got) + 1, "mismatch": mismatch,
                    "missing_zones": missing, "fallback_zones": missing, "degraded": degraded or unconverged,
                    "unconverged": unconverged, "safety": safety, "no_flow_solution": no_solution,
+                   "no_pass_agreed": no_pass,
                    "stop_reason": str(stop),
                    "decided_by": {**{str(z): "agent" for z in got}, **{str(z): "rule" for z in missing}},
                    "silent_zones": sorted(silent), "rejected": self.rejected,
