@@ -39,11 +39,13 @@ VARIANTS = {"all3": {}, "one4": {"integer_sweep": "one", "integer_passes": 4},
             **{f"swap{n}": {"swap_candidates": n} for n in (0, 1, 2, 6)}, "zoneswaps": {"zone_swaps": True},
             **{f"moves{n}": {"move_candidates": n} for n in (0, 3, 6)},
             "n1": {"zone_swaps": True, "tol_vm_pu": 1e-5, "tol_va_rad": 1e-5},
+            "before": {"move_candidates": 0, "zone_swaps": False, "tol_va_rad": 2e-5},
             **{f"tol{t}": {"tol_vm_pu": float(t), "tol_va_rad": float(t)} for t in ("1e-4", "3e-5", "2e-5", "1e-5")},
             "rhofixed": {"coordination": Coordination(newton_rho_max=Coordination().newton_rho)}}
 """name -> the agents' settings that differ from the defaults (all zones re-decide, 3 passes, no reverts,
-3 swaps, the walls of the free-P generators' limits, the default relaxed-round budget, copies agreed
-to 2e-5)"""
+3 swaps across boundaries and swaps within a zone, 3 single moves, the walls of the free-P
+generators' limits, the default relaxed-round budget, copies agreed to 2e-5 pu and 1e-5 rad);
+``before``: the defaults before the single moves, zone swaps and tighter angles"""
 DEFAULT_VARIANTS = "all3,one4,one7"
 
 
