@@ -170,6 +170,7 @@ def test_exchange_on_the_heavy_day_agrees_every_step_and_keeps_the_band(steps: i
     for rc, re in zip(cen, exc, strict=True):
         assert re.plant_ok and re.extra["mismatch"] <= 1e-4 + 1e-9, (re.step, re.extra["mismatch"])
         assert re.max_violation_kv <= 0.1, (re.step, re.max_violation_kv)
+        assert not re.extra["no_pass_agreed"], re.step  # the zones agreed on steps they decided
         gaps.append(100 * (re.grid_objective - rc.grid_objective) / rc.grid_objective)
     print("exchange gap to centralized per step (%):", [round(g, 2) for g in gaps])
     assert all(g <= 1.0 for g in gaps), gaps
@@ -435,25 +436,20 @@ def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_res
 def test_a_step_agreed_only_on_fixed_candidates_is_decided_by_the_last_resort() -> None:
     """south_norway16 heavy, the first step, each candidate given one Newton round
     (``candidate_rounds=1``): every integer pass is dropped before it agrees, and the step ends on a
-    fixed candidate (the steps held or the relaxed ones rounded), which the record flags
-    (``no_pass_agreed``).  With the defaults a pass agrees; with the last resort held, the
-    centralized controller decides the flagged step and the record says why."""
+    fixed candidate (the steps held or the relaxed ones rounded): the record flags it
+    (``no_pass_agreed``), and the last resort, held, decides it and says why (with the defaults a
+    pass agrees on every step: the heavy-day test checks that flag)."""
     from voltzone.orchestrator.runs import make_controller
 
     prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
     net = prep.case.network
     zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
-    with decentralized(prep, zoning) as ctrl:
-        agreed = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
-    assert [r.extra["no_pass_agreed"] for r in agreed] == [False]
-    with decentralized(prep, zoning, candidate_rounds=1) as ctrl:
-        fixed = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
-    assert all(r.stop_reason == "converged" and r.extra["no_pass_agreed"] for r in fixed)
     with decentralized(prep, zoning, candidate_rounds=1) as ctrl:
         ctrl.last_resort = make_controller("centralized", prep)
-        rescued = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
-    for r in rescued:
-        assert r.stop_reason == "last-resort" and "only on fixed ones" in r.extra["last_resort"]
+        (rescued,) = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+    assert rescued.extra["no_pass_agreed"] and rescued.stop_reason == "last-resort"
+    assert "only on fixed ones" in rescued.extra["last_resort"]
+    assert set(rescued.extra["decided_by"].values()) == {"centralized"}
 
 
 def test_with_a_line_out_the_last_resort_decides_on_the_tripped_grid() -> None:
