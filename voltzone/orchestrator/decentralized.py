@@ -275,23 +275,16 @@ class DecentralizedController:
         decision.extra["zones_health"] = self._health(zones, got, seen)
         if self.signer is not None:
             decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
-        if self.last_resort is not None and (decision.extra["unconverged"] or decision.extra["no_flow_solution"]
-                                             or decision.extra["no_pass_agreed"]):
-            decision = self._decided_centrally(inp, decision)
+        why = _last_resort_reason(decision.extra)
+        if self.last_resort is not None and why is not None:
+            decision = self._decided_centrally(inp, decision, why)
         return decision
 
-    def _decided_centrally(self, inp: StepInput, agreed: Decision) -> Decision:
-        """The zones stopped before their copies agreed, agreed on steps whose flow has no solution, or
-        agreed on none of their integer passes (only on fixed candidates such as the steps held):
-        the centralized controller decides the step; the zones' decision (made safe) stays where it
+    def _decided_centrally(self, inp: StepInput, agreed: Decision, why: str) -> Decision:
+        """The zones' decision cannot stand as it is (``why``, :func:`_last_resort_reason`): the
+        centralized controller decides the step; the zones' decision (made safe) stays where it
         finds nothing usable, or a line is out and it cannot be rebuilt."""
         extra = agreed.extra
-        if extra["unconverged"]:
-            why = f"the zones stopped by {extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
-        elif extra["no_flow_solution"]:
-            why = "the zones agreed on steps whose flow has no solution"
-        else:
-            why = "the zones agreed on none of the steps they decided themselves, only on fixed ones"
         if self.outages and self.last_resort_on is None:
             extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
             return agreed
@@ -531,6 +524,19 @@ class DecentralizedController:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _last_resort_reason(extra: dict) -> str | None:
+    """Why a step's record calls for the last resort: the zones stopped before their copies agreed,
+    agreed on steps whose flow has no solution, or agreed on none of their integer passes (only on
+    fixed candidates such as the steps held); None: the zones' decision stands."""
+    if extra["unconverged"]:
+        return f"the zones stopped by {extra['stop_reason']} with the copies {extra['mismatch']:.2g} apart"
+    if extra["no_flow_solution"]:
+        return "the zones agreed on steps whose flow has no solution"
+    if extra["no_pass_agreed"]:
+        return "the zones agreed on none of the steps they decided themselves, only on fixed ones"
+    return None
 
 
 def in_process(net: Network, devices: DeviceSet, zoning: Zoning, settings: Settings,

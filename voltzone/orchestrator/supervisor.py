@@ -141,9 +141,9 @@ class SuperviseConfig:
     deployment: Deployment = field(default_factory=Deployment)
     """run id, listen endpoints, and whether the agents are launched here or started elsewhere"""
     last_resort: bool = True
-    """a step the zones stop before they agree, or agree on steps whose flow has no solution, is decided
-    by the centralized controller (rebuilt on the tripped grid while lines are out); off: the
-    automatics' safety check only"""
+    """a step the zones stop before they agree, agree on steps whose flow has no solution, or agree only
+    on fixed candidates (none of their integer passes), is decided by the centralized controller
+    (rebuilt on the tripped grid while lines are out); off: the automatics' safety check only"""
 
 
 @dataclass
