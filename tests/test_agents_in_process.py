@@ -433,6 +433,40 @@ def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_res
     assert summarize(net, rescued)["stop_reasons"] == {"last-resort": 1}
 
 
+def test_the_last_resort_keeps_to_what_is_left_of_the_steps_deadline() -> None:
+    """south_norway16 heavy, the first step, exchange capped at 5 rounds under a 40 s step deadline:
+    the centralized last resort decides with its solver limits cut to the time left (its own limits,
+    300 s and 900 s, are back after the step).  With less than ``LAST_RESORT_MIN_S`` left it is not
+    started: the zones' decision stands and the record says why."""
+    from voltzone.orchestrator.decentralized import LAST_RESORT_MIN_S, FailSafe
+    from voltzone.orchestrator.runs import make_controller
+    from voltzone.orchestrator.simulate import PlantState
+
+    prep = prepare(RunConfig(profile="heavy", steps=1, progress=False))
+    net = prep.case.network
+    zoning = make_zones(net, prep.devices, 3, pf=run_pf(net, *prep.case.injections("light", 0)))
+    central = make_controller("centralized", prep)
+    own, decide, limits = central.options, central.decide, []
+
+    def spy(inp):
+        limits.append((central.options.time_limit_s, central.options.first_step_time_limit_s))
+        return decide(inp)
+
+    central.decide = spy
+    with decentralized(prep, zoning, FailSafe(step_deadline_s=40.0), max_rounds=5) as ctrl:
+        ctrl.last_resort = central
+        (rec,) = simulate(net, prep.devices, prep.weights, ctrl, prep.injections, progress=False)
+        assert rec.stop_reason == "last-resort" and len(limits) == 1
+        assert all(0 < limit < 40.0 for limit in limits[0]) and central.options == own
+        inp = PlantState.initial(prep.devices).step_input(0, net, prep.devices, *prep.injections[0])
+        ctrl.last_resort = None  # the zones' decision of the step, as it came
+        agreed = ctrl.decide(inp)
+        ctrl.last_resort = central
+        kept = ctrl._decided_centrally(inp, agreed, "the round cap ended the step", LAST_RESORT_MIN_S / 2)
+    assert kept is agreed and len(limits) == 1
+    assert kept.extra["last_resort"].startswith("not used: the round cap ended the step, but the step's deadline")
+
+
 def test_a_step_agreed_only_on_fixed_candidates_is_decided_by_the_last_resort() -> None:
     """south_norway16 heavy, the first step, each candidate given one Newton round
     (``candidate_rounds=1``): every integer pass is dropped before it agrees, and the step ends on a

@@ -8,6 +8,7 @@ Zenoh) and assembles them into one decision for the plant.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -17,7 +18,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,6 +30,7 @@ from voltzone.bus.pki import Credentials, crypto_seconds
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
 from voltzone.control.controllers import Controller, Decision, RuleController, StepInput
 from voltzone.control.devices import DeviceSet
+from voltzone.control.options import SolverOptions
 from voltzone.control.plant import plant_flow
 from voltzone.control.status import Status, StopReason
 from voltzone.errors import PowerFlowError, VoltzoneError
@@ -277,19 +279,24 @@ class DecentralizedController:
             decision.extra["orchestrator_crypto_s"] = self.crypto_s() - crypto0
         why = _last_resort_reason(decision.extra)
         if self.last_resort is not None and why is not None:
-            decision = self._decided_centrally(inp, decision, why)
+            decision = self._decided_centrally(inp, decision, why, deadline - time.monotonic())
         return decision
 
-    def _decided_centrally(self, inp: StepInput, agreed: Decision, why: str) -> Decision:
+    def _decided_centrally(self, inp: StepInput, agreed: Decision, why: str, left_s: float) -> Decision:
         """The zones' decision cannot stand as it is (``why``, :func:`_last_resort_reason`): the
-        centralized controller decides the step; the zones' decision (made safe) stays where it
-        finds nothing usable, or a line is out and it cannot be rebuilt."""
+        centralized controller decides the step within the ``left_s`` seconds left before the step's
+        deadline; the zones' decision (made safe) stays where it finds nothing usable, no time is
+        left, or a line is out and it cannot be rebuilt."""
         extra = agreed.extra
         if self.outages and self.last_resort_on is None:
             extra["last_resort"] = f"not used: {why}, but lines {list(self.outages)} are out"
             return agreed
+        if left_s < LAST_RESORT_MIN_S:
+            extra["last_resort"] = f"not used: {why}, but the step's deadline leaves {max(left_s, 0.0):.2f} s"
+            return agreed
         t0 = time.perf_counter()
-        alt = self.last_resort.decide(inp)
+        with _within(self.last_resort, left_s) as ctrl:
+            alt = ctrl.decide(inp)
         if alt.status in (Status.ERROR, Status.INFEASIBLE):
             extra["last_resort"] = f"not used: {why}, and the centralized controller found nothing ({alt.status})"
             return agreed
@@ -524,6 +531,25 @@ class DecentralizedController:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+LAST_RESORT_MIN_S = 0.5
+"""the least time before a step's deadline that the centralized last resort is started in (s)"""
+
+
+@contextlib.contextmanager
+def _within(ctrl: Controller, left_s: float) -> Iterator[Controller]:
+    """``ctrl`` with its solver time limits cut to ``left_s`` (s) for the block, where it has limits."""
+    opts = getattr(ctrl, "options", None)
+    if not isinstance(opts, SolverOptions):
+        yield ctrl
+        return
+    ctrl.options = replace(opts, time_limit_s=min(opts.time_limit_s, left_s),
+                           first_step_time_limit_s=min(opts.first_step_time_limit_s, left_s))
+    try:
+        yield ctrl
+    finally:
+        ctrl.options = opts
 
 
 def _last_resort_reason(extra: dict) -> str | None:
