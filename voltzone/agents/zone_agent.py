@@ -34,7 +34,7 @@ from voltzone.control.devices import DeviceSet
 from voltzone.errors import InputError
 from voltzone.grid.network import Network
 from voltzone.settings import Settings
-from voltzone.zones.model import Zoning, after_outage
+from voltzone.zones.model import Zoning, with_outages
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ class ZoneAgent:
         self._configure(settings)
         self._settings_text = ""
         self.base_zoning = self.zoning = zoning
-        """the run's zoning, and the one on the grid as it stands (:func:`after_outage`)"""
+        """the run's zoning, and the one on the grid as it stands (:func:`~voltzone.zones.model.with_outages`)"""
         self.zone = zoning.zones[zone_id]
         self.zone_ids = [z.id for z in zoning.zones]
         self.base_net, self.devices = net, devices
@@ -250,12 +250,9 @@ class ZoneAgent:
         t0 = self.clock()
         out = tuple(sorted(int(b) for b in p.out_branches))
         if out != self.outages:
-            net = self.base_net
-            for b in out:
-                net = net.without_branch(b)
+            net, self.zoning = with_outages(self.base_zoning, self.base_net, self.devices, out,
+                                            self.settings.rezone_after_outage)
             self.outages = out
-            self.zoning = (after_outage(self.base_zoning, net, self.devices) if self.settings.rezone_after_outage
-                           else self.base_zoning)
             self.zone = self.zoning.zones[self.zone.id]
             self._build(net)
         self.rounds = ZoneRounds.begin(self.zm, p, msg.step, self.settings, self.options, self.zone, self.zone_ids,

@@ -36,7 +36,7 @@ from voltzone.control.status import Status, StopReason
 from voltzone.errors import PowerFlowError, VoltzoneError
 from voltzone.grid.network import Network, band_excess
 from voltzone.settings import Settings
-from voltzone.zones.model import Zoning, after_outage
+from voltzone.zones.model import Zoning, with_outages
 
 _STATUS_ORDER = ["error", "infeasible", "interrupted", "optimal"]
 _STOPS = {str(r) for r in StopReason}
@@ -139,12 +139,9 @@ class DecentralizedController:
 
     def set_outages(self, branch_ids: tuple[int, ...]) -> None:
         """Tripped branches from the next step on (the plant and every model lose them)."""
-        net = self.base_net
-        for b in sorted(branch_ids):
-            net = net.without_branch(b)
+        net, self.zoning = with_outages(self.base_zoning, self.base_net, self.devices, branch_ids,
+                                        self.settings.agent.rezone_after_outage)
         self.net, self.outages = net, tuple(sorted(branch_ids))
-        self.zoning = (after_outage(self.base_zoning, net, self.devices) if self.settings.agent.rezone_after_outage
-                       else self.base_zoning)
         self.rule = RuleController(net, self.devices)
         if self.last_resort is not None and self.last_resort_on is not None:
             self.last_resort = self.last_resort_on(net)

@@ -236,6 +236,16 @@ def load_zones(path: str | Path, net: Network, devices: DeviceSet, coupling: Cou
     return replace(zoning, case=net.name, operating_point=point)
 
 
+def with_outages(zoning: Zoning, net: Network, devices: DeviceSet, branch_ids: tuple[int, ...],
+                 rezone: bool) -> tuple[Network, Zoning]:
+    """(grid, zoning) once ``branch_ids`` are out of ``net``: the zoning re-derived by
+    :func:`after_outage` with ``rezone`` (the agents' ``rezone_after_outage``), else ``zoning`` as it
+    is.  The orchestrator and every agent call this, so all hold the same zones."""
+    for b in sorted(branch_ids):
+        net = net.without_branch(b)
+    return net, (after_outage(zoning, net, devices) if rezone else zoning)
+
+
 def after_outage(zoning: Zoning, net: Network, devices: DeviceSet) -> Zoning:
     """The zoning on ``net``, a grid that has lost branches: where the outage leaves a zone in pieces
     joined only through other zones, the zone keeps the piece with the most devices (then buses,
