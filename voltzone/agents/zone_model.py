@@ -28,7 +28,7 @@ from voltzone.agents.coordination import (
 )
 from voltzone.control import formulation as F
 from voltzone.control.backends import prepare_solvers, solve
-from voltzone.control.controllers import Decision, OptimalController, StepInput
+from voltzone.control.controllers import Decision, OptimalController, StepInput, deciding_with
 from voltzone.control.descent import local_search
 from voltzone.control.devices import DeviceSet
 from voltzone.control.envelope import ACTIVE_TOL, Envelope, envelope, prepare_sensitivity, value_curvature
@@ -223,11 +223,8 @@ class ZoneModel:
             run = opts
             if limit < opts.time_limit_s or limit < opts.first_step_time_limit_s:
                 run = dataclasses.replace(opts, time_limit_s=limit, first_step_time_limit_s=limit)
-            self.controller.options = run
-            try:
+            with deciding_with(self.controller, run):
                 decision = self.controller.decide(inp)
-            finally:
-                self.controller.options = opts
         return None if decision.status in (Status.ERROR, Status.INFEASIBLE) else decision
 
     def fixed(self, inp: StepInput, frozen: np.ndarray | None, limit: float) -> Decision | None:

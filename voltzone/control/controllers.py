@@ -8,9 +8,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
@@ -88,6 +89,16 @@ class Bounding(NamedTuple):
     """the continuous relaxation's objective"""
     hard: bool
     """the relaxation needs no stability slack: the tree runs on the hard block"""
+
+
+@contextlib.contextmanager
+def deciding_with(ctrl: OptimalController, options: SolverOptions) -> Iterator[OptimalController]:
+    """``ctrl`` with ``options`` (e.g. its time limits cut for one step) for the block, its own after."""
+    own, ctrl.options = ctrl.options, options
+    try:
+        yield ctrl
+    finally:
+        ctrl.options = own
 
 
 def hold_decision(inp: StepInput, status: Status, message: str, result: SolveResult | None = None) -> Decision:

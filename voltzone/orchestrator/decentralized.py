@@ -28,7 +28,7 @@ from voltzone.bus.codec import DecisionBody, Message, RecordBody, StepBody, Stop
 from voltzone.bus.guard import ORCHESTRATOR, MessageGuard, sequence_start
 from voltzone.bus.pki import Credentials, crypto_seconds
 from voltzone.bus.transport import InProcessHub, InProcessTransport, Transport, key, wait_alive
-from voltzone.control.controllers import Controller, Decision, RuleController, StepInput
+from voltzone.control.controllers import Controller, Decision, RuleController, StepInput, deciding_with
 from voltzone.control.devices import DeviceSet
 from voltzone.control.options import SolverOptions
 from voltzone.control.plant import plant_flow
@@ -541,12 +541,9 @@ def _within(ctrl: Controller, left_s: float) -> Iterator[Controller]:
     if not isinstance(opts, SolverOptions):
         yield ctrl
         return
-    ctrl.options = replace(opts, time_limit_s=min(opts.time_limit_s, left_s),
-                           first_step_time_limit_s=min(opts.first_step_time_limit_s, left_s))
-    try:
+    with deciding_with(ctrl, replace(opts, time_limit_s=min(opts.time_limit_s, left_s),
+                                     first_step_time_limit_s=min(opts.first_step_time_limit_s, left_s))):
         yield ctrl
-    finally:
-        ctrl.options = opts
 
 
 def _last_resort_reason(extra: dict) -> str | None:
