@@ -435,8 +435,8 @@ def test_a_step_the_zones_do_not_agree_on_is_decided_by_the_centralized_last_res
 
 def test_the_last_resort_keeps_to_what_is_left_of_the_steps_deadline() -> None:
     """south_norway16 heavy, the first step, exchange capped at 5 rounds under a 40 s step deadline:
-    the centralized last resort decides with its solver limits cut to the time left (its own limits,
-    300 s and 900 s, are back after the step).  With less than ``LAST_RESORT_MIN_S`` left it is not
+    the centralized last resort decides with its solver limits cut to the time left (its own limits
+    are back after the step).  With less than ``LAST_RESORT_MIN_S`` left it is not
     started: the zones' decision stands and the record says why."""
     from voltzone.orchestrator.decentralized import LAST_RESORT_MIN_S, FailSafe
     from voltzone.orchestrator.runs import make_controller

@@ -229,12 +229,12 @@ def test_faults_cli_bad_spec_one_line_nothing_written(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(3600)  # 19 outages of the whole heavy day, each 12 steps (about 13 min on 2 cores)
+@pytest.mark.timeout(3600)  # every outage of the whole heavy day, each a 12-step supervised run
 def test_every_line_out_on_the_whole_heavy_day_adds_no_violation_and_costs_at_most_1pct(tmp_path):
     """`voltzone faults --inject n-1` with its defaults (12 steps, the outage at step 2, the last
     resort held): against centralized control facing the same outage from the state at the trip,
     no row has a new bus-step above 0.1 kV or a failed plant flow, and none ends more than 1 % above
-    it over the run (measured: at most +0.50 %, line 5)."""
+    it over the run."""
     result = campaign(SuperviseConfig(profile="heavy", zones="3", progress=False), ["n-1"], tmp_path / "n1",
                       progress=False)
     rows = [r for r in result["rows"] if r["fault"].startswith("line-out:")]
